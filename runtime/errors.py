@@ -1,0 +1,20 @@
+"""Exceptions of the runtime. All derive from :class:`calib.errors.DexError`."""
+from __future__ import annotations
+
+from calib.errors import DexError
+
+
+class BundleError(DexError, ValueError):
+    """A bundle is missing, malformed, of an unknown schema version, or a file in it is corrupt/tampered."""
+
+
+class InputImageError(DexError, ValueError):
+    """An image given to ``Session.run`` has the wrong ndim, dtype, channel count, is empty or non-finite."""
+
+
+class BackendUnavailableError(DexError, ImportError):
+    """The asked-for inference backend is not installed (the message names the pip extra that brings it)."""
+
+
+class CameraMismatchError(DexError, ValueError):
+    """A camera's image size cannot be mapped onto the image being processed."""

@@ -1,0 +1,268 @@
+"""The bundle manifest: the one contract between ``export`` (writer) and ``runtime`` (reader).
+
+A bundle is a directory holding ``manifest.json`` and the files it lists. Schema version 1::
+
+    {
+      "schema_version": 1,
+      "producer": {"package": "dex-edge", "version": "0.1.0", "created_utc": "..."},
+      "backbone": {"family", "variant", "output_kind", "output_name", "output_unit", ...},
+      "input":   {"name": "image", "layout": "NCHW", "color": "RGB", "dtype": "float32",
+                  "value_range": [0, 255], "height": H, "width": W, "batch": 1 | "dynamic",
+                  "resize": "squash" | "letterbox",
+                  "normalization": {"mean": [...], "std": [...], "folded_into_graph": true}},
+      "outputs": {"range": {"shape": ["B", 1, H, W], "unit": "m", "meaning": "..."},
+                  "affinity": {"shape": ["B", L, M], "unit": null, "meaning": "..."}, ...},
+      "extenders": {"layers": [...], "num_extenders": M, "rank": d, "dims": [...], "layout": "tokens"} | null,
+      "camera":  {"model": ..., ..., "width": W, "height": H} | null,     # calib camera dict + native size
+      "lut":     "lut.npz" | null,
+      "probe":   {"file": "probe.npz", ...} | null,
+      "graphs":  [{"id": "dex-onnx-fp32", "variant": "dex" | "base", "format": "onnx" | "openvino",
+                   "precision": "fp32" | "fp16" | "bf16" | "int8", "file": "...", "weights": "..." | null,
+                   "inference_precision": "f32" | "f16" | "bf16" | null, "parity": {...}}],
+      "files":   {"relative/path": {"size": bytes, "sha256": hex}},
+      "toolchain": {"torch": "...", ...},
+      "export":  {settings as given on the command line}
+    }
+
+Paths are relative to the bundle directory and use ``/``. Every file a graph, the LUT or the probe names is
+listed in ``files``; :func:`verify_files` checks sizes and hashes and fails closed, naming the file.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from runtime.errors import BundleError
+
+SCHEMA_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+FORMATS = ("onnx", "openvino")
+PRECISIONS = ("fp32", "fp16", "bf16", "int8")
+VARIANTS = ("dex", "base")
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class GraphEntry:
+    """One runnable graph of a bundle."""
+
+    id: str
+    variant: str
+    format: str
+    precision: str
+    file: str
+    weights: str | None = None
+    inference_precision: str | None = None
+    parity: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "variant": self.variant, "format": self.format, "precision": self.precision,
+                "file": self.file, "weights": self.weights, "inference_precision": self.inference_precision,
+                "parity": self.parity}
+
+
+@dataclass
+class Manifest:
+    """A parsed, validated ``manifest.json``. ``raw`` keeps every field, including ones added later."""
+
+    raw: dict[str, Any]
+    path: Path | None = None
+
+    # --- convenient views ---------------------------------------------------------------------------------
+    @property
+    def schema_version(self) -> int:
+        return int(self.raw["schema_version"])
+
+    @property
+    def input(self) -> dict:
+        return self.raw["input"]
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(height, width) of the graph input."""
+        return int(self.raw["input"]["height"]), int(self.raw["input"]["width"])
+
+    @property
+    def outputs(self) -> dict[str, dict]:
+        return self.raw["outputs"]
+
+    @property
+    def backbone(self) -> dict:
+        return self.raw["backbone"]
+
+    @property
+    def extenders(self) -> dict | None:
+        return self.raw.get("extenders")
+
+    @property
+    def camera(self) -> dict | None:
+        return self.raw.get("camera")
+
+    @property
+    def lut_file(self) -> str | None:
+        return self.raw.get("lut")
+
+    @property
+    def probe(self) -> dict | None:
+        return self.raw.get("probe")
+
+    @property
+    def files(self) -> dict[str, dict]:
+        return self.raw["files"]
+
+    @property
+    def graphs(self) -> list[GraphEntry]:
+        return [GraphEntry(**{k: g.get(k) for k in GraphEntry.__dataclass_fields__ if k in g})
+                for g in self.raw["graphs"]]
+
+    def find_graph(self, variant: str, fmt: str, precision: str) -> GraphEntry | None:
+        for g in self.graphs:
+            if g.variant == variant and g.format == fmt and g.precision == precision:
+                return g
+        return None
+
+    def available(self, variant: str | None = None) -> list[tuple[str, str, str]]:
+        """(variant, format, precision) triples present in the bundle."""
+        return [(g.variant, g.format, g.precision) for g in self.graphs if variant in (None, g.variant)]
+
+    def to_json(self) -> str:
+        return json.dumps(self.raw, indent=2, sort_keys=False)
+
+
+_REQUIRED_TOP = ("schema_version", "producer", "backbone", "input", "outputs", "graphs", "files")
+_REQUIRED_INPUT = ("name", "layout", "height", "width", "value_range", "resize")
+
+
+def _fail(where: str, field_: str, expected: str) -> BundleError:
+    return BundleError(f"{where}: field '{field_}' {expected}")
+
+
+def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
+    """Check the structure of a manifest dict and return a :class:`Manifest`. Raises :class:`BundleError`."""
+    if not isinstance(raw, dict):
+        raise BundleError(f"{where}: expected a JSON object at the top level, got {type(raw).__name__}")
+    if "schema_version" not in raw:
+        raise _fail(where, "schema_version", "is missing (is this a dex-edge bundle?)")
+    sv = raw["schema_version"]
+    if not isinstance(sv, int) or sv != SCHEMA_VERSION:
+        raise BundleError(
+            f"{where}: schema_version {sv!r} is not supported; this dex-edge reads schema_version "
+            f"{SCHEMA_VERSION} (re-export the bundle with this version, or upgrade dex-edge)")
+    for k in _REQUIRED_TOP:
+        if k not in raw:
+            raise _fail(where, k, "is missing")
+    inp = raw["input"]
+    if not isinstance(inp, dict):
+        raise _fail(where, "input", "must be an object")
+    for k in _REQUIRED_INPUT:
+        if k not in inp:
+            raise _fail(where, f"input.{k}", "is missing")
+    for k in ("height", "width"):
+        if not isinstance(inp[k], int) or inp[k] <= 0:
+            raise _fail(where, f"input.{k}", f"must be a positive integer, got {inp[k]!r}")
+    if inp["resize"] not in ("squash", "letterbox"):
+        raise _fail(where, "input.resize", f"must be 'squash' or 'letterbox', got {inp['resize']!r}")
+    if not isinstance(raw["files"], dict):
+        raise _fail(where, "files", "must be an object mapping paths to {size, sha256}")
+    for name, meta in raw["files"].items():
+        if not isinstance(meta, dict) or "sha256" not in meta or "size" not in meta:
+            raise _fail(where, f"files[{name!r}]", "must have 'size' and 'sha256'")
+        if Path(name).is_absolute() or ".." in Path(name).parts:
+            raise _fail(where, f"files[{name!r}]", "must be a relative path inside the bundle")
+    if not isinstance(raw["graphs"], list) or not raw["graphs"]:
+        raise _fail(where, "graphs", "must be a non-empty list")
+    for i, g in enumerate(raw["graphs"]):
+        for k in ("id", "variant", "format", "precision", "file"):
+            if k not in g:
+                raise _fail(where, f"graphs[{i}].{k}", "is missing")
+        if g["format"] not in FORMATS:
+            raise _fail(where, f"graphs[{i}].format", f"must be one of {FORMATS}, got {g['format']!r}")
+        if g["precision"] not in PRECISIONS:
+            raise _fail(where, f"graphs[{i}].precision", f"must be one of {PRECISIONS}, got {g['precision']!r}")
+        if g["variant"] not in VARIANTS:
+            raise _fail(where, f"graphs[{i}].variant", f"must be one of {VARIANTS}, got {g['variant']!r}")
+        for k in ("file", "weights"):
+            if g.get(k) is not None and g[k] not in raw["files"]:
+                raise _fail(where, f"graphs[{i}].{k}", f"names {g[k]!r}, which 'files' does not list")
+    for k in ("lut",):
+        if raw.get(k) is not None and raw[k] not in raw["files"]:
+            raise _fail(where, k, f"names {raw[k]!r}, which 'files' does not list")
+    if raw.get("probe") is not None:
+        pf = raw["probe"].get("file") if isinstance(raw["probe"], dict) else None
+        if pf is None or pf not in raw["files"]:
+            raise _fail(where, "probe.file", "must name a file listed in 'files'")
+    return Manifest(raw=raw)
+
+
+def read_manifest(bundle_dir: str | os.PathLike) -> Manifest:
+    """Read and validate ``bundle_dir/manifest.json`` (does not hash files; see :func:`verify_files`)."""
+    d = Path(bundle_dir)
+    if not d.is_dir():
+        raise BundleError(f"{d}: not a bundle directory (expected a directory holding {MANIFEST_NAME})")
+    p = d / MANIFEST_NAME
+    if not p.is_file():
+        raise BundleError(f"{p}: missing; a bundle directory must hold {MANIFEST_NAME}")
+    try:
+        raw = json.loads(p.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BundleError(f"{p}: not valid JSON ({e})") from None
+    m = validate_manifest(raw, where=str(p))
+    m.path = p
+    return m
+
+
+def verify_files(bundle_dir: str | os.PathLike, manifest: Manifest, only: list[str] | None = None) -> None:
+    """Check size and sha256 of every listed file (or of ``only``). Fails closed, naming the file."""
+    d = Path(bundle_dir)
+    names = only if only is not None else list(manifest.files)
+    for name in names:
+        meta = manifest.files.get(name)
+        if meta is None:
+            raise BundleError(f"{d / MANIFEST_NAME}: file {name!r} is used but not listed in 'files'")
+        f = d / name
+        if not f.is_file():
+            raise BundleError(f"{f}: listed in the manifest but missing from the bundle")
+        size = f.stat().st_size
+        if size != int(meta["size"]):
+            raise BundleError(f"{f}: size {size} bytes, manifest says {meta['size']} (file truncated or replaced)")
+        digest = sha256_file(f)
+        if digest != meta["sha256"]:
+            raise BundleError(f"{f}: sha256 {digest[:12]}… does not match the manifest's {meta['sha256'][:12]}… "
+                              "(file corrupt or tampered with)")
+
+
+def file_entry(path: str | os.PathLike) -> dict:
+    """``{"size", "sha256"}`` of a file, for the manifest's ``files`` table."""
+    return {"size": os.path.getsize(path), "sha256": sha256_file(path)}
+
+
+def write_manifest_atomic(bundle_dir: str | os.PathLike, raw: dict) -> None:
+    """Validate ``raw`` and write it as ``bundle_dir/manifest.json`` through a temp file + rename."""
+    validate_manifest(raw)
+    d = Path(bundle_dir)
+    fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=d)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(raw, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, d / MANIFEST_NAME)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
