@@ -261,6 +261,9 @@ def write_manifest_atomic(bundle_dir: str | os.PathLike, raw: dict) -> None:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump(raw, f, indent=2)
             f.write("\n")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
         os.replace(tmp, d / MANIFEST_NAME)
     except BaseException:
         if os.path.exists(tmp):

@@ -1,0 +1,108 @@
+"""``dex-export``: fused graphs to ONNX and OpenVINO, gated by parity, written as a self-describing bundle."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from calib.errors import DexError
+
+EPILOG = """\
+examples:
+  dex-export --out bundles/demo                         # built-in tiny demo model + its demo Extenders
+  dex-export --backbone unidepthv2 --variant vits14 --weights ./unidepth-v2-vits14 \\
+             --ckpt ext.pt --size 420x560 --camera cam.yaml --with-base --out bundles/udv2
+  dex-export --backbone depthanything --variant v2-small --weights depth-anything/Depth-Anything-V2-Small-hf \\
+             --ckpt ext.safetensors --precision fp32,fp16,int8 --out bundles/da2s
+
+which precisions each format offers:
+  onnx      fp32, fp16, int8 (ORT dynamic quantisation)
+  openvino  fp32, fp16 (compressed weights), bf16 (CPU inference precision; needs AMX/avx512_bf16), int8 (NNCF)
+
+parity gates (against torch fp32 on >= 4 fisheye inputs at the export size):
+  fp32 max-rel <= 1e-4 and cosine >= 0.99999 | fp16 max-rel <= 1e-2 | bf16 max-rel <= 3e-2, d1 >= 0.99 |
+  int8 d1 agreement >= 0.95. A failed gate exits 1 and writes nothing.
+exit codes: 0 ok, 1 parity gate failed, 2 bad input (message names the argument), 3 internal error.
+"""
+
+
+def _size(s: str) -> tuple[int, int]:
+    try:
+        h, w = s.lower().split("x")
+        return int(h), int(w)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 518x518, got {s!r}") from None
+
+
+def _csv(s: str) -> tuple[str, ...]:
+    return tuple(x.strip().lower() for x in s.split(",") if x.strip())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dex-export", description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--backbone", help="backbone family (tiny, tiny-cnn, depthanything, midas, unidepthv2); "
+                                      "omitted: the built-in tiny demo model with its demo Extenders")
+    p.add_argument("--variant", help="variant of the family (e.g. vits14, v2-small, dpt-large, vit, cnn)")
+    p.add_argument("--weights", help="backbone weights: a local directory/file, or a hub id (needs network)")
+    p.add_argument("--ckpt", help="Extender checkpoint (ext.pt or ext.safetensors); omitted: base graph only")
+    p.add_argument("--size", type=_size, help="export size HxW (default: the backbone's); patch-14 encoders "
+                                              "need multiples of 14")
+    p.add_argument("--camera", help="camera calibration file; its LUT at native resolution goes in the bundle")
+    p.add_argument("--formats", type=_csv, default=("onnx", "openvino"), help="onnx,openvino (default both)")
+    p.add_argument("--precision", type=_csv, default=("fp32",), help="fp32[,fp16,bf16,int8] (default fp32)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--exporter", choices=("torchscript", "dynamo"), default="torchscript",
+                   help="torch ONNX exporter (default torchscript: faster graphs here)")
+    p.add_argument("--calib-images", help="directory of perspective images for INT8 calibration "
+                                          "(warped to fisheye); default: built-in images")
+    p.add_argument("--no-simplify", action="store_true", help="skip onnxsim")
+    p.add_argument("--with-base", action="store_true", help="also export the backbone-only graphs (dex-profile)")
+    p.add_argument("--batch", choices=("1", "dynamic"), default="1", help="batch dimension (default 1)")
+    p.add_argument("--gate-inputs", type=int, default=4, help="number of parity-gate inputs (>= 4)")
+    p.add_argument("--threads", type=int, help="CPU threads for torch and the gate runs")
+    p.add_argument("--out", required=True, help="bundle directory to write (refused if it exists, see --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from export.api import ExportOptions, export_bundle
+    from export.errors import ParityGateError
+
+    opts = ExportOptions(out=Path(args.out), backbone=args.backbone, variant=args.variant, weights=args.weights,
+                         ckpt=args.ckpt, size=args.size, camera=args.camera, formats=args.formats,
+                         precisions=args.precision, opset=args.opset, exporter=args.exporter,
+                         calib_images=args.calib_images, simplify=not args.no_simplify, with_base=args.with_base,
+                         batch=args.batch, force=args.force, quiet=args.quiet or args.json,
+                         gate_inputs=args.gate_inputs, threads=args.threads)
+    try:
+        rep = export_bundle(opts)
+    except ParityGateError as e:
+        rep = getattr(e, "report", None)
+        if args.json and rep is not None:
+            print(json.dumps(rep.to_dict(), indent=2))
+        else:
+            if rep is not None:
+                print(rep.table())
+            print(f"error: {e}", file=sys.stderr)
+        return 1
+    except DexError as e:
+        if args.json:
+            print(json.dumps({"ok": False, "error": str(e)}))
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(rep.to_dict(), indent=2))
+    else:
+        print(rep.table())
+        print(f"\nbundle written to {rep.out} in {rep.total_seconds:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""One function per output format: ONNX (+ onnxsim, fp16, int8) and OpenVINO IR (fp32, fp16, int8).
+
+Which options each format accepts:
+
+| format   | precisions              | exporter options            | notes                                          |
+|----------|-------------------------|-----------------------------|------------------------------------------------|
+| onnx     | fp32, fp16, int8        | torchscript / dynamo, opset | onnxsim kept only if it passes the gate        |
+| openvino | fp32, fp16, bf16, int8  | (from the ONNX file)        | fp32 saved uncompressed; bf16 = CPU inference  |
+|          |                         |                             | precision on the fp32 IR (AMX / avx512_bf16)   |
+
+Every function writes into a directory it is given and returns the files it made (relative names).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from export.errors import ExportError
+
+TWO_GB = 2 * 1024 ** 3
+FORMAT_PRECISIONS = {"onnx": ("fp32", "fp16", "int8"), "openvino": ("fp32", "fp16", "bf16", "int8")}
+
+
+@dataclass
+class GraphFiles:
+    """Files of one exported graph: ``main`` (.onnx or .xml) and every file it needs (external data, .bin)."""
+
+    main: str
+    files: list[str]
+    weights: str | None = None
+    note: str = ""
+
+
+def _onnx_files(path: Path) -> list[str]:
+    """The .onnx file plus any external-data files it references."""
+    import onnx
+
+    names = [path.name]
+    m = onnx.load(str(path), load_external_data=False)
+    for t in m.graph.initializer:
+        for e in t.external_data:
+            if e.key == "location" and e.value not in names:
+                names.append(e.value)
+    return names
+
+
+def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, name: str,
+                output_names: tuple[str, ...], opset: int = 17, exporter: str = "torchscript",
+                dynamic_batch: bool = False) -> GraphFiles:
+    """Trace ``module(image)`` to ``out_dir/name``. TorchScript exporter by default (faster graphs here).
+
+    Models past 2 GB are written with external data (one ``<name>.data`` file beside the graph).
+    """
+    import onnx
+
+    path = out_dir / name
+    dyn = None
+    if dynamic_batch:
+        dyn = {"image": {0: "batch"}, **{o: {0: "batch"} for o in output_names}}
+    nbytes = sum(p.numel() * p.element_size() for p in module.parameters())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            if exporter == "torchscript":
+                torch.onnx.export(module, (example,), str(path), input_names=["image"],
+                                  output_names=list(output_names), opset_version=opset,
+                                  dynamic_axes=dyn, dynamo=False, do_constant_folding=True)
+            elif exporter == "dynamo":
+                kwargs = {}
+                if dynamic_batch:
+                    kwargs["dynamic_shapes"] = ({0: torch.export.Dim("batch", min=1, max=64)},)
+                prog = torch.onnx.export(module, (example,), input_names=["image"],
+                                         output_names=list(output_names), opset_version=opset,
+                                         dynamo=True, external_data=nbytes > TWO_GB * 0.9, **kwargs)
+                prog.save(str(path), external_data=nbytes > TWO_GB * 0.9)
+            else:
+                raise ExportError(f"--exporter {exporter!r}: expected 'torchscript' or 'dynamo'")
+        except ExportError:
+            raise
+        except Exception as e:  # a tracing failure is not a user mistake: keep the cause visible
+            raise ExportError(f"ONNX export ({exporter}, opset {opset}) failed: {type(e).__name__}: {e}") from e
+    if nbytes > TWO_GB * 0.9 and exporter == "torchscript":
+        m = onnx.load(str(path))
+        onnx.save_model(m, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+                        location=name + ".data", size_threshold=1024)
+    return GraphFiles(main=name, files=_onnx_files(path))
+
+
+def simplify_onnx(src: Path, dst: Path) -> tuple[bool, str]:
+    """onnxsim ``src`` into ``dst``. Returns (ok, reason). The caller decides whether to keep it."""
+    try:
+        import onnx
+        import onnxsim
+    except ImportError:
+        return False, "onnxsim not installed"
+    if src.stat().st_size > TWO_GB * 0.9 or len(_onnx_files(src)) > 1:
+        return False, "model past the 2 GB protobuf limit (onnxsim cannot take it)"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m, ok = onnxsim.simplify(onnx.load(str(src)))
+    except Exception as e:
+        return False, f"onnxsim failed: {type(e).__name__}: {str(e)[:200]}"
+    if not ok:
+        return False, "onnxsim's own check failed"
+    onnx.save(m, str(dst))
+    return True, ""
+
+
+def onnx_to_fp16(src: Path, dst: Path) -> None:
+    """fp16 weights and compute, float32 input/outputs kept (ORT's own converter)."""
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    m = onnx.load(str(src))
+    m16 = convert_float_to_float16(m, keep_io_types=True, disable_shape_infer=False)
+    onnx.save(m16, str(dst))
+
+
+def openvino_from_onnx(onnx_path: Path, out_dir: Path, stem: str, fp16: bool) -> GraphFiles:
+    """Convert ONNX → OpenVINO IR. fp32 IR is saved uncompressed (``compress_to_fp16=False``)."""
+    import openvino as ov
+
+    xml = out_dir / f"{stem}.xml"
+    try:
+        model = ov.convert_model(str(onnx_path))
+        ov.save_model(model, str(xml), compress_to_fp16=fp16)
+    except Exception as e:
+        raise ExportError(f"OpenVINO conversion of {onnx_path.name} failed: {type(e).__name__}: {e}") from e
+    return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin")
+
+
+def cpu_flags() -> set[str]:
+    """CPU feature flags of this machine (Linux /proc/cpuinfo; empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def bf16_supported() -> tuple[bool, str]:
+    """Whether OpenVINO can run bf16 on this CPU natively (AMX or avx512_bf16)."""
+    flags = cpu_flags()
+    have = sorted(flags & {"amx_bf16", "avx512_bf16"})
+    if have:
+        return True, ",".join(have)
+    try:
+        import openvino as ov
+
+        caps = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        if "BF16" in caps:
+            return True, "OPTIMIZATION_CAPABILITIES has BF16"
+    except Exception:
+        pass
+    return False, "this CPU has neither AMX (amx_bf16) nor avx512_bf16"
+
+
+def _quant_ignored_names_onnx(onnx_path: Path) -> list[str]:
+    """Node names that stay in float for INT8: the Extenders' ops and every Softmax."""
+    import onnx
+
+    m = onnx.load(str(onnx_path), load_external_data=False)
+    keep = []
+    for n in m.graph.node:
+        if n.op_type == "Softmax" or "xtender" in n.name:
+            keep.append(n.name)
+    return keep
+
+
+def onnx_to_int8(src: Path, dst: Path) -> str:
+    """ONNX Runtime dynamic INT8 (ORT's recommendation for transformers): MatMul/Gemm weights in int8.
+
+    Extender ops and softmaxes stay in float. Returns a note for the report.
+    """
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    excluded = _quant_ignored_names_onnx(src)
+    with tempfile.TemporaryDirectory() as td:
+        # quantize_dynamic wants shape-inferred, pre-processed models; it handles that itself
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
+                         op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
+        del td
+    return f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax nodes kept in float"
+
+
+def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: list[np.ndarray],
+                     model_type_transformer: bool) -> tuple[GraphFiles, str]:
+    """NNCF post-training INT8 quantisation of the fp32 IR with the given (1,3,H,W) float32 inputs."""
+    try:
+        import nncf
+    except ImportError as e:
+        raise ExportError("int8 for OpenVINO needs NNCF: pip install 'dex-edge[export]' (brings nncf)") from e
+    import openvino as ov
+
+    core = ov.Core()
+    model = core.read_model(str(fp32_xml))
+    names = [op.get_friendly_name() for op in model.get_ops()]
+    ignored = [n for n in names if "xtender" in n]
+    dataset = nncf.Dataset(calib_inputs)
+    kwargs = {}
+    if model_type_transformer:
+        kwargs["model_type"] = nncf.ModelType.TRANSFORMER
+    scope = nncf.IgnoredScope(names=ignored, types=["Softmax"], validate=False)
+    import logging
+
+    logging.getLogger("nncf").setLevel(logging.ERROR)
+    q = nncf.quantize(model, dataset, subset_size=len(calib_inputs), ignored_scope=scope, **kwargs)
+    xml = out_dir / f"{stem}.xml"
+    ov.save_model(q, str(xml), compress_to_fp16=False)
+    note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender ops and every "
+            "Softmax kept in float")
+    return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin"), note
+
+
+def copy_into(src_dir: Path, names: list[str], dst_dir: Path) -> None:
+    for n in names:
+        shutil.copy2(src_dir / n, dst_dir / n)
+
+
+def total_size(directory: Path, names: list[str]) -> int:
+    return sum(os.path.getsize(directory / n) for n in names)
