@@ -1,0 +1,32 @@
+"""dex-edge runtime: torch-free CPU inference on exported bundles.
+
+``from runtime import Session`` — see :mod:`runtime.session`. Exports are lazy, so ``import runtime`` does not
+import onnxruntime or openvino (those load when a Session is created).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+__all__ = ["Session", "Prediction", "ProfileReport", "LatencyStats"]
+
+if TYPE_CHECKING:  # pragma: no cover
+    from runtime.profiling import LatencyStats, ProfileReport
+    from runtime.session import Prediction, Session
+
+_WHERE = {"Session": "runtime.session", "Prediction": "runtime.session", "ProfileReport": "runtime.profiling",
+          "LatencyStats": "runtime.profiling"}
+
+
+def __getattr__(name: str) -> Any:
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'runtime' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(mod), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + __all__)

@@ -1,0 +1,299 @@
+"""Timing statistics, memory and CPU facts, and the :class:`ProfileReport` of ``Session.profile``.
+
+Numpy + the standard library (psutil when installed). ``dex-profile`` (issue 8) reuses the helpers here:
+:func:`latency_stats`, :func:`paired_ratio`, :func:`peak_rss_mb`, :func:`current_rss_mb`, :func:`cpu_info`,
+:func:`format_table`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+#: /proc/cpuinfo flags worth reporting with every benchmark (a CPU's speed on fp32/bf16/int8 depends on them).
+INTERESTING_FLAGS = ("avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16", "avx512_fp16",
+                     "avx_vnni", "amx_tile", "amx_bf16", "amx_int8", "asimd", "asimddp", "sve", "bf16", "i8mm")
+
+
+@dataclass(frozen=True)
+class LatencyStats:
+    """Summary of latency samples in milliseconds (numpy's linear percentiles, so p50 ≤ p90 ≤ p95 ≤ p99)."""
+
+    count: int
+    mean: float
+    std: float
+    min: float
+    p50: float
+    p90: float
+    p95: float
+    p99: float
+    max: float
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def latency_stats(samples_ms: Sequence[float] | np.ndarray) -> LatencyStats:
+    """Statistics of a non-empty sequence of latencies (ms). Raises ValueError when empty or non-finite."""
+    a = np.asarray(samples_ms, dtype=np.float64).ravel()
+    if a.size == 0:
+        raise ValueError("latency_stats: no samples")
+    if not np.isfinite(a).all():
+        raise ValueError("latency_stats: samples must be finite")
+    p50, p90, p95, p99 = np.percentile(a, [50, 90, 95, 99])
+    return LatencyStats(count=int(a.size), mean=float(a.mean()), std=float(a.std(ddof=1)) if a.size > 1 else 0.0,
+                        min=float(a.min()), p50=float(p50), p90=float(p90), p95=float(p95), p99=float(p99),
+                        max=float(a.max()))
+
+
+@dataclass(frozen=True)
+class RatioCI:
+    """Ratio of two paired latency series (B / A) with a bootstrap confidence interval."""
+
+    ratio: float          # median(b) / median(a)
+    lo: float
+    hi: float
+    confidence: float
+    pairs: int
+    mean_pair_ratio: float  # mean of b_i / a_i
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def paired_ratio(a_ms: Sequence[float], b_ms: Sequence[float], confidence: float = 0.95, n_boot: int = 2000,
+                 seed: int = 0) -> RatioCI:
+    """Ratio of paired runs ``b / a`` (e.g. DEX / base, timed A B A B …) with a percentile bootstrap interval over
+    the pairs. ``a_ms`` and ``b_ms`` have the same length N ≥ 2; the statistic is median(b)/median(a)."""
+    a = np.asarray(a_ms, dtype=np.float64).ravel()
+    b = np.asarray(b_ms, dtype=np.float64).ravel()
+    if a.shape != b.shape or a.size < 2:
+        raise ValueError(f"paired_ratio: need two equal-length series of ≥ 2 samples, got {a.size} and {b.size}")
+    if (a <= 0).any() or (b <= 0).any():
+        raise ValueError("paired_ratio: latencies must be positive")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, a.size, size=(n_boot, a.size))
+    boot = np.median(b[idx], axis=1) / np.median(a[idx], axis=1)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(boot, [alpha, 1.0 - alpha])
+    return RatioCI(ratio=float(np.median(b) / np.median(a)), lo=float(lo), hi=float(hi), confidence=confidence,
+                   pairs=int(a.size), mean_pair_ratio=float(np.mean(b / a)))
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far (MiB), from getrusage (Linux reports KiB, macOS bytes)."""
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / (1024.0 * 1024.0) if sys.platform == "darwin" else r / 1024.0
+
+
+def current_rss_mb() -> float:
+    """Current resident set size (MiB): psutil when installed, else /proc/self/statm, else the peak."""
+    try:
+        import psutil
+
+        return psutil.Process().memory_info().rss / (1024.0 * 1024.0)
+    except ImportError:
+        pass
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / (1024.0 * 1024.0)
+    except (OSError, ValueError, IndexError):
+        return peak_rss_mb()
+
+
+@dataclass(frozen=True)
+class CpuInfo:
+    """What the CPU is: model name, core counts and the ISA flags that decide fp32/bf16/int8 speed."""
+
+    model: str
+    logical_cores: int
+    physical_cores: int | None
+    flags: tuple[str, ...]      # the subset of INTERESTING_FLAGS this CPU has
+    machine: str
+    avx512_bf16: bool
+    amx: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["flags"] = list(self.flags)
+        return d
+
+
+_CPU_CACHE: CpuInfo | None = None
+
+
+def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> CpuInfo:
+    """Read the CPU model and flags (Linux /proc/cpuinfo; falls back to :mod:`platform` elsewhere). Cached."""
+    global _CPU_CACHE
+    if _CPU_CACHE is not None and cpuinfo_path == "/proc/cpuinfo":
+        return _CPU_CACHE
+    model, flags = "", set()
+    try:
+        with open(cpuinfo_path, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, val = line.partition(":")
+                key = key.strip().lower()
+                if not model and key in ("model name", "hardware", "cpu model", "processor") and \
+                        not val.strip().isdigit():
+                    model = val.strip()
+                elif key in ("flags", "features") and not flags:
+                    flags = set(val.split())
+    except OSError:
+        pass
+    if not model:
+        model = platform.processor() or platform.machine() or "unknown"
+    physical = None
+    try:
+        import psutil
+
+        physical = psutil.cpu_count(logical=False)
+    except ImportError:
+        pass
+    have = tuple(f for f in INTERESTING_FLAGS if f in flags)
+    info = CpuInfo(model=model, logical_cores=os.cpu_count() or 1, physical_cores=physical, flags=have,
+                   machine=platform.machine(), avx512_bf16="avx512_bf16" in flags,
+                   amx=any(f.startswith("amx") for f in flags))
+    if cpuinfo_path == "/proc/cpuinfo":
+        _CPU_CACHE = info
+    return info
+
+
+def process_cpu_seconds() -> float:
+    """User + system CPU time of this process (s), all threads."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def format_table(rows: Sequence[Sequence[Any]], headers: Sequence[str] | None = None) -> str:
+    """A plain-text table with aligned columns (numbers right-aligned, floats with 2 decimals)."""
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:,.2f}" if abs(v) < 1e6 else f"{v:.3e}"
+        return "" if v is None else str(v)
+
+    body = [[cell(v) for v in r] for r in rows]
+    all_rows = ([list(headers)] if headers else []) + body
+    ncol = max(len(r) for r in all_rows)
+    for r in all_rows:
+        r.extend([""] * (ncol - len(r)))
+    widths = [max(len(r[i]) for r in all_rows) for i in range(ncol)]
+    numeric = [all(isinstance(r[i], (int, float)) and not isinstance(r[i], bool) for r in rows if i < len(r))
+               for i in range(ncol)]
+    out = []
+    for j, r in enumerate(all_rows):
+        out.append("  ".join(c.rjust(w) if numeric[i] and not (headers and j == 0) else c.ljust(w)
+                             for i, (c, w) in enumerate(zip(r, widths))).rstrip())
+        if headers and j == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def time_calls(fn: Callable[[], Any], runs: int, warmup: int = 0) -> np.ndarray:
+    """Call ``fn`` ``warmup`` times untimed, then ``runs`` times; return each call's wall time (ms)."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(runs, dtype=np.float64)
+    for i in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        out[i] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
+@dataclass
+class ProfileReport:
+    """What ``Session.profile`` measured — the fields ``onnxruntime_perf_test`` and ``benchmark_app`` print
+    (session creation / compile time, first inference, count, duration, latency percentiles, throughput, peak
+    memory, CPU usage), plus the stage split (pre / infer / post) and the machine.
+
+    Latencies are per ``Session.run`` call (pre + infer + post) in ms; ``stages`` holds the same statistics for
+    each stage alone. ``throughput_fps`` is runs / total wall time of the timed loop (one caller thread).
+    """
+
+    backend: str
+    backend_version: str
+    graph_id: str
+    graph_file: str
+    precision: str
+    inference_precision: str | None
+    threads: int | None
+    threads_effective: int | None
+    export_size: tuple[int, int]         # (H, W) of the graph input
+    image_size: tuple[int, int]          # (H, W) of the profiled image
+    runs: int
+    warmup: int
+    load_ms: float                       # Session creation: verify + load/compile (perf_test "session creation")
+    first_inference_ms: float            # first run of the graph (the session's warm-up)
+    duration_s: float                    # wall time of the timed loop
+    latency: LatencyStats                # per run() call
+    stages: dict[str, LatencyStats]      # "pre", "infer", "post"
+    throughput_fps: float
+    cpu_usage_percent: float             # process CPU time / wall time / logical cores × 100, during the loop
+    rss_before_mb: float
+    rss_after_mb: float
+    peak_rss_mb: float                   # process peak (getrusage), MiB
+    cpu: CpuInfo
+    versions: dict[str, str] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["latency"] = self.latency.to_dict()
+        d["stages"] = {k: v.to_dict() for k, v in self.stages.items()}
+        d["cpu"] = self.cpu.to_dict()
+        d["export_size"] = list(self.export_size)
+        d["image_size"] = list(self.image_size)
+        return d
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ProfileReport":
+        d = dict(d)
+        d["latency"] = LatencyStats(**d["latency"])
+        d["stages"] = {k: LatencyStats(**v) for k, v in d["stages"].items()}
+        cpu = dict(d["cpu"])
+        cpu["flags"] = tuple(cpu["flags"])
+        d["cpu"] = CpuInfo(**cpu)
+        d["export_size"] = tuple(d["export_size"])
+        d["image_size"] = tuple(d["image_size"])
+        return cls(**d)
+
+    def __str__(self) -> str:
+        L = self.latency
+        head = [
+            ("backend", f"{self.backend} {self.backend_version}"),
+            ("graph", f"{self.graph_id} ({self.graph_file}), precision {self.precision}"
+                      + (f", inference precision {self.inference_precision}" if self.inference_precision else "")),
+            ("threads", f"{self.threads if self.threads is not None else 'default'}"
+                        + (f" (effective {self.threads_effective})" if self.threads_effective else "")),
+            ("export size / image", f"{self.export_size[1]}x{self.export_size[0]} / "
+                                    f"{self.image_size[1]}x{self.image_size[0]}"),
+            ("cpu", f"{self.cpu.model}, {self.cpu.logical_cores} logical cores, flags: "
+                    + (" ".join(self.cpu.flags) or "-")),
+            ("session creation", f"{self.load_ms:.1f} ms"),
+            ("first inference", f"{self.first_inference_ms:.2f} ms"),
+            ("runs", f"{self.runs} timed after {self.warmup} warm-up, {self.duration_s:.2f} s"),
+            ("throughput", f"{self.throughput_fps:.2f} runs/s (one caller thread)"),
+            ("cpu usage", f"{self.cpu_usage_percent:.0f} %"),
+            ("memory", f"RSS {self.rss_before_mb:.1f} → {self.rss_after_mb:.1f} MiB, peak {self.peak_rss_mb:.1f} MiB"),
+        ]
+        w = max(len(k) for k, _ in head)
+        lines = [f"{k.ljust(w)}  {v}" for k, v in head]
+        rows = [["run (total)", L.mean, L.min, L.p50, L.p90, L.p95, L.p99, L.max]]
+        for name, s in self.stages.items():
+            rows.append([name, s.mean, s.min, s.p50, s.p90, s.p95, s.p99, s.max])
+        lines.append("")
+        lines.append(format_table(rows, ["latency ms", "mean", "min", "p50", "p90", "p95", "p99", "max"]))
+        for n in self.notes:
+            lines.append(f"note: {n}")
+        return "\n".join(lines)
