@@ -127,9 +127,9 @@ class TinyViT(nn.Module):
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         B, _, H, W = image.shape
         x = self.patch_embed(image)                                  # (B, D, gh, gw)
-        gh, gw = x.shape[-2], x.shape[-1]
+        gh, gw = H // self.patch, W // self.patch
         x = x.flatten(2).transpose(1, 2)                             # (B, N, D)
-        x = x + _sincos_2d(int(gh), int(gw), self.width, x.device, x.dtype).unsqueeze(0)
+        x = x + _sincos_2d(gh, gw, self.width, x.device, x.dtype).unsqueeze(0)
         x = torch.cat([self.cls_token.expand(B, -1, -1), x], dim=1)  # (B, 1+N, D)
         feats = []
         for i, blk in enumerate(self.blocks):
