@@ -77,44 +77,59 @@ def _finish_rays(x: np.ndarray, y: np.ndarray, z: np.ndarray, valid: np.ndarray)
 class _MonotoneInverse:
     """Inverse of a strictly increasing radial function ``f`` on ``[0, x_max]`` with ``f(0) = 0``.
 
-    Vectorised safeguarded Newton: a table of ``f⁻¹`` on a uniform grid of ``f`` values (built by bisection)
-    gives for each target an exact bracket (one grid cell) and a linear initial guess; Newton steps that leave
-    the bracket are replaced by bisection, and the bracket shrinks with the sign of the residual. Converges to
-    the unique root on ``[0, x_max]`` for every target in ``[0, f(x_max)]``, including next to the fold where
-    ``f' → 0``.
+    Vectorised and bracketed. A table of ``f⁻¹`` on a uniform grid of ``f`` values (each node solved by
+    bisection to adjacent floats) gives every target an exact bracket (one grid cell). On cells where a cubic
+    Hermite interpolant of ``f⁻¹`` (slopes ``1/f'``) is certified to 1e-12 (checked against bisection at three
+    interior points when the table is built), the target gets the Hermite value followed by one Newton step.
+    The other cells (next to the fold, where ``f' → 0`` and ``f⁻¹`` has a square-root singularity) go through a
+    safeguarded Newton iteration inside the bracket: a step that leaves the bracket is replaced by bisection,
+    and the bracket shrinks with the sign of the residual, so it converges to the unique root on
+    ``[0, x_max]`` for every target in ``[0, f(x_max)]``.
     """
 
     def __init__(self, f: Callable[[np.ndarray], np.ndarray], df: Callable[[np.ndarray], np.ndarray],
-                 x_max: float, n: int = 8193) -> None:
+                 x_max: float, n: int = 4097) -> None:
         self.f, self.df, self.x_max = f, df, float(x_max)
         self.f_max = float(f(np.array([self.x_max]))[0])
         self.n = n
         ft = np.linspace(0.0, self.f_max, n)
-        lo = np.zeros(n)
-        hi = np.full(n, self.x_max)
+        xt = self._bisect(ft, np.zeros(n), np.full(n, self.x_max))
+        xt[0], xt[-1] = 0.0, self.x_max
+        self.f_table, self.x_table = ft, xt
+        h = self.f_max / (n - 1)
+        self.h = h
+        # cubic Hermite of f⁻¹ per cell in the local coordinate w ∈ [0, 1]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            m = h / df(xt)
+        x0, x1, m0, m1 = xt[:-1], xt[1:], m[:-1], m[1:]
+        d = x1 - x0
+        c2 = 3 * d - 2 * m0 - m1
+        c3 = m0 + m1 - 2 * d
+        good = np.isfinite(m0) & np.isfinite(m1) & (m0 > 0) & (m1 > 0)
+        c2 = np.where(good, c2, 0.0)
+        c3 = np.where(good, c3, 0.0)
+        m0 = np.where(good, m0, d)
+        ws = np.array([0.25, 0.5, 0.75])
+        tw = ft[:-1, None] + ws[None, :] * h
+        xw = self._robust(tw.reshape(-1), np.repeat(np.arange(n - 1), 3)).reshape(-1, 3)
+        herm = x0[:, None] + ws * (m0[:, None] + ws * (c2[:, None] + ws * c3[:, None]))
+        err = np.max(np.abs(herm - xw), axis=1)
+        good &= err * 2.0 <= 1e-12
+        self.coef = np.ascontiguousarray(np.stack([x0, m0, c2, c3], axis=1))
+        self.good = good
+
+    def _bisect(self, target: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        f = self.f
         for _ in range(200):  # bisection to adjacent floats
             mid = 0.5 * (lo + hi)
             if np.all((mid == lo) | (mid == hi)):
                 break
-            below = f(mid) < ft
+            below = f(mid) < target
             lo = np.where(below, mid, lo)
             hi = np.where(below, hi, mid)
-        xt = hi.copy()
-        xt[0], xt[-1] = 0.0, self.x_max
-        self.f_table, self.x_table = ft, xt
+        return hi
 
-    def __call__(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``target`` (N,) float64 ≥ 0 → (x (N,), valid (N,)); invalid where target > f(x_max) or non-finite."""
-        t = np.asarray(target, dtype=np.float64)
-        valid = np.isfinite(t) & (t >= 0.0) & (t <= self.f_max)
-        x = np.full(t.shape, np.nan)
-        idx_v = np.flatnonzero(valid)
-        if idx_v.size == 0:
-            return x, valid
-        tv = t[idx_v]
-        n1 = self.n - 1
-        s = tv * (n1 / self.f_max) if self.f_max > 0 else np.zeros_like(tv)
-        j = np.minimum(s.astype(np.int64), n1 - 1)
+    def _robust(self, tv: np.ndarray, j: np.ndarray) -> np.ndarray:
         lo = self.x_table[j]
         hi = self.x_table[j + 1]
         flo = self.f_table[j]
@@ -125,7 +140,7 @@ class _MonotoneInverse:
         xs = lo + w * (hi - lo)
         out = np.empty_like(tv)
         active = np.arange(tv.size)
-        for _ in range(100):
+        for _ in range(200):
             F = self.f(xs) - tv
             D = self.df(xs)
             pos = F > 0
@@ -143,10 +158,64 @@ class _MonotoneInverse:
             if keep.size == 0:
                 break
             active, xs, tv, lo, hi = active[keep], xn[keep], tv[keep], lo[keep], hi[keep]
-        else:  # pragma: no cover - bisection guarantees termination well before
+        else:  # pragma: no cover - the bracket halves at least every other step
             out[active] = xs
-        x[idx_v] = out
+        return out
+
+    def __call__(self, target: np.ndarray, polish: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """``target`` (N,) float64 ≥ 0 → (x (N,), valid (N,)); invalid where target > f(x_max) or non-finite.
+
+        ``polish=False`` skips the Newton step on certified cells (error ≤ 1e-12 instead of rounding)."""
+        t = np.asarray(target, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            valid = (t >= 0.0) & (t <= self.f_max)
+        if self.f_max <= 0:
+            return np.where(valid, 0.0, np.nan), valid
+        n1 = self.n - 1
+        s = np.where(valid, t, 0.0)
+        s *= n1 / self.f_max
+        j = s.astype(np.intp)
+        np.minimum(j, n1 - 1, out=j)
+        s -= j  # local coordinate w in [0, 1]
+        cj = np.take(self.coef, j, axis=0)
+        c0, c1, c2, c3 = cj[:, 0], cj[:, 1], cj[:, 2], cj[:, 3]
+        x = c3 * s
+        x += c2
+        x *= s
+        x += c1
+        x *= s
+        x += c0
+        if polish:  # one Newton step (Hermite is certified to 1e-12 on good cells; this takes it to rounding)
+            F = self.f(x)
+            F -= t
+            F /= self.df(x)
+            x -= F
+        hard = np.flatnonzero(~np.take(self.good, j) & valid)
+        if hard.size:
+            x[hard] = self._robust(t[hard], j[hard])
+        x[~valid] = np.nan
         return x, valid
+
+
+def _radial_grid_rays(inverse: "_MonotoneInverse", a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rays of a radially symmetric model on a separable grid: ``a`` (W,) and ``b`` (H,) are the normalised
+    offsets of the columns / rows, ``inverse`` maps the radius to θ. Returns ((H, W, 3) float32, (H, W) bool)."""
+    h, w = b.size, a.size
+    r = np.sqrt(np.add.outer(b * b, a * a))
+    th, valid = inverse(r.reshape(-1), polish=False)
+    th32 = th.astype(np.float32).reshape(h, w)
+    valid = valid.reshape(h, w)
+    r32 = r.astype(np.float32)
+    rays = np.empty((h, w, 3), dtype=np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.sin(th32)
+        np.divide(s, r32, out=s, where=r32 > 0)
+        s[r32 <= 0] = 1.0
+        np.multiply(a.astype(np.float32)[None, :], s, out=rays[..., 0])
+        np.multiply(b.astype(np.float32)[:, None], s, out=rays[..., 1])
+        np.cos(th32, out=rays[..., 2])
+    rays[~valid] = np.nan
+    return rays, valid
 
 
 @dataclass(frozen=True)
@@ -196,6 +265,16 @@ class CameraModel:
     def max_theta(self) -> float:
         """Largest angle from the optical axis (rad) the model can represent."""
         raise NotImplementedError
+
+    def grid_rays(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """Unit rays of every pixel centre of a ``width`` × ``height`` image: ((H, W, 3) float32, (H, W) bool),
+        NaN where invalid. Equals ``unproject`` on the pixel grid to float32 rounding (models may override it
+        with a faster path; used by ``calib.lut.build_lut``)."""
+        uv = np.empty((height, width, 2), dtype=np.float64)
+        uv[..., 0] = np.arange(width, dtype=np.float64)[None, :]
+        uv[..., 1] = np.arange(height, dtype=np.float64)[:, None]
+        rays, valid = self.unproject(uv)
+        return rays.astype(np.float32), valid
 
     # ---- image transforms -----------------------------------------------------------------------------
     def scaled(self, sx: float, sy: float | None = None) -> "CameraModel":
@@ -428,7 +507,7 @@ class KannalaBrandt(CameraModel):
         q = _as_uv(uv)
         a = (q[..., 0] - self.cx) / self.fx
         b = (q[..., 1] - self.cy) / self.fy
-        td = np.hypot(a, b)
+        td = np.sqrt(a * a + b * b)
         shape = td.shape
         th, valid = self._inverse(td.reshape(-1))
         th = th.reshape(shape)
@@ -438,6 +517,11 @@ class KannalaBrandt(CameraModel):
             rays = np.stack([a * s, b * s, np.cos(th)], axis=-1)
         rays[~valid] = np.nan
         return rays, valid
+
+    def grid_rays(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        a = (np.arange(width, dtype=np.float64) - self.cx) / self.fx
+        b = (np.arange(height, dtype=np.float64) - self.cy) / self.fy
+        return _radial_grid_rays(self._inverse, a, b)
 
     def theta_from_theta_d(self, theta_d: Any) -> tuple[np.ndarray, np.ndarray]:
         """Invert θ_d(θ) on [0, θ*] → (θ, valid), vectorised over any shape."""
@@ -744,6 +828,11 @@ class WoodScapePoly(CameraModel):
             rays = np.stack([dx * s, dy * s, np.cos(th)], axis=-1)
         rays[~valid] = np.nan
         return rays, valid
+
+    def grid_rays(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        a = np.arange(width, dtype=np.float64) - self.cx
+        b = (np.arange(height, dtype=np.float64) - self.cy) / self.aspect_ratio
+        return _radial_grid_rays(self._inverse, a, b)
 
     def _scaled(self, sx: float, sy: float) -> "WoodScapePoly":
         return WoodScapePoly(self.k1 * sx, self.k2 * sx, self.k3 * sx, self.k4 * sx, sx * (self.cx + 0.5) - 0.5,
