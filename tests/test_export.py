@@ -1,0 +1,212 @@
+"""dex-export: gated ONNX/OpenVINO graphs written as a self-describing bundle."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from export.api import ExportOptions, export_bundle  # noqa: E402
+from export.cli import main as cli_main  # noqa: E402
+from export.errors import BackboneError, CheckpointError, ExportError, ParityGateError  # noqa: E402
+from runtime.manifest import read_manifest, sha256_file, verify_files  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def demo_bundle(tmp_path_factory) -> tuple[Path, object]:
+    out = tmp_path_factory.mktemp("exp") / "demo"
+    rep = export_bundle(ExportOptions(out=out, precisions=("fp32", "fp16"), with_base=True, quiet=True))
+    return out, rep
+
+
+def test_demo_bundle_gates_and_manifest(demo_bundle):
+    out, rep = demo_bundle
+    assert rep.ok
+    got = {(g.variant, g.format, g.precision) for g in rep.graphs}
+    assert got == {(v, f, p) for v in ("dex", "base") for f in ("onnx", "openvino") for p in ("fp32", "fp16")}
+    for g in rep.graphs:
+        pr = g.parity
+        assert pr.passed and pr.num_inputs >= 4
+        if g.precision == "fp32":
+            for o in pr.outputs.values():
+                assert o.max_rel <= 1e-4 and o.cosine >= 0.99999
+        else:
+            assert pr.primary_metrics.max_rel <= 1e-2
+        assert pr.primary_metrics.delta1 is not None and pr.primary_metrics.delta1 >= 0.99
+    m = read_manifest(out)
+    verify_files(out, m)  # every listed file present with matching size and sha256
+    assert m.schema_version == 1
+    assert m.input_size == (224, 224)
+    assert m.input["value_range"] == [0, 255] and m.input["normalization"]["folded_into_graph"]
+    assert m.input["normalization"]["where"] == "patch-embedding conv"
+    assert set(m.outputs) == {"range", "affinity"}
+    assert m.outputs["affinity"]["shape"] == ["B", 6, 12]
+    assert m.raw["outputs_by_variant"]["base"]["depth"]["kind"] == "metric_depth"
+    ext = m.extenders
+    assert ext["layers"] == [0, 1, 2, 3, 4, 5] and ext["num_extenders"] == 12 and ext["rank"] == 20
+    assert ext["dims"] == [192] * 6
+    for key in ("torch", "onnx", "onnxruntime", "openvino"):
+        assert key in m.raw["toolchain"]
+    for g in m.raw["graphs"]:
+        assert g["parity"]["passed"] is True
+        for f in g["files"]:
+            assert m.files[f]["sha256"] == sha256_file(out / f)
+    # no temp directories left beside the bundle
+    assert [p.name for p in out.parent.iterdir()] == ["demo"]
+
+
+def test_graph_io_names_and_no_hooks(demo_bundle):
+    import onnx
+
+    out, _ = demo_bundle
+    m = onnx.load(str(out / "dex_fp32.onnx"))
+    assert [i.name for i in m.graph.input] == ["image"]
+    assert [o.name for o in m.graph.output] == ["range", "affinity"]
+    dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == [1, 3, 224, 224]
+    ops = {n.op_type for n in m.graph.node}
+    assert "Softmax" in ops and "PythonOp" not in ops
+    b = onnx.load(str(out / "base_fp32.onnx"))
+    assert [o.name for o in b.graph.output] == ["depth"]
+    # the DEX graph carries 6 more Softmax nodes (one per Extender) than the base graph
+    n_dex = sum(n.op_type == "Softmax" for n in m.graph.node)
+    n_base = sum(n.op_type == "Softmax" for n in b.graph.node)
+    assert n_dex - n_base == 6
+
+
+def test_exported_graph_matches_torch_on_new_input(demo_bundle):
+    """The bundle's ONNX graph reproduces the torch reference on an input the gate never saw."""
+    import onnxruntime as ort
+
+    from export.demo import demo_model
+    from export.graph import run_reference
+
+    out, _ = demo_bundle
+    adapter, stack, _ = demo_model()
+    img = torch.from_numpy(np.random.default_rng(5).uniform(0, 255, (1, 3, 224, 224)).astype(np.float32))
+    ref = run_reference(adapter, stack, "dex", [img])[0]
+    s = ort.InferenceSession(str(out / "dex_fp32.onnx"), providers=["CPUExecutionProvider"])
+    rng, aff = s.run(["range", "affinity"], {"image": img.numpy()})
+    np.testing.assert_allclose(rng, ref["range"].numpy(), rtol=1e-4, atol=1e-5 * float(rng.max()))
+    np.testing.assert_allclose(aff, ref["affinity"].numpy(), atol=1e-5)
+    assert aff.shape == (1, 6, 12)
+    np.testing.assert_allclose(aff.sum(-1), 1.0, atol=1e-5)  # mean of softmaxes sums to one
+
+
+def test_tiny_cnn_with_extenders_exports(tmp_path):
+    from export.backbones import create_backbone
+    from export.checkpoint import ExtenderMeta, save_extenders
+    from export.extender import ExtenderStack
+
+    adapter = create_backbone("tiny", variant="cnn")
+    stack = ExtenderStack.for_adapter(adapter, M=8, d=6, seed=3)
+    with torch.no_grad():
+        for _, e in stack.items():
+            e.E.normal_(0, 0.3)
+    ck = tmp_path / "ext.safetensors"
+    save_extenders(ck, stack, ExtenderMeta(backbone_family="tiny", backbone_variant="cnn", layers=stack.layers,
+                                           num_extenders=8, rank=6, dims=[stack.dims[i] for i in stack.layers]))
+    out = tmp_path / "cnn"
+    rep = export_bundle(ExportOptions(out=out, backbone="tiny", variant="cnn", ckpt=str(ck),
+                                      precisions=("fp32", "fp16"), quiet=True))
+    assert rep.ok and len(rep.graphs) == 4
+    m = read_manifest(out)
+    assert m.extenders["layout"] == "nchw" and m.extenders["num_extenders"] == 8
+    assert m.input["normalization"]["where"] == "explicit Sub/Mul at the input"
+    for g in rep.graphs:
+        if g.precision == "fp32":
+            assert g.parity.primary_metrics.max_rel <= 1e-4
+    import onnx
+
+    g = onnx.load(str(out / "dex_fp32.onnx"))
+    ops = [n.op_type for n in g.graph.node]
+    assert "Transpose" not in ops  # NCHW Extenders are 1x1 conv → softmax → 1x1 conv, no transposes
+
+
+def test_broken_export_fails_gate_and_writes_nothing(tmp_path, monkeypatch):
+    """A wrong constant folded into the fused Extenders must fail the gate: exit 1, no bundle."""
+    from export.extender import ExtenderStack
+
+    real_fused = ExtenderStack.fused
+
+    def broken(self):
+        f = real_fused(self)
+        first = f[f.layers[0]]
+        with torch.no_grad():
+            for name, buf in first.named_buffers():
+                if buf.dim() >= 2:
+                    buf.mul_(1.5)  # a wrong S' or E
+        return f
+
+    monkeypatch.setattr(ExtenderStack, "fused", broken)
+    out = tmp_path / "broken"
+    with pytest.raises(ParityGateError) as ei:
+        export_bundle(ExportOptions(out=out, formats=("onnx",), quiet=True))
+    assert "parity gate failed" in str(ei.value) and "no bundle written" in str(ei.value)
+    rep = ei.value.report
+    assert not rep.ok and rep.graphs[0].status == "FAILED" and rep.graphs[0].parity.primary_metrics.max_rel > 1e-4
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []  # no temp dir left behind
+    code = cli_main(["--out", str(out), "--formats", "onnx", "--quiet"])
+    assert code == 1 and not out.exists()
+
+
+def test_cli_json_and_errors(tmp_path, capsys):
+    out = tmp_path / "b"
+    assert cli_main(["--out", str(out), "--formats", "onnx", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["ok"] and rep["graphs"][0]["parity"]["passed"] and rep["graphs"][0]["size_mb"] > 0
+    assert {s["stage"] for s in rep["stages"]} >= {"build backbone", "dex: ONNX export (torchscript, opset 17)"}
+    # existing --out refused without --force
+    assert cli_main(["--out", str(out), "--formats", "onnx", "--quiet"]) == 2
+    assert "already exists; pass --force" in capsys.readouterr().err
+    before = sha256_file(out / "manifest.json")
+    assert cli_main(["--out", str(out), "--formats", "onnx", "--quiet", "--force"]) == 0
+    assert (out / "manifest.json").exists() and before  # replaced atomically
+    # unknown backbone lists the known ones
+    assert cli_main(["--backbone", "resnet", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown backbone" in err and "tiny" in err and "depthanything" in err
+    # a size a patch-14 encoder cannot take names the nearest valid sizes
+    assert cli_main(["--backbone", "tiny", "--size", "230x224", "--out", str(tmp_path / "y"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "multiples of 14" in err and "224 or 238" in err
+    # missing weights
+    assert cli_main(["--backbone", "tiny", "--weights", str(tmp_path / "nope.safetensors"),
+                     "--out", str(tmp_path / "z"), "--quiet"]) == 2
+    assert "nope.safetensors" in capsys.readouterr().err
+    # bf16 without an OpenVINO format
+    assert cli_main(["--formats", "onnx", "--precision", "bf16", "--out", str(tmp_path / "w"), "--quiet"]) == 2
+    assert "bf16" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_unwritable_out(tmp_path):
+    """--out under a regular file cannot be created (works as root too, unlike permission bits)."""
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("x")
+    with pytest.raises(ExportError, match=r"--out .*not_a_dir/sub/b: cannot create the parent directory"):
+        export_bundle(ExportOptions(out=blocker / "sub" / "b", quiet=True))
+    assert cli_main(["--out", str(blocker / "sub" / "b"), "--quiet"]) == 2
+
+
+def test_checkpoint_backbone_mismatch_is_named(tmp_path):
+    from export.checkpoint import ExtenderMeta, save_extenders
+    from export.extender import ExtenderStack
+
+    stack = ExtenderStack.create({i: 384 for i in range(6)}, M=12, d=20)
+    ck = tmp_path / "ext.pt"
+    save_extenders(ck, stack, ExtenderMeta(backbone_family="tiny", backbone_variant="vit", layers=stack.layers,
+                                           num_extenders=12, rank=20, dims=[384] * 6))
+    with pytest.raises(CheckpointError, match=r"layer 0: E is 12×384, block 0 has D = 192"):
+        export_bundle(ExportOptions(out=tmp_path / "b", backbone="tiny", ckpt=str(ck), quiet=True))
+    assert not (tmp_path / "b").exists()
+
+
+def test_unknown_backbone_error_type(tmp_path):
+    with pytest.raises(BackboneError, match="known: .*tiny"):
+        export_bundle(ExportOptions(out=tmp_path / "b", backbone="nope", quiet=True))
