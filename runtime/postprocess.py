@@ -79,7 +79,8 @@ def prepare_lut(lut: Any, source: str, how: str) -> PreparedLut:
     valid = np.asarray(lut.valid, dtype=bool)
     cos = np.asarray(lut.cos_theta, dtype=np.float32)
     rays = np.asarray(lut.rays, dtype=np.float32)
-    ok_z = valid & np.isfinite(cos) & (cos > 0)
+    with np.errstate(invalid="ignore"):
+        ok_z = valid & np.isfinite(cos) & (cos > 0)
     cos_z = np.where(ok_z, cos, np.float32(np.nan)).astype(np.float32)
     ok_r = valid & np.isfinite(rays).all(axis=-1)
     rays_m = np.where(ok_r[..., None], rays, np.float32(np.nan)).astype(np.float32)
@@ -141,9 +142,8 @@ class CameraLuts:
             if native == wh and self.lut_path is not None:
                 from calib.lut import load_lut
 
-                lut = load_lut(self.lut_path)
-                if (int(lut.width), int(lut.height)) == wh:
-                    return prepare_lut(lut, src, f"{self.lut_path.name}")
+                lut = load_lut(self.lut_path, camera=cam, size=wh)  # LutError if it is not this camera's
+                return prepare_lut(lut, src, f"from the bundle's {self.lut_path.name}")
             return prepare_lut(build_lut(cam, w, h), src, "built at the image size")
         if same_aspect(native, wh):
             scaled = cam.resized(native, wh)
