@@ -209,11 +209,19 @@ def _all_zero(values: Iterable[float]) -> bool:
     return all(v == 0.0 for v in values)
 
 
-def _build(ctx: _Ctx, field: str | None, factory: Callable[..., CameraModel], **params: float) -> CameraModel:
-    """Construct a camera; a CameraModelError becomes a CalibrationFileError naming the file and field."""
+_CAMERA_FIELD = re.compile(r"field '(\w+)'")
+
+
+def _build(ctx: _Ctx, field: str | None, factory: Callable[..., CameraModel], where: Mapping[str, str] | None = None,
+           **params: float) -> CameraModel:
+    """Construct a camera; a CameraModelError becomes a CalibrationFileError naming the file and field (``where``
+    maps a model parameter to the file field it came from, e.g. ``{"xi": "mirror_parameters.xi"}``)."""
     try:
         return factory(**params)
     except CameraModelError as e:
+        m = _CAMERA_FIELD.search(str(e))
+        if m and where and m.group(1) in where:
+            field = where[m.group(1)]
         raise ctx.error(field, str(e)) from e
     except (TypeError, ValueError) as e:  # a parameter the model rejects without its own type
         raise ctx.error(field, f"invalid camera parameters: {e}") from e
@@ -487,7 +495,9 @@ def _parse_kitti360(ctx: _Ctx, doc: Any) -> CameraFile:
     proj = block("projection_parameters", ("gamma1", "gamma2", "u0", "v0"))
     for k in ("gamma1", "gamma2"):
         _positive(ctx, proj[k], f"projection_parameters.{k}")
-    camera = _build(ctx, "MEI parameters", MEI, xi=mirror["xi"], k1=dist["k1"], k2=dist["k2"],
+    where = {"xi": "mirror_parameters.xi", **{k: f"distortion_parameters.{k}" for k in dist},
+             **{k: f"projection_parameters.{k}" for k in proj}}
+    camera = _build(ctx, "MEI parameters", MEI, where, xi=mirror["xi"], k1=dist["k1"], k2=dist["k2"],
                     p1=dist["p1"], p2=dist["p2"], gamma1=proj["gamma1"], gamma2=proj["gamma2"],
                     u0=proj["u0"], v0=proj["v0"])
     name = d.get("camera_name")
@@ -529,6 +539,9 @@ def _pick(ctx: _Ctx, names: Sequence[str], name: Any, what: str) -> str:
 
 def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | None) -> CameraFile:
     d = _mapping_doc(ctx, doc, "Kalibr camchain")
+    if name is not None and str(name) in d and not isinstance(d[str(name)], Mapping):
+        raise ctx.error(str(name), f"expected a camera mapping (camera_model, intrinsics, distortion_model, "
+                                   f"distortion_coeffs, resolution), got {_describe(d[str(name)])}")
     cam = _pick(ctx, _kalibr_cameras(d), name, "camera")
     c = d[cam]
     model = _string(ctx, _require(ctx, c, "camera_model", cam, "pinhole, omni or ds"), f"{cam}.camera_model")
@@ -539,6 +552,8 @@ def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | None) -> CameraFile:
     names, n = _KALIBR_INTRINSICS[model]
     intr = _numbers(ctx, _require(ctx, c, "intrinsics", cam), f"{cam}.intrinsics", n, f"[{names}] for {model}")
     coeffs_node = c.get("distortion_coeffs")
+    if coeffs_node is None and dist_model != "none":
+        raise ctx.error(f"{cam}.distortion_coeffs", f"missing field (needed for distortion_model {dist_model})")
     coeffs = [] if coeffs_node is None else _numbers(ctx, coeffs_node, f"{cam}.distortion_coeffs")
     res = _numbers(ctx, _require(ctx, c, "resolution", cam), f"{cam}.resolution", 2, "[width height]")
     width = _size(ctx, res[0], f"{cam}.resolution[0]")
@@ -559,8 +574,8 @@ def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | None) -> CameraFile:
         pu, pv = intr[2], intr[3]
         if dist_model == "equidistant":
             need(4, "k1 k2 k3 k4")
-            camera = _build(ctx, ifield, KannalaBrandt, fx=fu, fy=fv, cx=pu, cy=pv,
-                            k1=coeffs[0], k2=coeffs[1], k3=coeffs[2], k4=coeffs[3])
+            camera = _build(ctx, ifield, KannalaBrandt, {f"k{i + 1}": f"{dfield}[{i}]" for i in range(4)},
+                            fx=fu, fy=fv, cx=pu, cy=pv, k1=coeffs[0], k2=coeffs[1], k3=coeffs[2], k4=coeffs[3])
         elif dist_model == "none" or (dist_model == "radtan" and _all_zero(coeffs)):
             if not _all_zero(coeffs):
                 raise ctx.error(dfield, f"expected no (or all-zero) coefficients for distortion_model none, got "
@@ -587,7 +602,8 @@ def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | None) -> CameraFile:
             raise ctx.error(f"{cam}.distortion_model", f"camera_model {model!r} with distortion_model "
                                                        f"{dist_model!r} is not supported; supported: "
                                                        f"{_KALIBR_SUPPORTED}")
-        camera = _build(ctx, ifield, MEI, xi=xi, k1=k1, k2=k2, p1=p1, p2=p2, gamma1=fu, gamma2=fv, u0=pu, v0=pv)
+        camera = _build(ctx, ifield, MEI, {"xi": f"{ifield}[0] (xi)"}, xi=xi, k1=k1, k2=k2, p1=p1, p2=p2,
+                        gamma1=fu, gamma2=fv, u0=pu, v0=pv)
     else:  # ds
         xi, alpha, fu, fv = intr[0], intr[1], focal(2, "fu"), focal(3, "fv")
         pu, pv = intr[4], intr[5]
@@ -598,7 +614,8 @@ def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | None) -> CameraFile:
         if not _all_zero(coeffs):
             raise ctx.error(dfield, f"expected no (or all-zero) coefficients for distortion_model none, got "
                                     f"{coeffs}")
-        camera = _build(ctx, ifield, DoubleSphere, fx=fu, fy=fv, cx=pu, cy=pv, xi=xi, alpha=alpha)
+        camera = _build(ctx, ifield, DoubleSphere, {"xi": f"{ifield}[0] (xi)", "alpha": f"{ifield}[1] (alpha)"},
+                        fx=fu, fy=fv, cx=pu, cy=pv, xi=xi, alpha=alpha)
     return CameraFile(camera, width, height, ctx.label, "kalibr", cam)
 
 
@@ -687,7 +704,8 @@ def _parse_nerfstudio(ctx: _Ctx, doc: Any) -> CameraFile:
     width = _size(ctx, _require(ctx, d, "w", hint=hint), "w")
     height = _size(ctx, _require(ctx, d, "h", hint=hint), "h")
     # nerfstudio's own loader assumes OPENCV when camera_model is absent, and 0.0 for absent coefficients.
-    model = _string(ctx, d.get("camera_model", "OPENCV"), "camera_model")
+    assumed = d.get("camera_model") is None
+    model = "OPENCV" if assumed else _string(ctx, d["camera_model"], "camera_model")
     coeff = {k: (_number(ctx, d[k], k) if d.get(k) is not None else 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2")}
     if model == "OPENCV_FISHEYE":
         for k in ("p1", "p2"):
@@ -698,6 +716,10 @@ def _parse_nerfstudio(ctx: _Ctx, doc: Any) -> CameraFile:
     elif model in _NERF_PINHOLE or model in _NERF_ZERO_DIST:
         nonzero = {k: v for k, v in coeff.items() if v != 0.0}
         if nonzero:
+            if assumed:
+                raise ctx.error("camera_model", f"missing field: nerfstudio then assumes OPENCV (radial-tangential), "
+                                                f"which dex-edge supports only with zero distortion, got {nonzero}; "
+                                                "set camera_model to OPENCV_FISHEYE for a fisheye calibration")
             if model in _NERF_PINHOLE:
                 raise ctx.error(next(iter(nonzero)), f"{model} has no distortion; got {nonzero}")
             raise _radtan_refusal(ctx, next(iter(nonzero)), f"camera_model {model}", list(nonzero.values()))
@@ -768,6 +790,8 @@ def _parse_dex(ctx: _Ctx, doc: Any) -> CameraFile:
     cam = _require(ctx, d, "camera")
     if not isinstance(cam, Mapping):
         raise ctx.error("camera", f"expected a mapping with 'model' and its parameters, got {_describe(cam)}")
+    if "model" in cam and not isinstance(cam["model"], str):
+        raise ctx.error("camera.model", f"expected a model name string, got {_describe(cam['model'])}")
     try:
         camera = camera_from_dict(dict(cam))
     except CameraModelError as e:
