@@ -349,3 +349,34 @@ def test_fused_extenders_export_to_onnx_and_compile_in_openvino(tmp_path, name):
     d_ov, a_ov = res[compiled.outputs[0]], res[compiled.outputs[1]]
     assert np.abs(d_ov - ref_depth.numpy()).max() / scale <= 1e-4
     assert np.abs(a_ov - ref_aff.numpy()).max() <= 1e-5
+
+
+# --- cost -----------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["tiny", "tiny-cnn"])
+def test_extender_cost_counts_match_the_formula(name):
+    from export.cost import extender_cost
+
+    adapter = create_backbone(name)
+    st = ExtenderStack.for_adapter(adapter, M=12, d=20)
+    h = attach(adapter, st)                                            # an attached stack is handled
+    cost = extender_cost(adapter, st, size=(112, 112))
+    assert attached_stack(adapter) is st
+    h.detach()
+    L = len(st.layers)
+    if name == "tiny":
+        N, D = 1 + (112 // 14) ** 2, 192
+        assert [c.tokens for c in cost.per_layer] == [N] * L
+        assert cost.extender_params == L * (12 * D + 2 * 20 * D)
+        assert cost.extender_params_fused == L * 2 * 12 * D and cost.extender_bytes == 4 * L * 2 * 12 * D
+        assert cost.extender_matmul_flops == L * 4 * N * D * 12
+    else:
+        assert [c.tokens for c in cost.per_layer] == [56 * 56, 28 * 28, 14 * 14, 7 * 7]
+        assert [c.dim for c in cost.per_layer] == [16, 32, 64, 128]
+    assert cost.extender_flops_counted == cost.extender_matmul_flops      # the counter agrees with the formula
+    assert cost.backbone_params == sum(p.numel() for p in adapter.model.parameters())
+    assert cost.backbone_flops > 50 * cost.extender_matmul_flops
+    assert 0 < cost.flops_ratio < 0.05 and 0 < cost.params_ratio < 0.05
+    d = cost.to_dict()
+    assert d["size"] == [112, 112] and "flops_ratio" in d and len(d["per_layer"]) == L
+    assert "extenders" in cost.table()
