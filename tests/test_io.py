@@ -297,8 +297,9 @@ def test_kitti360(tmp_path, text, ref):
 
 
 def test_kitti360_errors(tmp_path):
-    p = _write(tmp_path / "image_02.yaml", KITTI_02.replace("model_type: MEI", "model_type: KANNALA_BRANDT"))
-    assert "image_02.yaml: model_type: expected 'MEI', got 'KANNALA_BRANDT'" in _err(read_camera, p)
+    p = _write(tmp_path / "image_02.yaml", KITTI_02.replace("model_type: MEI", "model_type: SCARAMUZZA"))
+    assert "image_02.yaml: model_type: 'SCARAMUZZA' is not supported; expected one of MEI, KANNALA_BRANDT, " \
+           "PINHOLE" in _err(read_camera, p)
     p = _write(tmp_path / "image_02.yaml", KITTI_02.replace("   gamma2: 1.3357883350012958e+03\n", ""))
     assert "image_02.yaml: projection_parameters.gamma2: missing field" in _err(read_camera, p)
     p = _write(tmp_path / "image_02.yaml", KITTI_02.replace("1.3363220825849971e+03", "-1.3e+03"))
@@ -310,6 +311,29 @@ def test_kitti360_errors(tmp_path):
     p = _write(tmp_path / "image_02.yaml", KITTI_02.replace("mirror_parameters:\n   xi: 2.2134047507854890e+00",
                                                               "mirror_parameters: 2.2"))
     assert "image_02.yaml: mirror_parameters: expected a mapping with xi" in _err(read_camera, p)
+
+
+def test_camodocal_kannala_brandt_and_pinhole(tmp_path):
+    """VINS-Mono / VINS-Fusion camera configs share KITTI-360's camodocal layout; camodocal's k2..k5 are
+    OpenCV's k1..k4 (θ_d = θ + k2θ³ + k3θ⁵ + ...)."""
+    k = TUMVI_DIST
+    text = ("%YAML:1.0\n---\nmodel_type: KANNALA_BRANDT\ncamera_name: cam0\nimage_width: 512\nimage_height: 512\n"
+            f"projection_parameters:\n   k2: {k[0]!r}\n   k3: {k[1]!r}\n   k4: {k[2]!r}\n   k5: {k[3]!r}\n"
+            f"   mu: {TUMVI_INTR[0]!r}\n   mv: {TUMVI_INTR[1]!r}\n   u0: {TUMVI_INTR[2]!r}\n   v0: {TUMVI_INTR[3]!r}\n")
+    cf = read_camera(_write(tmp_path / "cam0_kb.yaml", text))
+    assert cf.format == "kitti360" and cf.camera == KannalaBrandt(*TUMVI_INTR, *TUMVI_DIST)
+    # some writers put k2..k5 in distortion_parameters
+    moved = text.replace("projection_parameters:\n", "distortion_parameters:\n", 1).replace(
+        f"   mu:", "projection_parameters:\n   mu:")
+    assert read_camera(_write(tmp_path / "cam0_kb2.yaml", moved)).camera == cf.camera
+    assert "cam0_kb.yaml: projection_parameters.mv: focal length must be > 0" in _err(
+        read_camera, _write(tmp_path / "cam0_kb.yaml", text.replace(f"mv: {TUMVI_INTR[1]!r}", "mv: -1.0")))
+    pin = ("%YAML:1.0\n---\nmodel_type: PINHOLE\ncamera_name: c\nimage_width: 752\nimage_height: 480\n"
+           "distortion_parameters:\n   k1: 0.0\n   k2: 0.0\n   p1: 0.0\n   p2: 0.0\n"
+           "projection_parameters:\n   fx: 461.6\n   fy: 460.3\n   cx: 363.0\n   cy: 248.1\n")
+    assert read_camera(_write(tmp_path / "pin.yaml", pin)).camera == Pinhole(461.6, 460.3, 363.0, 248.1)
+    msg = _err(read_camera, _write(tmp_path / "pin.yaml", pin.replace("k1: 0.0", "k1: -0.2917")))
+    assert "pin.yaml: distortion_parameters: camodocal PINHOLE distortion with non-zero coefficients" in msg
 
 
 # ---------------------------------------------------------------------------------------------- Kalibr
