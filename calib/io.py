@@ -29,6 +29,11 @@ Supported formats (``format=`` name, what it reads, which model it gives):
                                                                             - 0.5, cy = H/2 + cy_offset - 0.5
 ==============  ==========================================================  ====================================
 
+Kalibr, ROS, OpenCV, KITTI-360 / camodocal and WoodScape (its formula includes the -0.5) already use our
+convention: no shift. MEI cameras keep the tangential terms p1, p2 (``tangential=True``, as ``cv2.omnidir`` and
+Kalibr do; the KITTI-360 devkit drops them). ``name`` picks a camera in multi-camera files (Kalibr ``cam0``...,
+COLMAP camera id) and is ignored by single-camera formats.
+
 Radial-tangential ("plumb_bob", ``cv2.calibrateCamera``) distortion with non-zero coefficients is refused with a
 clear error: dex-edge has no such camera model (undistort the images first, or calibrate with a fisheye model).
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import struct
 from pathlib import Path
@@ -468,7 +467,8 @@ def test_ros_errors(tmp_path):
     msg = _err(read_camera, path(camera_matrix={"rows": 3, "cols": 3,
                                                 "data": [-380.0, 0, 639.5, 0, 380, 399, 0, 0, 1]}))
     assert "left.yaml: camera_matrix fx (K[0][0]): focal length must be > 0, got -380.0" in msg
-    msg = _err(read_camera, path(camera_matrix={"rows": 3, "cols": 3, "data": [380.0, 0.5, 639.5, 0, 380, 399, 0, 0, 1]}))
+    skewed = [380.0, 0.5, 639.5, 0, 380, 399, 0, 0, 1]
+    msg = _err(read_camera, path(camera_matrix={"rows": 3, "cols": 3, "data": skewed}))
     assert "left.yaml: camera_matrix: skew K[0][1] = 0.5 is not supported" in msg
     msg = _err(read_camera, path(distortion_coefficients={"rows": 1, "cols": 5, "data": [0.1] * 5}))
     assert "left.yaml: distortion_coefficients: expected 4 numbers [k1 k2 k3 k4] for equidistant, got 5" in msg
@@ -486,7 +486,8 @@ def test_woodscape_fv(tmp_path):
     assert (cam.k1, cam.k2, cam.k3, cam.k4, cam.aspect_ratio) == (339.749, -31.988, 48.275, -7.201, 1.0)
     assert cam.cx == 1280 / 2 + 3.942 - 0.5 and cam.cy == 966 / 2 - 3.093 - 0.5
     assert read_woodscape(p) == cf
-    # the reference page's projection: u = ρX/χ + W/2 + cx_offset − 0.5, v = ρY/χ·aspect + H/2 + cy_offset − 0.5
+    # the reference page's projection:
+    # u = ρX/χ + W/2 + cx_offset − 0.5, v = ρY/χ·aspect + H/2 + cy_offset − 0.5
     pts = np.array([[0.3, -0.2, 1.0], [-1.0, 0.5, 0.2], [0.1, 0.9, -0.1]])
     th = np.arctan2(np.hypot(pts[:, 0], pts[:, 1]), pts[:, 2])
     rho = 339.749 * th - 31.988 * th ** 2 + 48.275 * th ** 3 - 7.201 * th ** 4
@@ -758,8 +759,7 @@ def test_file_level_errors(tmp_path):
 def test_yaml_floats_without_dot(tmp_path):
     """pyyaml (YAML 1.1) reads 1e-3 or 5e+2 as strings; hand-written calibration files use them."""
     doc = _kalibr_doc()
-    text = yaml.safe_dump(doc).replace(repr(TUMVI_DIST[0]), "34823894022493434e-19").replace(
-        "- 512\n", "- 512\n")
+    text = yaml.safe_dump(doc).replace(repr(TUMVI_DIST[0]), "34823894022493434e-19")
     text = text.replace("timeshift_cam_imu: 0.0", "timeshift_cam_imu: 1e-3")
     assert "34823894022493434e-19" in text
     p = _write(tmp_path / "camchain.yaml", text)
@@ -804,9 +804,9 @@ def test_never_a_raw_exception(tmp_path, fmt, make, writer, name):
     """Delete or break every field of a valid file: the reader either still succeeds or raises
     CalibrationFileError naming the file — never KeyError / TypeError / a yaml traceback."""
     base = make()
-    base.pop("frames", None) if fmt == "nerfstudio" else None
-    for cam in ("cam0", "cam1"):
-        if fmt == "kalibr":
+    base.pop("frames", None)  # nerfstudio: poses are not read
+    if fmt == "kalibr":
+        for cam in ("cam0", "cam1"):
             base[cam].pop("T_cam_imu", None)
             base[cam].pop("T_cn_cnm1", None)
     p = tmp_path / f"case.{writer}"
