@@ -574,12 +574,15 @@ def _pick(ctx: _Ctx, names: Sequence[str], name: Any, what: str) -> str:
     return str(name)
 
 
-def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | None) -> CameraFile:
+def _parse_kalibr(ctx: _Ctx, doc: Any, name: str | int | None) -> CameraFile:
     d = _mapping_doc(ctx, doc, "Kalibr camchain")
     if name is not None and str(name) in d and not isinstance(d[str(name)], Mapping):
         raise ctx.error(str(name), f"expected a camera mapping (camera_model, intrinsics, distortion_model, "
                                    f"distortion_coeffs, resolution), got {_describe(d[str(name)])}")
-    cam = _pick(ctx, _kalibr_cameras(d), name, "camera")
+    names = _kalibr_cameras(d)
+    if isinstance(name, int) and not isinstance(name, bool) and f"cam{name}" in names:
+        name = f"cam{name}"  # read_kalibr(path, 1) == read_kalibr(path, "cam1")
+    cam = _pick(ctx, names, name, "camera")
     c = d[cam]
     model = _string(ctx, _require(ctx, c, "camera_model", cam, "pinhole, omni or ds"), f"{cam}.camera_model")
     dist_model = _string(ctx, _require(ctx, c, "distortion_model", cam, "equidistant, radtan or none"),
@@ -916,7 +919,8 @@ def _detect_doc(ctx: _Ctx, doc: Any, opencv_yaml: bool, from_json: bool) -> str:
         cm = doc["camera_matrix"]
         if isinstance(cm, Mapping) and ("dt" in cm or "type_id" in cm):
             return "opencv"
-        if "projection_matrix" in doc or "rectification_matrix" in doc or "distortion_model" in doc:
+        if "projection_matrix" in doc or "rectification_matrix" in doc or (
+                isinstance(cm, Mapping) and doc.get("distortion_model") in _ROS_MODELS):
             return "ros"
         return "opencv"
     keys = ", ".join(map(str, list(doc)[:12]))
@@ -1007,8 +1011,9 @@ def read_woodscape(path: PathLike) -> CameraFile:
     return read_camera(path, format="woodscape")
 
 
-def read_kalibr(path: PathLike, name: str | None = None) -> CameraFile:
-    """Read one camera (``name``, e.g. ``"cam0"``; optional when the file holds one) of a Kalibr camchain."""
+def read_kalibr(path: PathLike, name: str | int | None = None) -> CameraFile:
+    """Read one camera (``name``, e.g. ``"cam0"`` or ``0``; optional when the file holds one) of a Kalibr
+    camchain."""
     return read_camera(path, name=name, format="kalibr")
 
 

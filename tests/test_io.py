@@ -358,6 +358,7 @@ def test_kalibr_tumvi_pinhole_equi_past_90_degrees(tmp_path):
     # and they project back onto the corners
     uv, ok = cf.camera.project(rays)
     assert ok.all() and np.abs(uv - corners).max() < 1e-6
+    assert read_camera(p, name=0) == cf
     cf1 = read_kalibr(p, "cam1")
     assert cf1.camera == Pinhole(400.5, 401.25, 319.5, 239.5) and (cf1.width, cf1.height) == (640, 480)
 
@@ -729,6 +730,13 @@ def test_detect_every_format(tmp_path):
     assert sorted(files) == sorted(FORMATS)
     for fmt, p in files.items():
         assert detect_format(p) == fmt
+    # hand-written OpenCV-style YAML with a fisheye hint is OpenCV, not ROS
+    hand = {"image_width": 640, "image_height": 480, "distortion_model": "fisheye",
+            "camera_matrix": [[300.0, 0.0, 319.5], [0.0, 300.0, 239.5], [0.0, 0.0, 1.0]],
+            "distortion_coefficients": [-0.01, 0.002, 0.0, 0.0]}
+    p = _write(tmp_path / "hand.yaml", yaml.safe_dump(hand))
+    assert detect_format(p) == "opencv"
+    assert read_camera(p).camera == KannalaBrandt(300.0, 300.0, 319.5, 239.5, -0.01, 0.002, 0.0, 0.0)
     # content, not extension: a COLMAP file without .txt, a JSON camera.json named .cam, YAML-ish JSON
     assert detect_format(_write(tmp_path / "cams", _colmap_text())) == "colmap"
     assert detect_format(_write(tmp_path / "x.cam", files["dex"].read_text())) == "dex"
