@@ -40,6 +40,7 @@ BACKBONES: dict[str, Builder] = {
     "depthanything": lazy("export.backbones.hf", "build_depthanything"),
     "midas": lazy("export.backbones.hf", "build_midas"),
     # UniDepthV2 (owned by the unidepth engineer) registers itself on the next line:
+    "unidepthv2": lazy("export.backbones.unidepthv2", "build_unidepthv2"),
 }
 
 

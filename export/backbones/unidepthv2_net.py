@@ -84,7 +84,8 @@ def bilinear_aa_matrix(in_size: int, out_size: int) -> np.ndarray:
 
 
 def _const(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
-    return torch.as_tensor(np.array(a, dtype=np.float64), dtype=like.dtype, device=like.device)
+    """A numpy constant as a tensor of ``like``'s dtype/device (a graph constant under tracing)."""
+    return torch.tensor(np.asarray(a), dtype=like.dtype, device=like.device)
 
 
 def resize_separable(x: torch.Tensor, ry: np.ndarray, rx: np.ndarray) -> torch.Tensor:
@@ -185,7 +186,8 @@ class PixelEncoder(nn.Module):
         return torch.cat([pos[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h * w, d)], dim=1)
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
-        b, _, hh, ww = image.shape
+        b = image.shape[0]
+        hh, ww = int(image.shape[-2]), int(image.shape[-1])  # static per graph
         h, w = hh // PATCH, ww // PATCH
         x = self.patch_embed(image)
         x = torch.cat([self.cls_token.expand(b, -1, -1).to(x.dtype), x], dim=1)
@@ -328,11 +330,19 @@ class ResUpsampleBil(nn.Module):
         return self.up(x)
 
 
+@lru_cache(maxsize=64)
+def _fourier_scales(bands: int, max_freq: float) -> np.ndarray:
+    """2 ** linspace(0, log2 max_freq, bands) as torch computes it in float32 (a graph constant)."""
+    with torch.no_grad():
+        s = 2.0 ** torch.linspace(0.0, math.log2(max_freq), steps=bands, dtype=torch.float32)
+    a = s.numpy().astype(np.float32)
+    a.setflags(write=False)
+    return a
+
+
 def fourier_features(angles: torch.Tensor, dim: int, max_freq: float) -> torch.Tensor:
     """(..., 2) angles -> (..., dim): sin(angle * 2**linspace(0, log2 max_freq, dim/2) * pi), [polar | azimuth]."""
-    bands = dim // angles.shape[-1]
-    scales = 2.0 ** torch.linspace(0.0, math.log2(max_freq), steps=bands, dtype=angles.dtype,
-                                   device=angles.device)
+    scales = _const(_fourier_scales(dim // int(angles.shape[-1]), float(max_freq)), angles)
     x = angles.unsqueeze(-1) * scales * math.pi
     return torch.sin(x).flatten(-2)
 
@@ -362,7 +372,7 @@ class DepthHead(nn.Module):
 
     def embed_rays(self, rays: torch.Tensor, h: int, w: int) -> torch.Tensor:
         """(B,3,H,W) unit rays -> (B, hw, C) Fourier embedding of (polar, azimuth) of the AA-downsampled rays."""
-        hh, ww = rays.shape[-2:]
+        hh, ww = int(rays.shape[-2]), int(rays.shape[-1])
         r = resize_separable(rays, bilinear_aa_matrix(hh, h), bilinear_aa_matrix(ww, w))  # (B,3,h,w)
         r = r / torch.linalg.vector_norm(r, dim=1, keepdim=True).clamp_min(1e-4)
         x, y, z = r.unbind(1)
@@ -381,7 +391,8 @@ class DepthHead(nn.Module):
     def forward(self, feats: list[torch.Tensor], ray_emb: torch.Tensor, size: tuple[int, int],
                 debug: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """feats: 4 x (B,h,w,C); ray_emb (B,hw,C) -> (log radius, log confidence) each (B,1,H,W)."""
-        b, h, w, c = feats[0].shape
+        b = feats[0].shape[0]
+        h, w, c = (int(s) for s in feats[0].shape[1:])
         cond = [p(f.reshape(b, h * w, c), ray_emb) for p, f in zip(self.prompt_camera, feats)]
         if debug is not None:
             for i, t in enumerate(cond):
@@ -453,7 +464,8 @@ class UniDepthV2Net(nn.Module):
 
     def forward(self, image: torch.Tensor, rays: torch.Tensor | None = None,
                 debug: dict | None = None) -> dict[str, torch.Tensor]:
-        b, _, hh, ww = image.shape
+        b = image.shape[0]
+        hh, ww = int(image.shape[-2]), int(image.shape[-1])  # static per graph: one graph per size
         h, w = hh // PATCH, ww // PATCH
         enc = self.pixel_encoder
         dec = self.pixel_decoder
