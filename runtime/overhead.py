@@ -1,0 +1,363 @@
+"""The Extender overhead report behind ``dex-profile``: base vs DEX graphs of one bundle, timed in pairs.
+
+What is measured, exactly: the graph call alone (``backend.run`` on a preallocated (1,3,H,W) float32 input,
+outputs returned as numpy arrays), with no pre/post-processing; base and DEX graphs are loaded side by side and
+called in alternating pairs, the order flipped every pair (A B, B A, A B …) so drift and cache effects hit both
+equally. The DEX/base ratio is median(DEX)/median(base) with a 95 % percentile bootstrap over the pairs.
+Memory is reported two ways: the graph's weight bytes on disk and the process RSS growth when the graph is
+loaded and run once (the paper's "memory" column is the former).
+"""
+from __future__ import annotations
+
+import gc
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from runtime.errors import BundleError
+from runtime.manifest import Manifest, read_manifest, verify_files
+from runtime.profiling import (CpuInfo, LatencyStats, RatioCI, cpu_info, current_rss_mb, latency_stats,
+                               paired_ratio, peak_rss_mb)
+
+
+@dataclass
+class MatmulPeak:
+    """This machine's measured fp32 matrix-multiply rate (numpy/BLAS), the roofline for GFLOP/s fractions."""
+
+    gflops: float
+    size: int
+    repeats: int
+    blas_threads: int | None
+    library: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def measure_matmul_peak(size: int = 2048, seconds: float = 1.0, threads: int | None = None) -> MatmulPeak:
+    """Best-of-N float32 ``size``² matrix product with numpy's BLAS (limited to ``threads`` if threadpoolctl is
+    installed). A short microbenchmark: use it as the roofline, not a datasheet figure."""
+    a = np.random.default_rng(0).standard_normal((size, size), dtype=np.float32)
+    b = np.random.default_rng(1).standard_normal((size, size), dtype=np.float32)
+    ctx = None
+    lib, nthreads = "numpy", None
+    try:
+        from threadpoolctl import threadpool_info, threadpool_limits
+
+        info = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+        if info:
+            lib = f"{info[0].get('internal_api')} {info[0].get('version')}"
+            nthreads = int(info[0].get("num_threads"))
+        if threads:
+            ctx = threadpool_limits(limits=int(threads), user_api="blas")
+            nthreads = int(threads)
+    except ImportError:
+        pass
+    try:
+        np.matmul(a, b)  # warm-up
+        best, reps, t_end = float("inf"), 0, time.perf_counter() + seconds
+        while reps < 3 or time.perf_counter() < t_end:
+            t = time.perf_counter()
+            np.matmul(a, b)
+            best = min(best, time.perf_counter() - t)
+            reps += 1
+            if reps >= 50:
+                break
+    finally:
+        if ctx is not None:
+            ctx.unregister() if hasattr(ctx, "unregister") else None
+    return MatmulPeak(gflops=2.0 * size ** 3 / best / 1e9, size=size, repeats=reps, blas_threads=nthreads,
+                      library=lib)
+
+
+@dataclass
+class VariantResult:
+    variant: str
+    file: str
+    weight_bytes: int
+    load_ms: float
+    first_inference_ms: float
+    rss_growth_mb: float
+    latency: LatencyStats
+    throughput_fps: float
+    gflop: float | None
+    achieved_gflops: float | None
+    roofline_fraction: float | None
+    samples_ms: list[float] = field(default_factory=list, repr=False)
+
+    def to_dict(self, with_samples: bool = True) -> dict:
+        d = asdict(self)
+        d["latency"] = self.latency.to_dict()
+        if not with_samples:
+            d.pop("samples_ms")
+        return d
+
+
+@dataclass
+class PairResult:
+    """One backend × precision: base and DEX side by side."""
+
+    backend: str
+    backend_version: str
+    precision: str
+    threads: int | None
+    runs: int
+    warmup: int
+    base: VariantResult
+    dex: VariantResult
+    ratio: RatioCI
+    added_ms: float
+    added_pct: float
+
+    def to_dict(self, with_samples: bool = True) -> dict:
+        return {"backend": self.backend, "backend_version": self.backend_version, "precision": self.precision,
+                "threads": self.threads, "runs": self.runs, "warmup": self.warmup,
+                "base": self.base.to_dict(with_samples), "dex": self.dex.to_dict(with_samples),
+                "dex_over_base": self.ratio.to_dict(), "added_ms": self.added_ms, "added_pct": self.added_pct}
+
+
+@dataclass
+class OverheadReport:
+    bundle: str
+    backbone: dict
+    input_size: tuple[int, int]
+    extender_parameters: int
+    extender_bytes: int
+    extender_layers: int
+    num_extenders: int
+    results: list[PairResult]
+    cpu: CpuInfo
+    matmul_peak: MatmulPeak | None
+    peak_rss_mb: float
+    skipped: list[str] = field(default_factory=list)
+    python: str = field(default_factory=platform.python_version)
+    what: str = ("graph call only (backend.run on a preallocated 1x3xHxW float32 input), base and DEX loaded side "
+                 "by side, alternating pairs with the order flipped every pair; ratio = median(DEX)/median(base), "
+                 "95% percentile bootstrap over pairs")
+
+    def to_dict(self, with_samples: bool = True) -> dict:
+        return {"bundle": self.bundle, "backbone": self.backbone, "input_size": list(self.input_size),
+                "extender_parameters": self.extender_parameters, "extender_bytes": self.extender_bytes,
+                "extender_layers": self.extender_layers, "num_extenders": self.num_extenders,
+                "results": [r.to_dict(with_samples) for r in self.results], "cpu": self.cpu.to_dict(),
+                "matmul_peak": self.matmul_peak.to_dict() if self.matmul_peak else None,
+                "peak_rss_mb": self.peak_rss_mb, "skipped": self.skipped, "python": self.python, "what_was_measured": self.what}
+
+    # --- renderings ---------------------------------------------------------------------------------------
+    def rows(self) -> list[list[Any]]:
+        rows = []
+        for r in self.results:
+            for v in (r.base, r.dex):
+                rows.append([r.backend, r.precision, v.variant, f"{v.latency.p50:.2f}", f"{v.latency.p90:.2f}",
+                             f"{v.latency.p99:.2f}", f"{v.first_inference_ms:.1f}", f"{v.throughput_fps:.1f}",
+                             f"{v.weight_bytes / 1e6:.2f}", f"{v.rss_growth_mb:.1f}",
+                             f"{v.gflop:.3f}" if v.gflop is not None else "-",
+                             f"{v.achieved_gflops:.1f}" if v.achieved_gflops is not None else "-",
+                             f"{100 * v.roofline_fraction:.1f}%" if v.roofline_fraction is not None else "-"])
+        return rows
+
+    HEAD = ["backend", "precision", "graph", "p50 ms", "p90 ms", "p99 ms", "first ms", "fps", "weights MB",
+            "RSS +MB", "GFLOP", "GFLOP/s", "of peak"]
+
+    def paper_rows(self) -> list[list[str]]:
+        """The paper's Table 4 layout: Base memory | DEX memory | Inference (+ms, +%)."""
+        out = []
+        for r in self.results:
+            out.append([f"{r.backend} {r.precision}", f"{r.base.weight_bytes / 1e6:.2f} MB",
+                        f"{r.dex.weight_bytes / 1e6:.2f} MB (+{(r.dex.weight_bytes - r.base.weight_bytes) / 1e6:.3f})",
+                        f"{r.added_ms:+.2f} ms ({r.added_pct:+.1f} %)",
+                        f"{r.ratio.ratio:.3f} [{r.ratio.lo:.3f}, {r.ratio.hi:.3f}]"])
+        return out
+
+    PAPER_HEAD = ["backend", "Base memory", "DEX memory", "Inference", "DEX/base (95% CI)"]
+
+    def __str__(self) -> str:
+        from runtime.profiling import format_table
+
+        h, w = self.input_size
+        lines = [f"dex-profile: {self.bundle}  ({self.backbone.get('family')}/{self.backbone.get('variant')}, "
+                 f"{h}x{w}, {self.extender_layers} Extender layers x M={self.num_extenders}, "
+                 f"{self.extender_parameters:,} params = {self.extender_bytes / 1e6:.3f} MB)",
+                 f"CPU: {self.cpu.model} ({self.cpu.logical_cores} logical cores; {', '.join(self.cpu.flags)})"]
+        if self.matmul_peak:
+            mp = self.matmul_peak
+            lines.append(f"fp32 matmul peak: {mp.gflops:.1f} GFLOP/s ({mp.size}² sgemm, {mp.library}, "
+                         f"{mp.blas_threads} threads)")
+        lines += ["", format_table(self.rows(), self.HEAD), "", format_table(self.paper_rows(), self.PAPER_HEAD),
+                  "", f"measured: {self.what}"] + [f"skipped: {s}" for s in self.skipped]
+        return "\n".join(lines)
+
+    def markdown(self) -> str:
+        def md(head, rows):
+            s = "| " + " | ".join(head) + " |\n|" + "|".join("---" for _ in head) + "|\n"
+            return s + "".join("| " + " | ".join(str(c) for c in r) + " |\n" for r in rows)
+
+        h, w = self.input_size
+        return (f"**{self.backbone.get('family')}/{self.backbone.get('variant')} at {h}×{w}**, "
+                f"{self.cpu.model}, {self.results[0].threads if self.results else '-'} threads\n\n"
+                + md(self.HEAD, self.rows()) + "\n" + md(self.PAPER_HEAD, self.paper_rows()))
+
+    def plot(self, path: str | Path) -> None:
+        """PNG of the latency distributions (one box per backend × precision × graph)."""
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            raise BundleError("--plot needs matplotlib: pip install matplotlib") from None
+        labels, data = [], []
+        for r in self.results:
+            for v in (r.base, r.dex):
+                labels.append(f"{r.backend}\n{r.precision}\n{v.variant}")
+                data.append(v.samples_ms)
+        fig, ax = plt.subplots(figsize=(max(4, 1.3 * len(labels)), 4))
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=8)
+        ax.set_ylabel("latency per graph call (ms)")
+        ax.set_title(f"base vs DEX, {self.backbone.get('family')} {self.input_size[0]}x{self.input_size[1]}")
+        ax.grid(axis="y", alpha=0.3)
+        fig.tight_layout()
+        from calib.atomic import atomic_path
+
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
+
+
+def _input(manifest: Manifest, image: str | None) -> np.ndarray:
+    h, w = manifest.input_size
+    if image is None:
+        rng = np.random.default_rng(0)
+        return np.ascontiguousarray(rng.uniform(0, 255, (1, 3, h, w)).astype(np.float32))
+    import cv2
+
+    im = cv2.imread(str(image), cv2.IMREAD_COLOR)
+    if im is None:
+        raise BundleError(f"--image {image}: cannot read it as an image")
+    im = cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+    interp = cv2.INTER_AREA if im.shape[0] * im.shape[1] > h * w else cv2.INTER_LINEAR
+    im = cv2.resize(im, (w, h), interpolation=interp)
+    return np.ascontiguousarray(im.transpose(2, 0, 1)[None].astype(np.float32))
+
+
+def _weight_bytes(bundle: Path, manifest: Manifest, graph: dict) -> int:
+    return int(sum(manifest.files[f]["size"] for f in graph.get("files", [graph["file"]]) if f in manifest.files))
+
+
+def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precisions: list[str] | None = None,
+                   runs: int = 50, warmup: int = 5, threads: int | None = None, image: str | None = None,
+                   matmul_peak: bool = True, progress: Callable[[str], None] | None = None) -> OverheadReport:
+    """Time base vs DEX graphs of ``bundle`` for each backend × precision (see the module docstring)."""
+    from runtime.backends import backend_installed, load_backend
+
+    bundle = Path(bundle)
+    m = read_manifest(bundle)
+    raw_graphs = m.raw["graphs"]
+    if not any(g["variant"] == "base" for g in raw_graphs):
+        raise BundleError(f"{bundle}: has no base graphs to compare with; export it with --with-base "
+                          "(dex-export ... --with-base)")
+    if not any(g["variant"] == "dex" for g in raw_graphs):
+        raise BundleError(f"{bundle}: has no DEX graphs (exported without --ckpt?)")
+    if runs < 2:
+        raise BundleError(f"--runs {runs}: need at least 2 paired runs")
+    fmt_of = {"onnxruntime": "onnx", "openvino": "openvino"}
+    if backends is None:
+        backends = [b for b in ("onnxruntime", "openvino") if backend_installed(b)]
+    for b in backends:
+        if b not in fmt_of:
+            raise BundleError(f"--backends: unknown backend {b!r}; expected onnxruntime, openvino")
+    precisions = precisions or ["fp32"]
+    x = _input(m, image)
+    log = progress or (lambda s: None)
+
+    ext = m.extenders or {}
+    n_params = int(ext.get("parameters") or 0)
+    results: list[PairResult] = []
+    skipped: list[str] = []
+    flops_cache: dict[str, Any] = {}
+    peak = measure_matmul_peak(threads=threads) if matmul_peak else None
+
+    def gflop_of(variant: str) -> float | None:
+        # FLOPs are a property of the fp32 ONNX graph (the other precisions compute the same products)
+        if variant not in flops_cache:
+            g = next((g for g in raw_graphs if g["variant"] == variant and g["format"] == "onnx"
+                      and g["precision"] == "fp32"), None)
+            if g is None:
+                flops_cache[variant] = None
+            else:
+                from runtime.flops import count_flops
+
+                flops_cache[variant] = count_flops(bundle / g["file"]).gflops
+        return flops_cache[variant]
+
+    for backend in backends:
+        for prec in precisions:
+            pair = {}
+            for variant in ("base", "dex"):
+                g = next((g for g in raw_graphs if g["variant"] == variant and g["format"] == fmt_of[backend]
+                          and g["precision"] == prec), None)
+                if g is None:
+                    break
+                pair[variant] = g
+            if len(pair) < 2:
+                skipped.append(f"{backend} {prec}: no base+DEX pair in the bundle")
+                log(skipped[-1] + ", skipped")
+                continue
+            verify_files(bundle, m, only=sorted({f for g in pair.values() for f in g.get("files", [g["file"]])}))
+            loaded, info = {}, {}
+            for variant, g in pair.items():
+                gc.collect()
+                rss0 = current_rss_mb()
+                t0 = time.perf_counter()
+                be = load_backend(backend, bundle / g["file"], threads=threads,
+                                  inference_precision=g.get("inference_precision"),
+                                  weights_path=(bundle / g["weights"]) if g.get("weights") else None)
+                load_ms = (time.perf_counter() - t0) * 1e3
+                t0 = time.perf_counter()
+                be.run({"image": x})
+                first_ms = (time.perf_counter() - t0) * 1e3
+                loaded[variant] = be
+                info[variant] = (load_ms, first_ms, current_rss_mb() - rss0)
+            log(f"{backend} {prec}: warm-up {warmup}, {runs} paired runs")
+            for _ in range(warmup):
+                loaded["base"].run({"image": x})
+                loaded["dex"].run({"image": x})
+            samples = {"base": [], "dex": []}
+            for i in range(runs):
+                order = ("base", "dex") if i % 2 == 0 else ("dex", "base")
+                for variant in order:
+                    t0 = time.perf_counter()
+                    loaded[variant].run({"image": x})
+                    samples[variant].append((time.perf_counter() - t0) * 1e3)
+            vres = {}
+            for variant in ("base", "dex"):
+                st = latency_stats(samples[variant])
+                gf = gflop_of(variant)
+                ach = gf / (st.p50 / 1e3) if gf else None
+                vres[variant] = VariantResult(
+                    variant=variant, file=pair[variant]["file"], weight_bytes=_weight_bytes(bundle, m, pair[variant]),
+                    load_ms=info[variant][0], first_inference_ms=info[variant][1], rss_growth_mb=info[variant][2],
+                    latency=st, throughput_fps=1e3 / st.mean, gflop=gf, achieved_gflops=ach,
+                    roofline_fraction=(ach / peak.gflops) if (ach and peak) else None,
+                    samples_ms=[float(s) for s in samples[variant]])
+            ratio = paired_ratio(samples["base"], samples["dex"])
+            added = vres["dex"].latency.p50 - vres["base"].latency.p50
+            be = loaded["dex"]
+            results.append(PairResult(backend=backend, backend_version=str(getattr(be, "version", "?")),
+                                      precision=prec, threads=getattr(be, "threads_effective", threads), runs=runs,
+                                      warmup=warmup, base=vres["base"], dex=vres["dex"], ratio=ratio,
+                                      added_ms=added, added_pct=100.0 * added / vres["base"].latency.p50))
+            del loaded
+    if not results:
+        have = sorted({(g["format"], g["precision"]) for g in raw_graphs})
+        raise BundleError(f"{bundle}: no base+DEX pair for any of {', '.join(backends)} x {', '.join(precisions)}; "
+                          f"the bundle has {', '.join(f'{f} {p}' for f, p in have)}")
+    return OverheadReport(bundle=str(bundle), skipped=skipped, backbone=m.backbone, input_size=m.input_size,
+                          extender_parameters=n_params, extender_bytes=4 * n_params,
+                          extender_layers=len(ext.get("layers", [])), num_extenders=int(ext.get("num_extenders", 0)),
+                          results=results, cpu=cpu_info(), matmul_peak=peak, peak_rss_mb=peak_rss_mb())
