@@ -810,8 +810,8 @@ def camera_json_dict(camera: CameraModel, width: int, height: int) -> dict[str, 
     """The ``camera.json`` document: ``{"dex_camera_version": 1, "width", "height", "camera": to_dict()}``."""
     if not isinstance(camera, CameraModel):
         raise CameraModelError(f"camera: expected a calib.cameras.CameraModel, got {type(camera).__name__}")
-    for label, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+    for label, v in (("width", width), ("height", height)):  # numpy integers are fine
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or int(v) <= 0:
             raise CameraModelError(f"{label}: expected a positive integer, got {v!r}")
     return {"dex_camera_version": CAMERA_JSON_VERSION, "width": int(width), "height": int(height),
             "camera": camera.to_dict()}

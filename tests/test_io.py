@@ -659,8 +659,9 @@ def test_camera_json_round_trip_bit_exact(tmp_path, camera):
     assert type(cf.camera) is type(camera) and cf.camera == camera
     assert _bits(cf.camera.to_dict()) == _bits(camera.to_dict())
     assert read_camera_json(p) == cf
-    # overwrite in place, atomically: no temp files left behind
-    write_camera_json(p, camera, 640, 480)
+    # overwrite in place, atomically: no temp files left behind (numpy sizes are fine)
+    write_camera_json(p, camera, np.int64(640), np.int32(480))
+    assert json.loads(p.read_text())["width"] == 640
     assert read_camera(p).width == 640
     assert sorted(os.listdir(tmp_path)) == ["camera.json"]
 
