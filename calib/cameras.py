@@ -186,10 +186,11 @@ class _MonotoneInverse:
         x *= s
         x += c0
         if polish:  # one Newton step (Hermite is certified to 1e-12 on good cells; this takes it to rounding)
-            F = self.f(x)
-            F -= t
-            F /= self.df(x)
-            x -= F
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                F = self.f(x)
+                F -= t
+                F /= self.df(x)
+                x -= F
         hard = np.flatnonzero(~np.take(self.good, j) & valid)
         if hard.size:
             x[hard] = self._robust(t[hard], j[hard])
