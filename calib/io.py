@@ -895,7 +895,17 @@ def _looks_like_colmap(text: str) -> bool:
 
 
 def _is_json_text(ctx: _Ctx, text: str) -> bool:
-    return ctx.path.suffix.lower() == ".json" or text.lstrip().startswith("{")
+    """``.json`` files, and ``{...}`` content that parses as JSON (YAML flow mappings such as ``{cam0: ...}``
+    in a ``.yaml`` file stay YAML)."""
+    if ctx.path.suffix.lower() == ".json":
+        return True
+    if not text.lstrip().startswith("{"):
+        return False
+    try:
+        json.loads(text)
+    except (ValueError, RecursionError):
+        return False
+    return True
 
 
 def _detect_doc(ctx: _Ctx, doc: Any, opencv_yaml: bool, from_json: bool) -> str:

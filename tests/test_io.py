@@ -738,6 +738,12 @@ def test_detect_every_format(tmp_path):
     p = _write(tmp_path / "hand.yaml", yaml.safe_dump(hand))
     assert detect_format(p) == "opencv"
     assert read_camera(p).camera == KannalaBrandt(300.0, 300.0, 319.5, 239.5, -0.01, 0.002, 0.0, 0.0)
+    # a YAML flow mapping in a .yaml file is YAML, a JSON document in a .yaml file is JSON
+    flow = yaml.safe_dump(_kalibr_doc(), default_flow_style=True)
+    assert flow.lstrip().startswith("{")
+    assert read_kalibr(_write(tmp_path / "flow.yaml", flow), "cam0").camera == KannalaBrandt(*TUMVI_INTR,
+                                                                                            *TUMVI_DIST)
+    assert read_camera(_write(tmp_path / "j.yaml", json.dumps(_woodscape_doc()))).format == "woodscape"
     # content, not extension: a COLMAP file without .txt, a JSON camera.json named .cam, YAML-ish JSON
     assert detect_format(_write(tmp_path / "cams", _colmap_text())) == "colmap"
     assert detect_format(_write(tmp_path / "x.cam", files["dex"].read_text())) == "dex"
