@@ -60,7 +60,8 @@ class PreparedLut:
     """A LUT for one image size, prepared for one-multiply post-processing.
 
     cos_z (H, W) float32: cos θ where the pixel has a ray and θ < 90°, NaN elsewhere (so z = R·cos_z).
-    rays  (H, W, 3) float32: unit ray where the pixel has one, NaN elsewhere (so points = R·rays).
+    rays  (3, H, W) float32, planar: unit ray where the pixel has one, NaN elsewhere (so points = R·rays).
+          Planar because R·ray per plane is ~2× faster than an (H, W, 1)·(H, W, 3) broadcast.
     valid (H, W) bool: the pixel has a ray.
     """
 
@@ -83,7 +84,7 @@ def prepare_lut(lut: Any, source: str, how: str) -> PreparedLut:
         ok_z = valid & np.isfinite(cos) & (cos > 0)
     cos_z = np.where(ok_z, cos, np.float32(np.nan)).astype(np.float32)
     ok_r = valid & np.isfinite(rays).all(axis=-1)
-    rays_m = np.where(ok_r[..., None], rays, np.float32(np.nan)).astype(np.float32)
+    rays_m = np.where(ok_r[None], rays.transpose(2, 0, 1), np.float32(np.nan)).astype(np.float32)
     return PreparedLut(width=int(lut.width), height=int(lut.height), cos_z=cos_z, rays=rays_m, valid=ok_r,
                        camera=lut.camera, source=source, how=how)
 
@@ -156,11 +157,19 @@ class CameraLuts:
             "(camera=..., Session.set_camera, or calib's cropped()/resized())")
 
 
+def points_from_range(range_m: np.ndarray, lut: PreparedLut) -> np.ndarray:
+    """points (H, W, 3) = R · ray (NaN where no ray). A view of a planar (3, H, W) float32 array (not C-contiguous:
+    ``np.ascontiguousarray`` gives an interleaved copy)."""
+    pts = np.empty((3,) + range_m.shape, dtype=np.float32)
+    for c in range(3):
+        np.multiply(range_m, lut.rays[c], out=pts[c])
+    return pts.transpose(1, 2, 0)
+
+
 def apply_lut(range_m: np.ndarray, lut: PreparedLut) -> tuple[np.ndarray, np.ndarray]:
     """(depth_m (H, W), points_m (H, W, 3)) from range (H, W): z = R cos θ (NaN past 90° / no ray), P = R·ray."""
     depth = np.multiply(range_m, lut.cos_z, dtype=np.float32)
-    points = np.multiply(range_m[..., None], lut.rays, dtype=np.float32)
-    return depth, points
+    return depth, points_from_range(range_m, lut)
 
 
 def range_from_z(depth_m: np.ndarray, lut: PreparedLut) -> np.ndarray:

@@ -34,6 +34,8 @@ class ResizePlan:
     mode:           "squash" (aspect ratio not kept) or "letterbox" (kept, padded, centred).
     top, left:      offset of the image content inside the graph input (0 for squash).
     content_h/_w:   size of the resized image content inside the graph input (= dst for squash).
+    pre_h, pre_w:   intermediate size of an exact integer-factor INTER_AREA pre-shrink (OpenCV's fast box-filter
+                    path, ~10× faster than general INTER_AREA on large images), or (0, 0) for a single resize.
     """
 
     src_h: int
@@ -45,6 +47,8 @@ class ResizePlan:
     left: int
     content_h: int
     content_w: int
+    pre_h: int = 0
+    pre_w: int = 0
 
     @property
     def identity(self) -> bool:
@@ -64,18 +68,35 @@ class ResizePlan:
         return interpolation_for((self.src_h, self.src_w), (self.content_h, self.content_w))
 
 
+def _int_factor(src: int, dst: int) -> int:
+    """Largest k ≥ 1 with k ≤ src/dst that divides src exactly."""
+    for k in range(src // dst, 1, -1):
+        if src % k == 0:
+            return k
+    return 1
+
+
 def make_plan(src_hw: tuple[int, int], dst_hw: tuple[int, int], mode: str) -> ResizePlan:
-    """Plan the mapping of an image of size ``src_hw`` (H, W) onto a graph input of ``dst_hw`` (H, W)."""
+    """Plan the mapping of an image of size ``src_hw`` (H, W) onto a graph input of ``dst_hw`` (H, W).
+
+    Shrinking by 2× or more on an axis first box-filters by the largest integer factor that divides the image
+    (exact INTER_AREA, OpenCV's fast path), then INTER_AREA to the final size: still an area (anti-aliased)
+    resize, several times faster than one general INTER_AREA on a 1752×1168 → 518×518 shrink."""
     sh, sw = int(src_hw[0]), int(src_hw[1])
     dh, dw = int(dst_hw[0]), int(dst_hw[1])
     if mode == "squash":
-        return ResizePlan(sh, sw, dh, dw, "squash", 0, 0, dh, dw)
-    if mode != "letterbox":
+        top, left, ch, cw = 0, 0, dh, dw
+    elif mode == "letterbox":
+        s = min(dh / sh, dw / sw)
+        ch = min(dh, max(1, int(round(sh * s))))
+        cw = min(dw, max(1, int(round(sw * s))))
+        top, left = (dh - ch) // 2, (dw - cw) // 2
+    else:
         raise ValueError(f"resize mode must be 'squash' or 'letterbox', got {mode!r}")
-    s = min(dh / sh, dw / sw)
-    ch = min(dh, max(1, int(round(sh * s))))
-    cw = min(dw, max(1, int(round(sw * s))))
-    return ResizePlan(sh, sw, dh, dw, "letterbox", (dh - ch) // 2, (dw - cw) // 2, ch, cw)
+    ky = _int_factor(sh, ch) if sh >= 2 * ch else 1
+    kx = _int_factor(sw, cw) if sw >= 2 * cw else 1
+    ph, pw = (sh // ky, sw // kx) if kx * ky > 1 else (0, 0)
+    return ResizePlan(sh, sw, dh, dw, mode, top, left, ch, cw, ph, pw)
 
 
 def check_image(image: object, input_range: Sequence[float] | None, name: str = "image") -> tuple[float, float]:
@@ -130,13 +151,34 @@ def check_image(image: object, input_range: Sequence[float] | None, name: str = 
 
 
 class _Buffers:
-    __slots__ = ("nchw", "hwc_u8", "hwc_f32")
+    __slots__ = ("nchw", "hwc", "mid")
 
     def __init__(self, plan: ResizePlan, pad_value: np.ndarray) -> None:
         self.nchw = np.empty((1, 3, plan.dst_h, plan.dst_w), dtype=np.float32)
         self.nchw[0] = pad_value.reshape(3, 1, 1)  # padding is written once; content overwrites its region
-        self.hwc_u8 = np.empty((plan.content_h, plan.content_w, 3), dtype=np.uint8)
-        self.hwc_f32: np.ndarray | None = None
+        self.hwc: dict[np.dtype, np.ndarray] = {}
+        self.mid: dict[np.dtype, np.ndarray] = {}
+
+    @staticmethod
+    def get(store: dict, shape: tuple[int, int, int], dtype: np.dtype) -> np.ndarray:
+        a = store.get(dtype)
+        if a is None:
+            a = store[dtype] = np.empty(shape, dtype=dtype)
+        return a
+
+
+def resize_image(image: np.ndarray, plan: ResizePlan, buf: _Buffers | None = None) -> np.ndarray:
+    """Resize an (H, W, 3) image to the plan's content size (into ``buf``'s arrays when given)."""
+    if (image.shape[0], image.shape[1]) == (plan.content_h, plan.content_w):
+        return image
+    mids, outs = (buf.mid, buf.hwc) if buf is not None else ({}, {})
+    src = image
+    if plan.pre_h:
+        mid = _Buffers.get(mids, (plan.pre_h, plan.pre_w, 3), image.dtype)
+        src = cv2.resize(image, (plan.pre_w, plan.pre_h), dst=mid, interpolation=cv2.INTER_AREA)
+    out = _Buffers.get(outs, (plan.content_h, plan.content_w, 3), image.dtype)
+    interp = interpolation_for((src.shape[0], src.shape[1]), (plan.content_h, plan.content_w))
+    return cv2.resize(src, (plan.content_w, plan.content_h), dst=out, interpolation=interp)
 
 
 class Preprocessor:
@@ -185,20 +227,9 @@ class Preprocessor:
         buf = self._buffers(plan)
         if image.strides[1] < 0 or image.strides[0] < 0 or not image.flags.c_contiguous:
             image = np.ascontiguousarray(image)  # OpenCV needs positive strides
-        dsize = (plan.content_w, plan.content_h)
-        if image.dtype == np.uint8:
-            if (image.shape[0], image.shape[1]) == (plan.content_h, plan.content_w):
-                src = image
-            else:
-                src = cv2.resize(image, dsize, dst=buf.hwc_u8, interpolation=plan.interpolation)
-        else:
-            img = image if image.dtype != np.float16 else image.astype(np.float32)
-            if (img.shape[0], img.shape[1]) == (plan.content_h, plan.content_w):
-                src = img
-            else:
-                if buf.hwc_f32 is None or buf.hwc_f32.dtype != img.dtype:
-                    buf.hwc_f32 = np.empty((plan.content_h, plan.content_w, 3), dtype=img.dtype)
-                src = cv2.resize(img, dsize, dst=buf.hwc_f32, interpolation=plan.interpolation)
+        if image.dtype == np.float16:
+            image = image.astype(np.float32)
+        src = resize_image(image, plan, buf)
         chw = src.transpose(2, 0, 1)
         if bgr:
             chw = chw[::-1]

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,9 +21,10 @@ import numpy as np
 
 from calib.errors import CameraModelError, DexError
 from runtime.backends import BACKENDS, backend_installed, load_backend
-from runtime.errors import BackendUnavailableError, BundleError, CameraMismatchError
+from runtime.errors import BackendUnavailableError, BundleError
 from runtime.manifest import PRECISIONS, VARIANTS, Manifest, read_manifest, verify_files
-from runtime.postprocess import (CameraLuts, apply_lut, intrinsics_to_image, range_from_z, resize_map)
+from runtime.postprocess import (CameraLuts, apply_lut, intrinsics_to_image, points_from_range, range_from_z,
+                                 resize_map)
 from runtime.preprocess import Preprocessor, ResizePlan, check_image
 from runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
                                process_cpu_seconds)
@@ -41,7 +41,7 @@ class Prediction:
               gives no range and no camera converts its output to one (see ``notes``).
     depth_m   (H, W) float32: z = range · cos θ (m); NaN where θ ≥ 90° or the pixel has no ray; None without camera.
     points_m  (H, W, 3) float32: range · unit ray, camera frame (x right, y down, z forward); NaN where no ray;
-              None without a camera.
+              None without a camera. A view of a planar (3, H, W) array (``np.ascontiguousarray`` to interleave).
     valid     (H, W) bool: the pixel has a ray (always true without a camera) and a finite primary output.
     affinity  (L, M) float32: mean Extender affinities per layer (DEX graphs), else None.
     outputs   every graph output: spatial maps resized to the image ((H, W), or (H, W, C) for C > 1), others
@@ -338,7 +338,7 @@ class Session:
             depth = prim
             if lut is not None:
                 rng = range_from_z(prim, lut)
-                pts = np.multiply(rng[..., None], lut.rays, dtype=np.float32)
+                pts = points_from_range(rng, lut)
             else:
                 notes.append(f"no camera: range_m and points_m are None (the {self.variant} graph predicts z-depth "
                              f"'{self.primary_output}'; range needs a camera: give camera=... or call set_camera)")

@@ -105,14 +105,30 @@ def test_bf16_graph_runs_close(bundle):
 
 
 # --- pre-processing -------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("size,interp", [((120, 160), cv2.INTER_AREA), ((30, 40), cv2.INTER_LINEAR)])
-def test_preprocess_squash_matches_cv2(size, interp):
+def _expected_resize(img: np.ndarray, h: int, w: int, pre: tuple[int, int] | None) -> np.ndarray:
+    """What the runtime's resize must give: an exact integer box pre-shrink (when planned), then INTER_AREA
+    when shrinking / INTER_LINEAR when growing."""
+    if pre is not None:
+        img = cv2.resize(img, (pre[1], pre[0]), interpolation=cv2.INTER_AREA)
+    interp = cv2.INTER_AREA if h * w < img.shape[0] * img.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(img, (w, h), interpolation=interp)
+
+
+@pytest.mark.parametrize("size,pre", [((120, 160), (60, 80)),     # 2.5× → box 2×2, then area
+                                      ((150, 200), (50, 100)),    # box 3× rows, 2× columns (200 % 3 ≠ 0)
+                                      ((70, 90), None),           # < 2×: one INTER_AREA
+                                      ((30, 40), None)])          # growing: INTER_LINEAR
+def test_preprocess_squash_matches_cv2(size, pre):
     img = _img(*size, seed=4)
     x, plan = Preprocessor((H, W), "squash")(img)
-    expect = cv2.resize(img, (W, H), interpolation=interp).transpose(2, 0, 1).astype(np.float32)
+    assert ((plan.pre_h, plan.pre_w) if plan.pre_h else None) == pre
+    expect = _expected_resize(img, H, W, pre).transpose(2, 0, 1).astype(np.float32)
     assert x.shape == (1, 3, H, W) and x.dtype == np.float32 and x.flags.c_contiguous
     np.testing.assert_array_equal(x[0], expect)
     assert plan.mode == "squash" and (plan.top, plan.left) == (0, 0)
+    one_step = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA if pre else cv2.INTER_LINEAR)
+    # the fast path is still an area resize: close to one INTER_AREA call (not bit-identical: another box)
+    assert np.abs(x[0] - one_step.transpose(2, 0, 1)).mean() < 2.5
 
 
 def test_preprocess_reuses_buffer_per_thread():
@@ -155,7 +171,7 @@ def test_letterbox_outputs_undo_padding(tmp_path):
 def test_resized_image_output_at_image_size(sessions, backend):
     img = _img(150, 200, 5)
     p = sessions[backend].run(img)
-    x = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+    x = _expected_resize(img, H, W, (50, 100))
     ref = reference(_graph_input(x))["range"][0, 0].astype(np.float32)
     expect = cv2.resize(ref, (200, 150), interpolation=cv2.INTER_LINEAR)
     assert p.range_m.shape == (150, 200) and p.valid.shape == (150, 200)
