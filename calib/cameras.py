@@ -608,39 +608,52 @@ class MEI(CameraModel):
         valid = (n > 0) & (zs > -lim) & (den > 0)
         return _finish_uv(u, v, valid)
 
-    def undistort(self, xd: np.ndarray, yd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Invert the distortion: (x_d, y_d) → (x_u, y_u, converged) by vectorised Newton (≤ 1e-12)."""
+    def undistort(self, xd: Any, yd: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Invert the distortion: (x_d, y_d) → (x_u, y_u, converged) by vectorised Newton on the 2×2 Jacobian
+        (iterating only the points not yet converged); accurate to ≤ 1e-12 where ``converged``."""
         p1, p2 = self._p
         k1, k2 = self.k1, self.k2
         xd = np.asarray(xd, dtype=np.float64)
         yd = np.asarray(yd, dtype=np.float64)
-        x, y = xd.copy(), yd.copy()
-        ok = np.zeros(xd.shape, dtype=bool)
+        shape = np.broadcast_shapes(xd.shape, yd.shape)
+        xdf = np.broadcast_to(xd, shape).reshape(-1)
+        ydf = np.broadcast_to(yd, shape).reshape(-1)
+        xo, yo = xdf.copy(), ydf.copy()
+        act = np.flatnonzero(np.isfinite(xdf) & np.isfinite(ydf))
+        x, y, tx, ty = xo[act], yo[act], xdf[act], ydf[act]
         for _ in range(60):
+            if act.size == 0:
+                break
             r2 = x * x + y * y
             rad = 1.0 + r2 * (k1 + k2 * r2)
-            fx_ = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
-            fy_ = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
-            dr = 2.0 * (k1 + 2.0 * k2 * r2)  # d rad / d(x) = dr * x
+            fx_ = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - tx
+            fy_ = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - ty
+            dr = 2.0 * (k1 + 2.0 * k2 * r2)  # d rad / dx = dr * x
             j11 = rad + x * x * dr + 2 * p1 * y + 6 * p2 * x
             j12 = x * y * dr + 2 * p1 * x + 2 * p2 * y
-            j21 = x * y * dr + 2 * p1 * x + 2 * p2 * y
             j22 = rad + y * y * dr + 6 * p1 * y + 2 * p2 * x
-            det = j11 * j22 - j12 * j21
+            det = j11 * j22 - j12 * j12
             with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
                 dx = (j22 * fx_ - j12 * fy_) / det
-                dy = (j11 * fy_ - j21 * fx_) / det
+                dy = (j11 * fy_ - j12 * fx_) / det
             x = x - dx
             y = y - dy
-            step = np.hypot(dx, dy)
-            ok = np.isfinite(step) & (step <= 1e-14 * np.maximum(1.0, np.hypot(x, y)))
-            if np.all(ok | ~np.isfinite(step)):
-                break
+            step = np.abs(dx) + np.abs(dy)
+            with np.errstate(invalid="ignore"):
+                done = ~(step > 1e-15 * (1.0 + np.abs(x) + np.abs(y))) | ~(np.abs(x) + np.abs(y) < 1e8)
+            if done.any():
+                xo[act[done]] = x[done]
+                yo[act[done]] = y[done]
+                keep = ~done
+                act, x, y, tx, ty = act[keep], x[keep], y[keep], tx[keep], ty[keep]
+        if act.size:
+            xo[act], yo[act] = x, y
+        xo, yo = xo.reshape(shape), yo.reshape(shape)
         with np.errstate(invalid="ignore", over="ignore"):
-            rx, ry = self._distort(x, y)
+            rx, ry = self._distort(xo, yo)
             res = np.hypot(rx - xd, ry - yd)
-        ok = np.isfinite(res) & (res <= 1e-11 * np.maximum(1.0, np.hypot(xd, yd)))
-        return x, y, ok
+        ok = np.isfinite(res) & (res <= 1e-12 * np.maximum(1.0, np.hypot(xd, yd)))
+        return xo, yo, ok
 
     def unproject(self, uv: Any) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (..., 2) → unit rays on the sphere (valid past 90°); invalid where ρ² > 1/(ξ²−1) or the

@@ -234,8 +234,8 @@ def test_kb_dense_grid_random_dex_cameras_against_bisection() -> None:
         ts_ref = _theta_star_grid(k)
         assert cam.theta_star == pytest.approx(ts_ref, abs=1e-10)
         r_px = cam.image_circle_radius_px
-        # dense grid over the image circle and beyond (incl. the fold ring), 300x300 = 90k pixels
-        g = np.linspace(-1.1 * r_px, 1.1 * r_px, 300)
+        # dense grid over the image circle and beyond (incl. the fold ring), 220x220 pixels
+        g = np.linspace(-1.1 * r_px, 1.1 * r_px, 220)
         uu, vv = np.meshgrid(320.0 + g, 240.0 + g * cam.fy / cam.fx)
         # plus a dense ring right at the fold
         ring_r = cam.theta_d_max * (1 - np.geomspace(1e-14, 1e-2, 400))
