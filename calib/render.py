@@ -743,51 +743,42 @@ def _intersect_room(scene: Scene, o: np.ndarray, dT: np.ndarray) -> tuple[np.nda
 
 
 def _sample_texture(scene: Scene, mat: np.ndarray, u: np.ndarray, v: np.ndarray, lod: np.ndarray) -> np.ndarray:
-    """Trilinear (bilinear + mip blend) lookup: ``mat`` (n,) material ids, ``u``,``v`` (n,) metres, ``lod`` (n,)
-    mip level (float, 0 = full res). Returns (n,4) float32 linear RGB(A), tinted."""
+    """Bilinear lookup in the mip level nearest to ``lod``: ``mat`` (n,) material ids, ``u``,``v`` (n,) metres,
+    ``lod`` (n,) mip level (float, 0 = full res). Returns (n,4) float32 linear RGB(A), tinted."""
     base_t, tint, periods = scene._texture_stack()
-    lod = np.clip(lod, 0.0, _N_LEVELS - 1.0)
-    l0 = lod.astype(np.int64)                               # floor (lod >= 0)
-    frac = (lod - l0).astype(np.float32)[:, None]
+    lev = np.clip(lod + 0.5, 0.0, _N_LEVELS - 1.0).astype(np.int64)
     per = periods[mat]
-    base_m = base_t[mat]
-    su = u / per
-    su -= np.floor(su)
-    sv = v / per
-    sv -= np.floor(sv)
+    r = _TEX_RES >> lev                                     # (n,) int64, powers of two
+    rm = r - 1
+    rf = r / per                                            # texels per metre
+    x = u * rf - 0.5
+    y = v * rf - 0.5
+    x0f = np.floor(x)
+    y0f = np.floor(y)
+    fx = (x - x0f).astype(np.float32)[:, None]
+    fy = (y - y0f).astype(np.float32)[:, None]
+    x0 = x0f.astype(np.int64) & rm                          # wrap into one period (two's complement & r-1)
+    y0 = y0f.astype(np.int64) & rm
+    x1 = (x0 + 1) & rm
+    r0 = base_t[mat] + _LEVEL_OFFSETS[lev] + y0 * r
+    r1 = r0 + (((y0 + 1) & rm) - y0) * r
     table = _BANK_TABLE
-
-    def bilinear(lev: np.ndarray) -> np.ndarray:
-        r = _TEX_RES >> lev                                 # (n,) int64, powers of two
-        rm = r - 1
-        rf = r.astype(np.float64)
-        x = su * rf - 0.5
-        y = sv * rf - 0.5
-        x0f = np.floor(x)
-        y0f = np.floor(y)
-        fx = (x - x0f).astype(np.float32)[:, None]
-        fy = (y - y0f).astype(np.float32)[:, None]
-        x0 = x0f.astype(np.int64) & rm                      # wrap (x0 = -1 -> r-1)
-        y0 = y0f.astype(np.int64) & rm
-        x1 = (x0 + 1) & rm
-        y1 = (y0 + 1) & rm
-        base = base_m + _LEVEL_OFFSETS[lev]
-        r0 = base + y0 * r
-        r1 = base + y1 * r
-        g = lambda i: np.take(table, i).view(np.float32).reshape(-1, 4)
-        a = g(r0 + x0)
-        b = g(r0 + x1)
-        top = a + (b - a) * fx
-        c = g(r1 + x0)
-        e = g(r1 + x1)
-        bot = c + (e - c) * fx
-        return top + (bot - top) * fy
-
-    c0 = bilinear(l0)
-    c1 = bilinear(np.minimum(l0 + 1, _N_LEVELS - 1))
-    out = c0 + (c1 - c0) * frac
-    out *= np.take(tint, mat, axis=0)
-    return out
+    g = lambda i: np.take(table, i).view(np.float32).reshape(-1, 4)
+    a = g(r0 + x0)
+    top = g(r0 + x1)
+    top -= a
+    top *= fx
+    top += a
+    c = g(r1 + x0)
+    bot = g(r1 + x1)
+    bot -= c
+    bot *= fx
+    bot += c
+    bot -= top
+    bot *= fy
+    bot += top
+    bot *= np.take(tint, mat, axis=0)
+    return bot
 
 
 @dataclass
@@ -900,30 +891,34 @@ def _shade_chunk(scene: Scene, o: np.ndarray, dT: np.ndarray, pix_angle: np.ndar
     albedo = _sample_texture(scene, tex, u, v, lod)
 
     # lighting: ambient + point lights (Lambert, smooth distance falloff, hard shadows from objects)
-    light = np.empty((N, 4), dtype=np.float32)
-    light[:, :3] = scene.ambient.astype(np.float32)
-    light[:, 3] = 0.0
+    f32 = np.float32
+    n0f, n1f, n2f = n0.astype(f32), n1.astype(f32), n2.astype(f32)
+    P0f, P1f, P2f = P0.astype(f32), P1.astype(f32), P2.astype(f32)
+    acc = [np.full(N, f32(scene.ambient[c]), dtype=f32) for c in range(3)]
     for L, rgb, fall in zip(scene.light_pos, scene.light_rgb, scene.light_falloff_m):
-        l0, l1, l2 = L[0] - P0, L[1] - P1, L[2] - P2
-        dist = np.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
-        inv = 1.0 / dist
-        lam = (n0 * l0 + n1 * l1 + n2 * l2) * inv
-        w = lam / (1.0 + (dist * (1.0 / fall)) ** 2) * 2.0
-        lit = np.nonzero(w > 1e-4)[0]
-        w[w < 0] = 0.0
+        l0, l1, l2 = f32(L[0]) - P0f, f32(L[1]) - P1f, f32(L[2]) - P2f
+        d2s = l0 * l0 + l1 * l1 + l2 * l2
+        inv = f32(1.0) / np.sqrt(d2s)
+        lam = (n0f * l0 + n1f * l1 + n2f * l2) * inv
+        w = lam * (f32(2.0) / (f32(1.0) + d2s * f32(1.0 / fall ** 2)))
+        lit = np.nonzero(w > f32(1e-4))[0]
         if scene.shadows and scene.n_objects and lit.size:
-            # shadow rays cast from the light towards the lit points (single origin: cheap culling)
-            il = inv[lit]
-            sd = np.stack([-l0[lit] * il, -l1[lit] * il, -l2[lit] * il])
-            dl = dist[lit]
-            _, blk = _cast(scene, L, sd, dl * (1.0 - 1e-6) - 1e-5)
+            # shadow rays cast from the light towards the lit points (single origin: cheap culling), float64
+            q0, q1, q2 = P0[lit] - L[0], P1[lit] - L[1], P2[lit] - L[2]
+            dl = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            il = 1.0 / dl
+            _, blk = _cast(scene, L, np.stack([q0 * il, q1 * il, q2 * il]), dl * (1.0 - 1e-6) - 1e-5)
             w[lit[blk >= 0]] = 0.0
-        w32 = w.astype(np.float32)
-        light[:, 0] += w32 * np.float32(rgb[0])
-        light[:, 1] += w32 * np.float32(rgb[1])
-        light[:, 2] += w32 * np.float32(rgb[2])
-    rad = albedo * light
-    rad *= np.float32(scene.exposure)
+        np.maximum(w, f32(0.0), out=w)
+        for c in range(3):
+            acc[c] += w * f32(rgb[c])
+    light = np.empty((N, 4), dtype=f32)
+    for c in range(3):
+        light[:, c] = acc[c]
+    light[:, 3] = 0.0
+    light *= f32(scene.exposure)
+    rad = albedo
+    rad *= light
     return _Hits(t=t, surf=surf, normal=np.stack([n0, n1, n2]), rgb=rad)
 
 
