@@ -12,9 +12,9 @@ Every function writes into a directory it is given and returns the files it made
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -178,7 +178,25 @@ def _quant_ignored_names_onnx(onnx_path: Path) -> list[str]:
     return keep
 
 
-def onnx_to_int8(src: Path, dst: Path) -> str:
+@contextlib.contextmanager
+def _silenced(quiet: bool):
+    """Silence third-party progress bars and warnings (NNCF's rich bars, ORT's quantiser log) when quiet."""
+    if not quiet:
+        yield
+        return
+    import logging
+
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    with open(os.devnull, "w") as dn, contextlib.redirect_stdout(dn), contextlib.redirect_stderr(dn):
+        try:
+            yield
+        finally:
+            root.setLevel(level)
+
+
+def onnx_to_int8(src: Path, dst: Path, quiet: bool = False) -> str:
     """ONNX Runtime dynamic INT8 (ORT's recommendation for transformers): MatMul/Gemm weights in int8.
 
     Extender ops and softmaxes stay in float. Returns a note for the report.
@@ -186,16 +204,14 @@ def onnx_to_int8(src: Path, dst: Path) -> str:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     excluded = _quant_ignored_names_onnx(src)
-    with tempfile.TemporaryDirectory() as td:
-        # quantize_dynamic wants shape-inferred, pre-processed models; it handles that itself
+    with _silenced(quiet):
         quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
                          op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
-        del td
     return f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax nodes kept in float"
 
 
 def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: list[np.ndarray],
-                     model_type_transformer: bool) -> tuple[GraphFiles, str]:
+                     model_type_transformer: bool, quiet: bool = False) -> tuple[GraphFiles, str]:
     """NNCF post-training INT8 quantisation of the fp32 IR with the given (1,3,H,W) float32 inputs."""
     try:
         import nncf
@@ -212,10 +228,8 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
     if model_type_transformer:
         kwargs["model_type"] = nncf.ModelType.TRANSFORMER
     scope = nncf.IgnoredScope(names=ignored, types=["Softmax"], validate=False)
-    import logging
-
-    logging.getLogger("nncf").setLevel(logging.ERROR)
-    q = nncf.quantize(model, dataset, subset_size=len(calib_inputs), ignored_scope=scope, **kwargs)
+    with _silenced(quiet):
+        q = nncf.quantize(model, dataset, subset_size=len(calib_inputs), ignored_scope=scope, **kwargs)
     xml = out_dir / f"{stem}.xml"
     ov.save_model(q, str(xml), compress_to_fp16=False)
     note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender ops and every "

@@ -97,8 +97,8 @@ def natural_images(n: int, seed: int = 0) -> list[np.ndarray]:
 
 def fisheye_warp_images(images: list[np.ndarray], height: int, width: int, seed: int = 0) -> list[np.ndarray]:
     """Warp perspective images to synthetic KB fisheye images of (height, width) with k from the sampler."""
-    from calib.cameras import KannalaBrandt, Pinhole
-    from calib.warp import FisheyeWarp, fisheye_focal_for_fov, sample_kb
+    from calib.cameras import Pinhole
+    from calib.warp import FisheyeWarp, kb_camera_for_perspective, sample_kb
 
     rng = np.random.default_rng(seed)
     ks = sample_kb(rng, len(images)).k
@@ -107,8 +107,7 @@ def fisheye_warp_images(images: list[np.ndarray], height: int, width: int, seed:
         ph, pw = img.shape[:2]
         f = 0.5 * pw / np.tan(np.deg2rad(45.0))  # 90° horizontal FOV assumed for the photo
         pin = Pinhole(f, f, (pw - 1) / 2, (ph - 1) / 2)
-        ff = fisheye_focal_for_fov(pin, (pw, ph), k, (width, height))
-        kb = KannalaBrandt(ff, ff, (width - 1) / 2, (height - 1) / 2, *[float(v) for v in k])
+        kb = kb_camera_for_perspective(pin, (pw, ph), k, (width, height))
         warped, _ = FisheyeWarp(pin, (pw, ph), kb, (width, height)).to_fisheye(img)
         out.append(np.ascontiguousarray(warped))
     return out
@@ -118,12 +117,7 @@ def gate_images(height: int, width: int, n: int = 4, seed: int = 0) -> list[np.n
     """The parity-gate inputs: ``n-1`` fisheye warps of natural images and one uniform-noise image, uint8 HWC."""
     n = max(4, n)
     nat = natural_images(n - 1, seed)
-    try:
-        imgs = fisheye_warp_images(nat, height, width, seed)
-    except ImportError:  # calib.warp not available: plain resizes of the photos
-        import cv2
-
-        imgs = [cv2.resize(im, (width, height), interpolation=cv2.INTER_AREA) for im in nat]
+    imgs = fisheye_warp_images(nat, height, width, seed)
     rng = np.random.default_rng(seed + 1)
     imgs.append(rng.integers(0, 256, size=(height, width, 3), dtype=np.uint8))
     return imgs

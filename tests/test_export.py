@@ -210,3 +210,22 @@ def test_checkpoint_backbone_mismatch_is_named(tmp_path):
 def test_unknown_backbone_error_type(tmp_path):
     with pytest.raises(BackboneError, match="known: .*tiny"):
         export_bundle(ExportOptions(out=tmp_path / "b", backbone="nope", quiet=True))
+
+
+def test_int8_both_formats_gated(tmp_path):
+    """INT8 through ORT dynamic quantisation and NNCF PTQ (calibrated on synthetic fisheye warps): gated on δ1,
+    Extender ops and softmaxes left in float, graphs smaller than fp32."""
+    out = tmp_path / "q"
+    rep = export_bundle(ExportOptions(out=out, precisions=("fp32", "int8"), calib_samples=4, quiet=True))
+    by = {(g.format, g.precision): g for g in rep.graphs}
+    for fmt in ("onnx", "openvino"):
+        q, f = by[(fmt, "int8")], by[(fmt, "fp32")]
+        assert q.parity.passed and q.parity.primary_metrics.delta1 >= 0.95
+        assert q.size_bytes < 0.6 * f.size_bytes
+        assert "kept in float" in q.note
+    import onnx
+
+    g = onnx.load(str(out / "dex_int8.onnx"))
+    ops = [n.op_type for n in g.graph.node]
+    assert "DynamicQuantizeLinear" in ops or "MatMulInteger" in ops
+    assert sum(o == "Softmax" for o in ops) >= 6  # softmaxes (incl. the 6 Extenders') stay float
