@@ -116,6 +116,9 @@ class _MonotoneInverse:
         err = np.max(np.abs(herm - xw), axis=1)
         good &= err * 2.0 <= 1e-12
         self.coef = np.ascontiguousarray(np.stack([x0, m0, c2, c3], axis=1))
+        self.coef32 = self.coef.astype(np.float32)
+        bad = np.flatnonzero(~good)
+        self.first_bad = int(bad[0]) if bad.size else n - 1
         self.good = good
 
     def _bisect(self, target: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -200,22 +203,43 @@ class _MonotoneInverse:
 
 def _radial_grid_rays(inverse: "_MonotoneInverse", a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rays of a radially symmetric model on a separable grid: ``a`` (W,) and ``b`` (H,) are the normalised
-    offsets of the columns / rows, ``inverse`` maps the radius to θ. Returns ((H, W, 3) float32, (H, W) bool)."""
+    offsets of the columns / rows, ``inverse`` maps the radius to θ. Returns ((H, W, 3) float32, (H, W) bool).
+
+    Float32 fast path for lookup tables: validity is decided in float64 exactly as ``unproject`` does; θ comes
+    from the certified Hermite table evaluated in float32 (cells next to the fold: the float64 bracketed
+    solver), so the rays match ``unproject`` to float32 rounding."""
     h, w = b.size, a.size
-    r = np.sqrt(np.add.outer(b * b, a * a))
-    th, valid = inverse(r.reshape(-1), polish=False)
-    th32 = th.astype(np.float32).reshape(h, w)
-    valid = valid.reshape(h, w)
-    r32 = r.astype(np.float32)
+    r64 = np.sqrt(np.add.outer(b * b, a * a))
+    valid = r64 <= inverse.f_max
+    n1 = inverse.n - 1
+    r32 = r64.astype(np.float32)
+    s = r32 * np.float32(n1 / inverse.f_max) if inverse.f_max > 0 else np.zeros_like(r32)
+    np.minimum(s, np.float32(n1), out=s)
+    j = s.astype(np.int32)
+    np.minimum(j, n1 - 1, out=j)
+    s -= j
+    cj = np.take(inverse.coef32, j, axis=0)
+    th = cj[..., 3] * s
+    th += cj[..., 2]
+    th *= s
+    th += cj[..., 1]
+    th *= s
+    th += cj[..., 0]
+    hard = j >= inverse.first_bad  # uncertified cells sit next to the fold: send the whole tail to the solver
+    hard &= valid
+    if hard.any():
+        th[hard] = inverse(r64[hard])[0].astype(np.float32)
     rays = np.empty((h, w, 3), dtype=np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.sin(th32)
-        np.divide(s, r32, out=s, where=r32 > 0)
-        s[r32 <= 0] = 1.0
-        np.multiply(a.astype(np.float32)[None, :], s, out=rays[..., 0])
-        np.multiply(b.astype(np.float32)[:, None], s, out=rays[..., 1])
-        np.cos(th32, out=rays[..., 2])
-    rays[~valid] = np.nan
+        sn = np.sin(th)
+        pos = r32 > 0
+        np.divide(sn, r32, out=sn, where=pos)
+        sn[~pos] = 1.0
+        np.multiply(a.astype(np.float32)[None, :], sn, out=rays[..., 0])
+        np.multiply(b.astype(np.float32)[:, None], sn, out=rays[..., 1])
+        np.cos(th, out=rays[..., 2])
+    if not valid.all():
+        rays[~valid] = np.nan
     return rays, valid
 
 
