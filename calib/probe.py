@@ -535,18 +535,33 @@ def kb_theta_d(theta: np.ndarray, k: Sequence[float]) -> np.ndarray:
     return t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
 
 
+_FOLD_GRID = np.linspace(0.0, math.pi, 1025)
+
+
 def kb_theta_fold(k: Sequence[float], theta_max: float = math.pi) -> float:
-    """θ* = the first θ > 0 where dθ_d/dθ = 0 (the KB fold), or ``theta_max`` if there is none below it."""
+    """θ* = the first θ > 0 where dθ_d/dθ = 0 (the KB fold), or ``theta_max`` if there is none below it.
+
+    Found by the first sign change of dθ_d/dθ on a 1025-point grid over [0, π] and 60 bisection steps (no
+    LAPACK call, so no thread start-up jitter on a busy device)."""
     k1, k2, k3, k4 = (float(x) for x in k)
-    # dθ_d/dθ = 1 + 3k1 u + 5k2 u² + 7k3 u³ + 9k4 u⁴ with u = θ²
-    coeffs = np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0])
-    nz = np.flatnonzero(coeffs != 0)
-    coeffs = coeffs[nz[0]:]
-    roots = np.roots(coeffs) if len(coeffs) > 1 else np.array([])
-    u = [r.real for r in roots if abs(r.imag) <= 1e-9 * max(1.0, abs(r)) and r.real > 0]
-    if not u:
+
+    def deriv(t: np.ndarray | float) -> np.ndarray | float:
+        u = t * t
+        return 1.0 + u * (3 * k1 + u * (5 * k2 + u * (7 * k3 + u * 9 * k4)))
+
+    d = deriv(_FOLD_GRID)
+    neg = np.flatnonzero(d <= 0.0)
+    if neg.size == 0:
         return float(theta_max)
-    return float(min(math.sqrt(min(u)), theta_max))
+    j = int(neg[0])
+    lo, hi = float(_FOLD_GRID[j - 1]), float(_FOLD_GRID[j])
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if deriv(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return float(min(0.5 * (lo + hi), theta_max))
 
 
 def edge_theta_focal(k: Sequence[float], width: int, height: int, theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG,
