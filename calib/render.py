@@ -704,6 +704,31 @@ def _cast(scene: Scene, o: np.ndarray, dT: np.ndarray, tlimit: np.ndarray | None
     bc, br = _bounding_spheres(scene)
     oc = bc - o[None, :]                                    # (n_obj,3)
     dist = np.sqrt(np.einsum("ij,ij->i", oc, oc))
+    rr = br * 1.01 + 1e-6                                   # inflated: the float32 cull below stays conservative
+    cc = dist * dist - rr * rr
+    # a ray (unit d) can only hit object j if b = oc.d > sqrt(cc) (it passes within rr of the centre, ahead)
+    B = oc.astype(np.float32) @ dT.astype(np.float32)       # (n_obj,N) culling only
+    thr = np.sqrt(np.maximum(cc, 0.0)).astype(np.float32)
+    for j in np.argsort(dist, kind="stable"):               # near objects first: more rays end early
+        if cc[j] < 0:                                       # origin inside the bounding sphere
+            cand = np.arange(N)
+        else:
+            cand = np.nonzero(B[j] > thr[j])[0]
+            if cand.size == 0:
+                continue
+        cand = cand[best[cand] > dist[j] - rr[j]]
+        if cand.size == 0:
+            continue
+        t = _hit_object(scene, int(j), o, dT[0, cand], dT[1, cand], dT[2, cand])
+        upd = t < best[cand]
+        if upd.any():
+            sel = cand[upd]
+            best[sel] = t[upd]
+            obj[sel] = j
+    return best, obj
+    bc, br = _bounding_spheres(scene)
+    oc = bc - o[None, :]                                    # (n_obj,3)
+    dist = np.sqrt(np.einsum("ij,ij->i", oc, oc))
     rr = br * 1.01 + 1e-6
     B = oc @ dT                                             # (n_obj,N) culling only (inflated, so exact enough)
     cc = dist * dist - rr * rr
@@ -726,19 +751,22 @@ def _cast(scene: Scene, o: np.ndarray, dT: np.ndarray, tlimit: np.ndarray | None
 
 def _intersect_room(scene: Scene, o: np.ndarray, dT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exit distance from the room (origin ``o`` (3,) inside) along ``dT`` (3,N), and the face index 0..5."""
-    ts = []
+    ts, ps = [], []
     with np.errstate(divide="ignore", invalid="ignore"):
         for a in range(3):
             da = dT[a]
-            num = np.where(da > 0, scene.size[a] - o[a], -o[a])
-            t = num / da
-            t[~(t > 0)] = np.inf                            # d == 0 (and NaN) never reach that wall
+            pos = da > 0
+            # origin strictly inside: num and d share their sign, so t > 0; d == +0 gives -inf -> abs -> inf
+            t = np.abs((pos * scene.size[a] - o[a]) / da)
             ts.append(t)
+            ps.append(pos)
     t0, t1, t2 = ts
     t12 = np.minimum(t1, t2)
     tr = np.minimum(t0, t12)
-    ax = np.where(t0 <= t12, 0, np.where(t1 <= t2, 1, 2))
-    pos = np.take_along_axis(dT, ax[None, :], axis=0)[0] > 0
+    first = t0 <= t12
+    second = t1 <= t2
+    ax = np.where(first, 0, np.where(second, 1, 2))
+    pos = np.where(first, ps[0], np.where(second, ps[1], ps[2]))
     return tr, 2 * ax + pos
 
 
