@@ -516,9 +516,9 @@ class KannalaBrandt(CameraModel):
         n = np.sqrt(r * r + z * z)
         th = np.arctan2(r, z)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            small = r <= 1e-8 * np.abs(z)
-            # θ_d / r = θ_d/θ · θ/r ; near the axis θ/r → 1/z
-            th_over_r = np.where(small, 1.0 / np.abs(z), th / r)
+            small = (r <= 1e-8 * z) & (z > 0)
+            # θ_d / r = θ_d/θ · θ/r ; near the +z axis θ/r → 1/z (behind the camera θ/r is large: no shortcut)
+            th_over_r = np.where(small, 1.0 / z, th / r)
             s = self._poly(th * th) * th_over_r
             u = self.fx * (x * s) + self.cx
             v = self.fy * (y * s) + self.cy
@@ -843,9 +843,9 @@ class WoodScapePoly(CameraModel):
         th = np.arctan2(chi, z)
         r = self.rho(th)
         with np.errstate(invalid="ignore", divide="ignore"):
-            small = chi <= 1e-8 * np.abs(z)
-            s = np.where(small, (r / np.where(th > 0, th, 1.0)) / np.abs(z), r / chi)
-            s = np.where(chi == 0, 0.0, s)
+            small = (chi <= 1e-8 * z) & (z > 0)
+            s = np.where(small, (r / np.where(th > 0, th, 1.0)) / z, r / chi)
+            s = np.where((chi == 0) & (z > 0), 0.0, s)
             u = x * s + self.cx
             v = y * s * self.aspect_ratio + self.cy
         n = np.sqrt(chi * chi + z * z)

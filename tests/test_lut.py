@@ -221,3 +221,41 @@ def test_save_is_atomic_on_failure(tmp_path, tumvi_lut: Lut, monkeypatch) -> Non
         build_lut(Pinhole(10.0, 10.0, 4.5, 4.5), 10, 10).save(p)
     assert p.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["lut.npz"]
+
+
+def test_dex_camera_lut_cli(tmp_path, capsys) -> None:
+    from calib.cli import main
+
+    cam = KannalaBrandt(**TUMVI)
+    p = tmp_path / "camera.json"
+    p.write_text(json.dumps({"dex_camera_version": 1, "width": 512, "height": 512, "camera": cam.to_dict()}))
+    out = tmp_path / "lut.npz"
+    assert main(["lut", str(p), "--json", "--out", str(out)]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["model"] == "kannala_brandt" and (s["width"], s["height"]) == (512, 512)
+    assert s["valid_fraction"] == 1.0 and s["past_90deg_fraction"] > 0
+    assert s["theta_max_deg"] > 90 and s["theta_star_deg"] == pytest.approx(180.0)
+    assert s["image_circle_radius_px"] == pytest.approx(cam.image_circle_radius_px)
+    assert load_lut(out).camera == cam
+    assert main(["lut", str(p)]) == 0
+    text = capsys.readouterr().out
+    assert "theta*" in text and "512x512" in text
+    assert main(["lut", str(p), "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+    # user mistakes: one line on stderr, exit 2
+    assert main(["lut", str(tmp_path / "missing.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "missing.json" in err and err.count("\n") == 1
+    assert main(["lut", str(p), "--out", str(tmp_path / "no" / "dir" / "x.npz")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_calib_geometry_imports_no_torch() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys, calib, calib.cameras, calib.lut, calib.warp, calib.cli; calib.KannalaBrandt; "
+            "bad = [m for m in ('torch', 'transformers', 'onnx') if m in sys.modules]; print(bad); "
+            "sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
