@@ -2,6 +2,7 @@
 
     dex-calib fit BUNDLE (--images DIR | --synthetic N) [--samples N] [--heldout F] [--seed S] [--ckpt EXT]
     dex-calib decode BUNDLE IMAGE... [--json] [--write-camera cam.json] [--fx FX --fy FY --cx CX --cy CY]
+    dex-calib import BUNDLE --ckpt EXT     (a probe W_D, W_L carried by the Extender checkpoint)
 """
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dex-calib",
         description="Fit a bundle's calibration probe (Kannala-Brandt distortion from the Extender affinities, "
                     "paper section 5 'DEX Decoding') and decode cameras from images.")
-    sub = p.add_subparsers(dest="cmd", metavar="{fit,decode}")
+    sub = p.add_subparsers(dest="cmd", metavar="{fit,decode,import}")
     sub.required = True
 
     def common(sp: argparse.ArgumentParser) -> None:
@@ -104,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--save-samples", metavar="NPZ", default=None,
                    help="also save the samples (affinities, k, ...) to this .npz")
     f.add_argument("--table-format", choices=["text", "markdown"], default="text", help="table style")
+    f.add_argument("--save-wd", metavar="NPZ", default=None,
+                   help="also save W_D (D,4), W_L (L,), layers to this .npz (to put the probe into a checkpoint)")
 
     d = sub.add_parser("decode", help="decode k1..k4 (and the camera they imply) from images",
                        description="Decode Kannala-Brandt distortion from images with the bundle's probe.",
@@ -118,14 +121,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="edge-theta rule for --intrinsics center (default: the bundle's, else 45)")
     d.add_argument("--write-camera", metavar="JSON", default=None, help="write the camera as camera.json")
     d.add_argument("--per-frame", action="store_true", help="also print k decoded from each image")
+    im = sub.add_parser("import", help="write the probe a checkpoint carries (probe.W_D, probe.W_L) into the bundle",
+                        description="alpha = E W_D from the checkpoint's Extenders and probe, written into the "
+                                    "bundle (probe.npz + manifest entry + hash, atomically).")
+    im.add_argument("bundle", help="bundle directory")
+    im.add_argument("--ckpt", required=True, metavar="EXT", help="Extender checkpoint (.safetensors / .npz)")
+    im.add_argument("--theta-edge", type=float, default=45.0, metavar="DEG",
+                    help="edge-theta convention the probe was fitted with (recorded for decoding; default 45)")
+    im.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    im.add_argument("--quiet", "-q", action="store_true", help="only the result")
     return p
 
 
 # ------------------------------------------------------------------------------------------------------------
-def _session(args: argparse.Namespace):
+def _session(args: argparse.Namespace, auto_decode: bool = True):
     from runtime.session import Session
 
-    return Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads)
+    s = Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads)
+    cal = getattr(s, "_calibrator", None)
+    if cal is not None and not auto_decode:
+        cal.auto = False  # fitting: never decode a camera from an older probe
+    return s
 
 
 def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
@@ -155,7 +171,7 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
         img_desc = f"{n_img} built-in renders (calib.render, seed {args.seed})"
     if n < 2:
         raise DexError(f"--samples: expected at least 2, got {n}")
-    s = _session(args)
+    s = _session(args, auto_decode=False)
     samples = collect_samples(s, images, n, seed=args.seed, size=args.size, theta_edge_deg=args.theta_edge,
                               progress=_progress(args.quiet or args.json, "samples"))
     t_collect = time.perf_counter() - t0
@@ -185,6 +201,8 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
     if not args.no_write:
         written = write_probe_to_bundle(args.bundle, res.probe,
                                         {"intrinsics": samples.convention, "fit": fit_info})
+    if args.save_wd:
+        np.savez(args.save_wd, W_D=res.W_D, W_L=res.W_L, layers=np.asarray(ext.layers))
     if args.save_samples:
         np.savez(args.save_samples, affinities=samples.affinities, k=samples.k, theta_star=samples.theta_star,
                  focal=samples.focal, image_index=samples.image_index, train=tr, heldout=te)
@@ -218,7 +236,7 @@ def _policy(args: argparse.Namespace, manifest_raw: dict):
 def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
     from runtime.calibration import bundle_probe, decode_camera, read_image_rgb
 
-    s = _session(args)
+    s = _session(args, auto_decode=False)
     probe = bundle_probe(args.bundle, s.manifest)
     if probe is None:
         raise DexError(f"{args.bundle}: the bundle has no probe; fit one first with `dex-calib fit {args.bundle} "
@@ -255,6 +273,20 @@ def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def cmd_import(args: argparse.Namespace) -> dict[str, Any]:
+    from runtime.calibration import probe_from_checkpoint, utc_now, write_probe_to_bundle
+
+    probe = probe_from_checkpoint(args.bundle, args.ckpt)
+    conv = {"rule": "edge_theta", "theta_edge_deg": float(args.theta_edge), "fold_margin": 0.95,
+            "principal_point": "center", "square_pixels": True,
+            "definition": "f * theta_d(min(theta_edge, fold_margin * theta_star)) = min(w, h) / 2"}
+    name = write_probe_to_bundle(args.bundle, probe, {"intrinsics": conv,
+                                                      "fit": {"source": f"checkpoint {args.ckpt}",
+                                                              "created_utc": utc_now()}})
+    return {"command": "import", "bundle": str(args.bundle), "probe_file": name, "layers": probe.layers.tolist(),
+            "W_L": probe.W_L.tolist()}
+
+
 def _print_fit(r: dict) -> None:
     print(r["table"])
     print()
@@ -284,14 +316,17 @@ def _print_decode(r: dict) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        r = cmd_fit(args) if args.cmd == "fit" else cmd_decode(args)
+        r = {"fit": cmd_fit, "decode": cmd_decode, "import": cmd_import}[args.cmd](args)
     except DexError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(r, indent=2, default=float))
     else:
-        (_print_fit if args.cmd == "fit" else _print_decode)(r)
+        if args.cmd == "import":
+            print(f"probe imported from {args.ckpt}: {r['bundle']}/{r['probe_file']} (layers {r['layers']})")
+        else:
+            (_print_fit if args.cmd == "fit" else _print_decode)(r)
     return 0
 
 

@@ -211,6 +211,32 @@ def read_extenders(bundle_dir: str | os.PathLike, manifest: Manifest | None = No
     return ExtenderSource(E=pad_extenders(E_list), layers=layers, source=source, dims=dims)
 
 
+def probe_from_checkpoint(bundle_dir: str | os.PathLike, ckpt: str | os.PathLike,
+                          manifest: Manifest | None = None) -> Probe:
+    """The bundle probe from a checkpoint that carries ``probe.W_D`` (D,4) and ``probe.W_L`` (L,) beside its
+    Extenders: ``alpha(l) = E(l) W_D`` (layers with a smaller D use the first D_l rows of W_D)."""
+    p = Path(ckpt)
+    src = read_extenders(bundle_dir, manifest, ckpt=p)
+    if p.suffix.lower() == ".safetensors":
+        tensors, _ = read_safetensors(p)
+    else:
+        with np.load(p, allow_pickle=False) as z:
+            tensors = {k: np.asarray(z[k]) for k in z.files}
+    if "probe.W_D" not in tensors or "probe.W_L" not in tensors:
+        raise ProbeError(f"{p}: the checkpoint carries no probe (keys probe.W_D and probe.W_L); fit one with "
+                         "`dex-calib fit`")
+    W_D = np.asarray(tensors["probe.W_D"], dtype=np.float64)
+    W_L = np.asarray(tensors["probe.W_L"], dtype=np.float64)
+    Dmax = src.E.shape[2]
+    if W_D.ndim != 2 or W_D.shape[1] != 4 or W_D.shape[0] not in (Dmax, *src.dims):
+        raise ProbeError(f"{p}: probe.W_D has shape {W_D.shape}, expected (D, 4) with D = {Dmax}")
+    if W_D.shape[0] < Dmax:
+        W_D = np.concatenate([W_D, np.zeros((Dmax - W_D.shape[0], 4))], axis=0)
+    if W_L.shape != (len(src.layers),):
+        raise ProbeError(f"{p}: probe.W_L has shape {W_L.shape}, expected ({len(src.layers)},) (one per layer)")
+    return Probe(np.einsum("lmd,dc->lmc", src.E, W_D), W_L, np.asarray(src.layers))
+
+
 # ------------------------------------------------------------------------------------------------------------
 # Images and fitting samples
 # ------------------------------------------------------------------------------------------------------------

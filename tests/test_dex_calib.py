@@ -229,7 +229,8 @@ def test_corrupt_probe_in_bundle_fails_closed(bundle):
 
 def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_path):
     rc = calib_main(["fit", str(fitted), "--synthetic", "24", "--ckpt", str(ext_ckpt), "--json", "--quiet",
-                     "--seed", "3", "--heldout", "0.25", "--save-samples", str(tmp_path / "s.npz")])
+                     "--seed", "3", "--heldout", "0.25", "--save-samples", str(tmp_path / "s.npz"),
+                     "--save-wd", str(tmp_path / "wd.npz")])
     out = capsys.readouterr()
     assert rc == 0, out.err
     r = json.loads(out.out)
@@ -242,6 +243,10 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
     assert m.probe["intrinsics"]["rule"] == "edge_theta"
     assert set(m.probe["fit"]["metrics"]) == {"train", "heldout", "mean_k_baseline"}
     probe = load_probe(fitted / "probe.npz", layers=[0, 1, 2], num_extenders=M)
+    wd = np.load(tmp_path / "wd.npz")  # alpha = E W_D with the checkpoint's E
+    E = np.load(ext_ckpt)["E"]
+    np.testing.assert_allclose(probe.alpha, np.einsum("lmd,dc->lmc", E, wd["W_D"]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(probe.W_L, wd["W_L"])
     # the stored samples reproduce the train metrics
     s = np.load(tmp_path / "s.npz")
     tr = s["train"]
@@ -333,6 +338,33 @@ def test_cli_decode_json_and_camera_file(fitted, ext_ckpt, tmp_path, capsys):
     cv2.imwrite(str(big), np.zeros((H + 2, W, 3), np.uint8))
     assert calib_main(["decode", str(fitted), imgs[0], str(big), "-q"]) == 2
     assert "differs from the first image" in capsys.readouterr().err
+
+
+def test_real_export_checkpoint_and_import(bundle, tmp_path, capsys):
+    """A checkpoint written by export.checkpoint (torch side) is read torch-free; its probe is imported."""
+    torch = pytest.importorskip("torch")
+    from export.checkpoint import ExtenderProbe, save_extenders
+    from export.extender import ExtenderStack
+
+    stack = ExtenderStack.create({i: D for i in range(L)}, layers=list(range(L)), M=M, d=4, seed=3)
+    W_D = torch.randn(D, 4, generator=torch.Generator().manual_seed(0))
+    W_L = torch.tensor([0.2, 0.5, 0.3])
+    pr = ExtenderProbe(W_D, W_L)
+    ck = save_extenders(tmp_path / "ext.safetensors", stack, probe=pr)
+    src = read_extenders(bundle, ckpt=ck)
+    np.testing.assert_allclose(src.E, np.stack([stack[i].E.detach().double().numpy() for i in range(L)]),
+                               rtol=1e-7)
+    assert calib_main(["import", str(bundle), "--ckpt", str(ck), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["probe_file"] == "probe.npz"
+    got = bundle_probe(bundle)
+    want = pr.to_npz_arrays(stack)
+    np.testing.assert_allclose(got.alpha, want["alpha"], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(got.W_L, want["W_L"], rtol=1e-7)
+    assert read_manifest(bundle).probe["intrinsics"]["rule"] == "edge_theta"
+    bare = save_extenders(tmp_path / "bare.safetensors", stack)
+    assert calib_main(["import", str(bundle), "--ckpt", str(bare), "-q"]) == 2
+    assert "carries no probe" in capsys.readouterr().err
 
 
 def test_cli_errors(bundle, ext_ckpt, tmp_path, capsys):
