@@ -1091,12 +1091,25 @@ def render_rays(scene: Scene, rays_cam: np.ndarray, pose: Pose, pix_angle: np.nd
     return t, rgb[:, :3].copy(), np.ascontiguousarray(nrm.T), sid
 
 
+_TONE_MAX = 4.0
+_TONE_N = 1 << 16
+
+
+def _tone_lut() -> np.ndarray:
+    x = np.arange(_TONE_N, dtype=np.float64) * (_TONE_MAX / (_TONE_N - 1))
+    y = np.clip(x / (1.0 + 0.15 * x) * 1.15, 0.0, 1.0) ** (1.0 / 2.2)    # soft shoulder, display gamma
+    return np.round(y * 255.0).astype(np.uint8)
+
+
+_TONE_LUT = _tone_lut()
+
+
 def _to_srgb8(lin: np.ndarray) -> np.ndarray:
-    """Linear radiance (...,C) float32 -> uint8 sRGB-ish with a soft shoulder."""
-    x = lin / (np.float32(1.0) + np.float32(0.15) * lin) * np.float32(1.15)
-    np.clip(x, 0.0, 1.0, out=x)
-    x = x ** np.float32(1.0 / 2.2)
-    return (x * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
+    """Linear radiance (N,C) float32 -> (N,3) uint8 display values (soft shoulder + gamma 2.2, via a table)."""
+    x = np.ascontiguousarray(lin[:, :3])
+    x *= np.float32((_TONE_N - 1) / _TONE_MAX)
+    np.clip(x, 0.0, np.float32(_TONE_N - 1), out=x)
+    return _TONE_LUT[x.astype(np.int32)]          # truncation = floor for x >= 0: table steps of 6e-5
 
 
 def render(scene: Scene, camera: Any, width: int, height: int, pose: Pose | None = None,
@@ -1123,7 +1136,7 @@ def render(scene: Scene, camera: Any, width: int, height: int, pose: Pose | None
         z = np.where(rc[2] > 0, t * rc[2], np.nan).astype(np.float32)
     Rm = pose.R
     nc = np.stack([Rm[0, a] * nw[0] + Rm[1, a] * nw[1] + Rm[2, a] * nw[2] for a in range(3)], axis=1)
-    rgb = _to_srgb8(lin)[:, :3]
+    rgb = _to_srgb8(lin)
     if all_valid:
         rng_full, z_full, rgb_full = t.astype(np.float32), z, np.ascontiguousarray(rgb)
         nrm_full, sid_full, hit = nc.astype(np.float32), sid.astype(np.int16), np.ones(n, dtype=bool)
