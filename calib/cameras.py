@@ -608,6 +608,14 @@ class MEI(CameraModel):
         """Largest undistorted ρ² with a ray: 1/(ξ²−1) for ξ > 1, else ∞."""
         return 1.0 / (self.xi * self.xi - 1.0) if self.xi > 1 else math.inf
 
+    @cached_property
+    def _radial_inverse(self) -> _MonotoneInverse:
+        k1, k2 = self.k1, self.k2
+        bound = 2.0 * math.sqrt(self.rho2_max) if math.isfinite(self.rho2_max) else 4.0
+        fold = _first_positive_root(np.array([1.0, 0.0, 3 * k1, 0.0, 5 * k2]), bound)
+        return _MonotoneInverse(lambda r: r * (1.0 + r * r * (k1 + k2 * r * r)),
+                                lambda r: 1.0 + r * r * (3 * k1 + 5 * k2 * r * r), fold, n=2049)
+
     def _distort(self, xu: np.ndarray, yu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p1, p2 = self._p
         r2 = xu * xu + yu * yu
@@ -644,7 +652,13 @@ class MEI(CameraModel):
         ydf = np.broadcast_to(yd, shape).reshape(-1)
         xo, yo = xdf.copy(), ydf.copy()
         act = np.flatnonzero(np.isfinite(xdf) & np.isfinite(ydf))
-        x, y, tx, ty = xo[act], yo[act], xdf[act], ydf[act]
+        tx, ty = xdf[act], ydf[act]
+        # initial guess: the exact inverse of the radial part (bracketed table solver), then 2-D Newton
+        rd = np.hypot(tx, ty)
+        r0, ok0 = self._radial_inverse(rd, polish=False)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(ok0 & (rd > 0), r0 / rd, 1.0)
+        x, y = tx * scale, ty * scale
         for _ in range(60):
             if act.size == 0:
                 break
