@@ -1,0 +1,137 @@
+"""``dex-train``: train Distortion Extenders self-supervised from perspective images (paper §3)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from calib.errors import DexError
+
+EPILOG = """\
+examples:
+  dex-train --backbone tiny --images builtin:256 --size 112x112 --steps 300 --batch 8 --out ext.pt
+  dex-train --backbone depthanything --variant v2-small --weights ./Depth-Anything-V2-Small-hf \\
+            --images ./photos --fov-deg 70 --out da2s_ext.pt --ckpt-every 200
+  dex-train ... --out da2s_ext.pt --resume                 # continue from da2s_ext.pt + da2s_ext.pt.state
+  torchrun --nproc-per-node 4 -m train.cli ...             # DDP: same arguments, --batch is the global batch
+
+what it does:
+  every perspective image I is warped to a synthetic Kannala-Brandt fisheye image T(I), k drawn per sample
+  from the paper's ranges (k1,k2,k3 in [-1.3,-0.005], k4 in [-0.5,0]); the fisheye focal makes the perspective
+  field of view fill the image circle. The frozen backbone's range on I (z times the pinhole ray norm) supervises
+  the Extender-augmented backbone on T(I), warped back with T^-1: loss log(|R - T^-1 R_f| + 1) over valid
+  pixels (--objective feature: the same on the last block's image embeddings). Only the Extenders train.
+
+files:
+  --out ext.pt           Extender checkpoint (export.checkpoint format; training metadata inside)
+  --out ext.pt.state     optimizer state, step and batching for --resume (weights-only torch file)
+
+batching: --batch is the optimisation batch (paper: 32). When the activations of a full batch would not fit
+  in free memory (estimated from one image, or an out-of-memory error), the batch runs in micro-batches of
+  batch/2, batch/4, ... with accumulated gradients; the log says so.
+exit codes: 0 ok, 2 bad input (message names the argument), 3 internal error, 130 interrupted (checkpoint written).
+"""
+
+
+def _size(s: str) -> tuple[int, int]:
+    try:
+        h, w = s.lower().split("x")
+        return int(h), int(w)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 112x112, got {s!r}") from None
+
+
+def _layers(s: str) -> list[int]:
+    try:
+        out: list[int] = []
+        for part in s.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "-" in part:
+                a, b = part.split("-", 1)
+                out.extend(range(int(a), int(b) + 1))
+            else:
+                out.append(int(part))
+        return sorted(set(out))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected block indices such as 0,2,4 or 0-11, got {s!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dex-train", description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("model")
+    g.add_argument("--backbone", required=True, help="backbone family (tiny, tiny-cnn, depthanything, midas, "
+                                                     "unidepthv2)")
+    g.add_argument("--variant", help="variant of the family (e.g. vit, cnn, v2-small, vits14)")
+    g.add_argument("--weights", help="backbone weights: local directory/file, or a hub id (needs network)")
+    g.add_argument("--layers", type=_layers, help="blocks that get Extenders, e.g. 0,2,4 or 0-11 (default: all)")
+    g.add_argument("--num-extenders", "-M", type=int, default=12, help="Extenders per block M (default 12)")
+    g.add_argument("--rank", "-d", type=int, default=20, help="rank d of W = W1^T W2 (default 20)")
+    g = p.add_argument_group("data")
+    g.add_argument("--images", required=True, help="folder of perspective images, or 'builtin[:N]' for N "
+                                                   "procedural images (default N 512)")
+    g.add_argument("--camera", help="calibration file of the images (pinhole; read with calib.io.read_camera)")
+    g.add_argument("--fov-deg", type=float, default=60.0, help="assumed horizontal field of view of the images "
+                                                               "when no --camera is given (default 60)")
+    g.add_argument("--size", type=_size, help="training size HxW (default: the backbone's default size)")
+    g.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    g = p.add_argument_group("optimisation")
+    g.add_argument("--objective", choices=("range", "feature"), default="range",
+                   help="range: loss on the output range (depth models, default); feature: on the last "
+                        "image embeddings (segmentation models)")
+    g.add_argument("--steps", type=int, help="optimizer steps (overrides --epochs)")
+    g.add_argument("--epochs", type=float, help="epochs over the images (default 8 when --steps is not given)")
+    g.add_argument("--batch", type=int, default=32, help="batch size (default 32; global under torchrun)")
+    g.add_argument("--micro-batch", type=int, help="images per forward (default: automatic from free memory)")
+    g.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    g.add_argument("--seed", type=int, default=0, help="seed of Extender init, data order and fisheye cameras")
+    g.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
+    g = p.add_argument_group("checkpoints and output")
+    g.add_argument("--out", required=True, help="Extender checkpoint to write (.pt or .safetensors)")
+    g.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps (0: only at the end)")
+    g.add_argument("--resume", action="store_true", help="continue from --out and --out.state")
+    g.add_argument("--json", action="store_true", help="print the run summary as JSON on stdout")
+    g.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from train.trainer import TrainConfig, train
+
+    if args.micro_batch is not None and args.micro_batch <= 0:
+        print(f"error: --micro-batch {args.micro_batch}: expected a positive integer", file=sys.stderr)
+        return 2
+    if args.ckpt_every < 0:
+        print(f"error: --ckpt-every {args.ckpt_every}: expected >= 0", file=sys.stderr)
+        return 2
+    cfg = TrainConfig(backbone=args.backbone, variant=args.variant, weights=args.weights, images=args.images,
+                      out=args.out, layers=args.layers, num_extenders=args.num_extenders, rank=args.rank,
+                      steps=args.steps, epochs=args.epochs, batch=args.batch, micro_batch=args.micro_batch,
+                      lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size,
+                      objective=args.objective, ckpt_every=args.ckpt_every, resume=args.resume,
+                      workers=args.workers, device=args.device, quiet=args.quiet)
+    try:
+        res = train(cfg)
+    except DexError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; a checkpoint was written, continue with --resume", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - last resort: one line, exit 3
+        print(f"error: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 3
+    if args.json:
+        print(res.to_json())
+    elif not args.quiet:
+        loss = "n/a" if res.final_loss is None else f"{res.final_loss:.4f}"
+        ips = "n/a" if res.images_per_s is None else f"{res.images_per_s:.1f}"
+        print(f"dex-train: {res.steps} steps, final loss {loss}, {ips} images/s -> {res.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":  # torchrun -m train.cli
+    sys.exit(main())

@@ -1,0 +1,564 @@
+"""Self-supervised Extender training (paper §3): the loop, memory-aware batching, checkpoints, resume, DDP.
+
+Everything a step does is a function of (seed, step): the samples of step ``s`` are the positions
+``[s·B, (s+1)·B)`` of a seeded epoch stream (:class:`train.data.EpochSampler`), and each sample's fisheye
+camera is drawn from ``(seed, epoch, index)``. A checkpoint holds the Extenders (``export.checkpoint`` format) and,
+beside it in ``<out>.state``, the optimizer state, the step and the batching, so ``resume=True`` continues
+bit-exactly (same tensors as an uninterrupted run on the same machine and thread count).
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised from the environment, each rank takes
+its share of every global batch (DistributedSampler order), the Extender branch is wrapped in
+``DistributedDataParallel`` (it registers only the Extender parameters), and rank 0 writes the files.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from calib.errors import DexError
+from train.data import EpochSampler, PerspectiveDataset, collate, k_ranges
+from train.objective import ConsistencyObjective, FisheyeBranch
+
+STATE_SUFFIX = ".state"
+STATE_FORMAT = "dex-train-state"
+STATE_VERSION = 1
+
+
+class TrainError(DexError, ValueError):
+    """Training cannot run as asked (bad option, incompatible resume state, no memory even for one image)."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run (saved in the state file and the checkpoint metadata).
+
+    batch is the global batch (split over DDP ranks); micro_batch (None = automatic) is how many images go
+    through the backbone at once on a rank; gradients are accumulated to the full batch.
+    steps wins over epochs; with neither, 8 epochs (the paper).
+    """
+
+    backbone: str
+    images: str
+    out: str
+    variant: str | None = None
+    weights: str | None = None
+    backbone_kwargs: dict = field(default_factory=dict)
+    layers: list[int] | None = None
+    num_extenders: int = 12
+    rank: int = 20
+    steps: int | None = None
+    epochs: float | None = None
+    batch: int = 32
+    micro_batch: int | None = None
+    lr: float = 1e-3
+    seed: int = 0
+    fov_deg: float = 60.0
+    camera: str | None = None
+    size: tuple[int, int] | None = None          # (H, W); None: the backbone's default size
+    objective: str = "range"
+    ckpt_every: int = 500
+    resume: bool = False
+    workers: int = 0
+    device: str = "auto"
+    memory_fraction: float = 0.6
+    quiet: bool = False
+    init_zero_E: bool = False
+
+
+@dataclass
+class TrainResult:
+    """Summary of a run (the ``--json`` output)."""
+
+    out: str
+    state: str
+    steps: int
+    start_step: int
+    epochs: float
+    images_seen: int
+    final_loss: float | None
+    mean_loss_last: float | None
+    images_per_s: float | None
+    batch: int
+    micro_batch: int
+    world_size: int
+    device: str
+    seconds: float
+    layers: list[int]
+    num_extenders: int
+    rank: int
+    objective: str
+    k_ranges: list[list[float]]
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# distributed helpers
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass
+class DistInfo:
+    world_size: int = 1
+    rank: int = 0
+    local_rank: int = 0
+    initialized_here: bool = False
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> DistInfo:
+    """Initialise torch.distributed from torchrun's environment when WORLD_SIZE > 1 (else a 1-process info)."""
+    ws = int(os.environ.get("WORLD_SIZE", "1"))
+    if ws <= 1:
+        return DistInfo()
+    import torch.distributed as dist
+
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if dist.is_initialized():
+        return DistInfo(dist.get_world_size(), dist.get_rank(), local, False)
+    backend = "nccl" if device.startswith("cuda") and torch.cuda.is_available() else "gloo"
+    if backend == "nccl":
+        torch.cuda.set_device(local)
+    dist.init_process_group(backend=backend)
+    return DistInfo(ws, rank, local, True)
+
+
+def resolve_device(name: str, dist_info: DistInfo) -> torch.device:
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainError("--device cuda: no CUDA device is available (use --device cpu)")
+        return torch.device("cuda", dist_info.local_rank)
+    if name.startswith("cuda:") or name == "cpu":
+        return torch.device(name)
+    raise TrainError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# files
+# ---------------------------------------------------------------------------------------------------------------
+def state_path(out: str | os.PathLike) -> Path:
+    """The side file holding optimizer/step state next to the checkpoint: ``<out>.state``."""
+    return Path(str(out) + STATE_SUFFIX)
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def load_state(path: str | os.PathLike) -> dict:
+    """Read a training state file (weights-only; raises TrainError naming the file)."""
+    p = Path(path)
+    if not p.is_file():
+        raise TrainError(f"--resume: no training state at {p} (it is written next to --out at every checkpoint)")
+    try:
+        st = torch.load(str(p), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any reader failure means a bad file
+        raise TrainError(f"--resume: {p} is not a readable weights-only training state ({e})") from e
+    if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
+        raise TrainError(f"--resume: {p} is not a dex-train state file (format field missing)")
+    if int(st.get("version", -1)) != STATE_VERSION:
+        raise TrainError(f"--resume: {p} has state version {st.get('version')}, this dex-train reads {STATE_VERSION}")
+    return st
+
+
+# fields that must match between the run that wrote a state and the run resuming it
+_RESUME_KEYS = ("backbone", "variant", "weights", "images", "layers", "num_extenders", "rank", "batch", "lr",
+                "seed", "fov_deg", "camera", "size", "objective")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# memory
+# ---------------------------------------------------------------------------------------------------------------
+def is_oom(e: BaseException) -> bool:
+    """True for CUDA OOM and CPU allocator failures."""
+    if isinstance(e, getattr(torch, "OutOfMemoryError", ())):
+        return True
+    msg = str(e).lower()
+    return isinstance(e, (RuntimeError, MemoryError)) and (
+        "out of memory" in msg or "can't allocate memory" in msg or "not enough memory" in msg
+        or isinstance(e, MemoryError))
+
+
+def activation_bytes_per_image(objective: ConsistencyObjective, sample: dict[str, torch.Tensor]) -> int:
+    """Bytes autograd saves for one image's forward (+ the input tensors), measured with saved-tensor hooks."""
+    total = 0
+
+    def pack(t: torch.Tensor):
+        nonlocal total
+        total += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        parts = objective(sample)
+    del parts
+    inputs = sum(v.numel() * v.element_size() for v in sample.values())
+    return int(total * 1.25 + 4 * inputs)
+
+
+def available_bytes(device: torch.device) -> int:
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(free)
+    import psutil
+
+    return int(psutil.virtual_memory().available)
+
+
+def choose_micro_batch(batch: int, per_image: int, available: int, fraction: float) -> int:
+    """Largest of batch, batch/2, batch/4, ... whose activations fit ``fraction`` of the available memory."""
+    mb = max(1, int(batch))
+    budget = max(1, int(available * fraction))
+    while mb > 1 and mb * per_image > budget:
+        mb = max(1, mb // 2)
+    return mb
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the trainer
+# ---------------------------------------------------------------------------------------------------------------
+def frozen_backbone_check(adapter) -> None:
+    """Assert the backbone is frozen: no backbone parameter requires grad."""
+    bad = [n for n, p in adapter.model.named_parameters() if p.requires_grad]
+    if bad:
+        raise AssertionError(f"backbone parameters require grad (must be frozen): {bad[:5]}")
+
+
+def _slice(batch: dict[str, torch.Tensor], a: int, b: int) -> dict[str, torch.Tensor]:
+    return {k: v[a:b] for k, v in batch.items()}
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+class Trainer:
+    """Builds backbone, Extenders, data and optimizer from a :class:`TrainConfig`; :meth:`run` trains.
+
+    Attributes after construction: ``adapter`` (frozen backbone), ``stack`` (ExtenderStack), ``branch``
+    (FisheyeBranch, DDP-wrapped under torchrun), ``objective``, ``optimizer``, ``dataset``, ``step``.
+    ``log`` receives one-line messages (stderr by default, silenced by quiet).
+    """
+
+    def __init__(self, config: TrainConfig, *, adapter=None, log: Callable[[str], None] | None = None) -> None:
+        from export.backbones import create_backbone
+        from export.extender import ExtenderStack
+
+        self.config = c = config
+        if c.objective not in ("range", "feature"):
+            raise TrainError(f"--objective {c.objective!r}: expected 'range' or 'feature'")
+        for name in ("batch", "num_extenders", "rank"):
+            if int(getattr(c, name)) <= 0:
+                raise TrainError(f"--{name.replace('_', '-')} {getattr(c, name)}: expected a positive integer")
+        if c.lr <= 0 or not math.isfinite(c.lr):
+            raise TrainError(f"--lr {c.lr}: expected a positive number")
+        if c.steps is not None and c.steps < 0:
+            raise TrainError(f"--steps {c.steps}: expected >= 0")
+        self.dist = init_distributed(c.device)
+        self.device = resolve_device(c.device, self.dist)
+        self.notes: list[str] = []
+        self._log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+
+        # backbone, frozen
+        self.adapter = adapter if adapter is not None else create_backbone(
+            c.backbone, variant=c.variant, weights=c.weights, **(c.backbone_kwargs or {}))
+        self.adapter.model.requires_grad_(False)
+        self.adapter.model.eval()
+        self.adapter.model.to(self.device)
+        frozen_backbone_check(self.adapter)
+        size = tuple(c.size) if c.size is not None else tuple(self.adapter.default_size)
+        self.adapter.check_size(int(size[0]), int(size[1]))
+        self.size_hw = (int(size[0]), int(size[1]))
+
+        # extenders
+        layers = c.layers if c.layers is not None else self.adapter.default_layers()
+        self.stack = ExtenderStack.for_adapter(self.adapter, layers, M=c.num_extenders, d=c.rank, seed=c.seed,
+                                               zero_E=c.init_zero_E)
+        self.stack.to(self.device)
+        self.stack.set_record_affinity(False)
+        self.branch_base = FisheyeBranch(self.adapter, self.stack, c.objective)
+        if self.dist.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.branch = DDP(self.branch_base, device_ids=ids)
+        else:
+            self.branch = self.branch_base
+        self.objective = ConsistencyObjective(self.branch, c.objective)
+        self.optimizer = torch.optim.Adam(self.stack.parameters(), lr=c.lr)
+
+        # data
+        if c.batch % self.dist.world_size:
+            raise TrainError(f"--batch {c.batch}: must be a multiple of the number of processes "
+                             f"({self.dist.world_size})")
+        self.local_batch = c.batch // self.dist.world_size
+        h, w = self.size_hw
+        self.dataset = PerspectiveDataset(c.images, (w, h), camera=c.camera, fov_deg=c.fov_deg, seed=c.seed)
+        n = len(self.dataset)
+        per_epoch_steps = max(1, math.ceil(n / c.batch))
+        if c.steps is not None:
+            self.total_steps = int(c.steps)
+        else:
+            self.total_steps = int(math.ceil((c.epochs if c.epochs is not None else 8.0) * per_epoch_steps))
+        self.step = 0
+        self.micro_batch: int | None = c.micro_batch
+        self.loss_history: list[float] = []
+
+        if c.resume:
+            self._resume()
+
+    # -- logging -------------------------------------------------------------------------------------------
+    def log(self, msg: str) -> None:
+        self.notes.append(msg)
+        if not self.config.quiet and self.dist.is_main:
+            self._log(f"dex-train: {msg}")
+
+    # -- config for the state file ------------------------------------------------------------------------
+    def _config_record(self) -> dict:
+        c = self.config
+        return {"backbone": c.backbone, "variant": self.adapter.variant, "weights": c.weights, "images": c.images,
+                "layers": list(self.stack.layers), "num_extenders": c.num_extenders, "rank": c.rank,
+                "batch": c.batch, "lr": float(c.lr), "seed": c.seed, "fov_deg": float(c.fov_deg),
+                "camera": c.camera, "size": list(self.size_hw), "objective": c.objective}
+
+    def _resume(self) -> None:
+        sp = state_path(self.config.out)
+        st = load_state(sp)
+        mine = self._config_record()
+        saved = st.get("config", {})
+        for k in _RESUME_KEYS:
+            if k in saved and saved[k] != mine[k]:
+                raise TrainError(f"--resume {sp}: {k} was {saved[k]!r} when the state was written, now {mine[k]!r}")
+        sd = st["stack"]
+        own = self.stack.state_dict()
+        if set(sd) != set(own):
+            raise TrainError(f"--resume {sp}: its Extender tensors {sorted(sd)[:4]}... do not match this stack")
+        with torch.no_grad():
+            for k, v in own.items():
+                if tuple(sd[k].shape) != tuple(v.shape):
+                    raise TrainError(f"--resume {sp}: {k} is {tuple(sd[k].shape)}, expected {tuple(v.shape)}")
+                v.copy_(sd[k].to(v.device))
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.step = int(st["step"])
+        if self.config.micro_batch is None and st.get("micro_batch"):
+            self.micro_batch = int(st["micro_batch"])
+        self.loss_history = [float(x) for x in st.get("loss_history", [])]
+        if "torch_rng" in st:
+            torch.set_rng_state(st["torch_rng"])
+        self.log(f"resumed from {sp} at step {self.step}")
+
+    # -- checkpoints ---------------------------------------------------------------------------------------
+    def training_meta(self, final_loss: float | None) -> dict:
+        c = self.config
+        return {
+            "objective": c.objective, "k_ranges": k_ranges(), "steps": int(self.step),
+            "final_loss": None if final_loss is None else float(final_loss),
+            "loss_history_tail": [float(x) for x in self.loss_history[-20:]],
+            "batch": c.batch, "micro_batch": self.micro_batch, "lr": float(c.lr), "optimizer": "adam",
+            "seed": c.seed, "images": c.images, "num_images": len(self.dataset), "size": list(self.size_hw),
+            "fov_deg": None if c.camera else float(c.fov_deg), "camera": c.camera, "world_size": self.dist.world_size,
+            "images_seen": int(self.step * c.batch), "epochs": float(self.step * c.batch / max(1, len(self.dataset))),
+            "trainer": "dex-train",
+        }
+
+    def save_checkpoint(self, final_loss: float | None) -> None:
+        """Write ``out`` (export.checkpoint format) and ``out.state`` (rank 0 only), then sync ranks."""
+        if self.dist.is_main:
+            from export.checkpoint import ExtenderMeta, save_extenders
+
+            out = Path(self.config.out)
+            cpu_stack = self.stack if self.device.type == "cpu" else copy.deepcopy(self.stack).cpu()
+            state = {
+                "format": STATE_FORMAT, "version": STATE_VERSION, "step": int(self.step),
+                "micro_batch": int(self.micro_batch or 0),
+                "stack": {k: v.detach().cpu().clone() for k, v in self.stack.state_dict().items()},
+                "optimizer": self.optimizer.state_dict(), "config": self._config_record(),
+                "loss_history": [float(x) for x in self.loss_history], "torch_rng": torch.get_rng_state(),
+            }
+            _atomic_torch_save(state, state_path(out))
+            meta = ExtenderMeta.for_adapter(self.adapter, cpu_stack, training=self.training_meta(final_loss))
+            out.parent.mkdir(parents=True, exist_ok=True)
+            save_extenders(out, cpu_stack, meta)
+        if self.dist.world_size > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    # -- one optimisation step -----------------------------------------------------------------------------
+    def _auto_micro_batch(self, sample_batch: dict[str, torch.Tensor]) -> int:
+        one = _slice(sample_batch, 0, 1)
+        per = activation_bytes_per_image(ConsistencyObjective(self.branch_base, self.config.objective), one)
+        self.optimizer.zero_grad(set_to_none=True)
+        avail = available_bytes(self.device)
+        mb = choose_micro_batch(self.local_batch, per, avail, self.config.memory_fraction)
+        if mb < self.local_batch:
+            self.log(f"batch {self.local_batch} needs ~{self.local_batch * per / 2**30:.1f} GiB of activations, "
+                     f"{avail / 2**30:.1f} GiB free: running micro-batches of {mb} and accumulating gradients")
+        return mb
+
+    def train_step(self, batch: dict[str, torch.Tensor]) -> float:
+        """One optimizer step on a (local) batch; returns its mean loss. Halves the micro-batch on OOM."""
+        while True:
+            mb = int(self.micro_batch or self.local_batch)
+            try:
+                return self._step_with(batch, mb)
+            except Exception as e:  # noqa: BLE001 - OOM handling
+                if not is_oom(e):
+                    raise
+                self.optimizer.zero_grad(set_to_none=True)
+                if self.device.type == "cuda":
+                    torch.cuda.empty_cache()
+                if mb <= 1:
+                    raise TrainError(f"out of memory even with one image per forward at {self.size_hw[0]}x"
+                                     f"{self.size_hw[1]} (use a smaller --size)") from e
+                self.micro_batch = max(1, mb // 2)
+                self.log(f"out of memory with micro-batch {mb}: halving to {self.micro_batch}")
+
+    def _step_with(self, batch: dict[str, torch.Tensor], mb: int) -> float:
+        self.optimizer.zero_grad(set_to_none=True)
+        count = self.objective.valid_count(batch).clamp(min=1.0)
+        B = next(iter(batch.values())).shape[0]
+        total = torch.zeros((), device=self.device)
+        chunks = [(a, min(B, a + mb)) for a in range(0, B, mb)]
+        for j, (a, b) in enumerate(chunks):
+            part = _slice(batch, a, b)
+            last = j == len(chunks) - 1
+            ctx = self.branch.no_sync() if (self.dist.world_size > 1 and not last) else _null()
+            with ctx:
+                parts = self.objective(part)
+                (parts.total / count).backward()
+            total = total + parts.total.detach()
+        for p in self.stack.parameters():
+            if p.grad is not None and not torch.isfinite(p.grad).all():
+                raise TrainError(f"non-finite gradient at step {self.step} (try a smaller --lr)")
+        self.optimizer.step()
+        return float(total / count)
+
+    # -- the loop --------------------------------------------------------------------------------------------
+    def data_iter(self):
+        sampler = EpochSampler(len(self.dataset), num_replicas=self.dist.world_size, rank=self.dist.rank,
+                               seed=self.config.seed, start=self.step * self.local_batch)
+        loader = torch.utils.data.DataLoader(self.dataset, batch_size=self.local_batch, sampler=sampler,
+                                             collate_fn=collate, num_workers=int(self.config.workers),
+                                             persistent_workers=False)
+        return iter(loader)
+
+    def run(self) -> TrainResult:
+        """Train to ``total_steps``, checkpointing every ``ckpt_every`` steps and at the end."""
+        from tqdm import tqdm
+
+        c = self.config
+        start = self.step
+        t0 = time.perf_counter()
+        frozen_backbone_check(self.adapter)
+        backbone_before = None
+        if self.total_steps > start:
+            it = self.data_iter()
+            bar = tqdm(total=self.total_steps, initial=start, disable=c.quiet or not self.dist.is_main,
+                       unit="step", dynamic_ncols=True, file=sys.stderr, desc="dex-train")
+            images = 0
+            t_loop = time.perf_counter()
+            try:
+                while self.step < self.total_steps:
+                    batch = _to(next(it), self.device)
+                    if self.micro_batch is None:
+                        self.micro_batch = self._auto_micro_batch(batch)
+                    loss = self.train_step(batch)
+                    self.loss_history.append(loss)
+                    self.step += 1
+                    images += c.batch
+                    rate = images / max(time.perf_counter() - t_loop, 1e-9)
+                    bar.set_postfix(loss=f"{loss:.4f}", img_s=f"{rate:.1f}")
+                    bar.update(1)
+                    if c.ckpt_every and self.step % c.ckpt_every == 0 and self.step < self.total_steps:
+                        self.save_checkpoint(loss)
+            except KeyboardInterrupt:
+                self.log(f"interrupted at step {self.step}: writing a checkpoint to resume from")
+                self.save_checkpoint(self.loss_history[-1] if self.loss_history else None)
+                bar.close()
+                raise
+            bar.close()
+            rate = images / max(time.perf_counter() - t_loop, 1e-9)
+        else:
+            rate = None
+        del backbone_before
+        frozen_backbone_check(self.adapter)
+        final = self.loss_history[-1] if self.loss_history else None
+        self.save_checkpoint(final)
+        tail = self.loss_history[-10:]
+        return TrainResult(
+            out=str(c.out), state=str(state_path(c.out)), steps=self.step, start_step=start,
+            epochs=self.step * c.batch / max(1, len(self.dataset)), images_seen=self.step * c.batch,
+            final_loss=final, mean_loss_last=(sum(tail) / len(tail)) if tail else None, images_per_s=rate,
+            batch=c.batch, micro_batch=int(self.micro_batch or self.local_batch), world_size=self.dist.world_size,
+            device=str(self.device), seconds=time.perf_counter() - t0, layers=list(self.stack.layers),
+            num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=c.objective, k_ranges=k_ranges(),
+            notes=list(self.notes))
+
+    def close(self) -> None:
+        if self.dist.initialized_here:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
+@torch.no_grad()
+def evaluate(adapter, stack, dataset: PerspectiveDataset, *, objective: str = "range", batch: int = 8,
+             with_extenders: bool = True, device: torch.device | str = "cpu") -> float:
+    """Mean consistency loss over ``dataset`` (pixel-weighted), with or without the Extenders attached.
+
+    Use a dataset with ``fixed_epoch`` set (and another seed than training) as a held-out set.
+    """
+    branch = FisheyeBranch(adapter, stack, objective)
+    obj = ConsistencyObjective(branch, objective)
+    total, count = 0.0, 0.0
+    n = len(dataset)
+    for a in range(0, n, batch):
+        b = _to(collate([dataset[i] for i in range(a, min(n, a + batch))]), torch.device(device))
+        parts = obj(b, with_extenders=with_extenders)
+        total += float(parts.total)
+        count += float(parts.count)
+    return total / max(count, 1.0)
+
+
+def train(config: TrainConfig, **kw) -> TrainResult:
+    """Build a :class:`Trainer` and run it."""
+    t = Trainer(config, **kw)
+    try:
+        return t.run()
+    finally:
+        t.close()
