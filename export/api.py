@@ -329,7 +329,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
             if opts.simplify:
                 with prog.stage(f"{variant}: onnxsim"):
                     simp = work / f"{variant}_sim.onnx"
-                    ok, why = F.simplify_onnx(raw_path, simp)
+                    ok, why = F.simplify_onnx(raw_path, simp, quiet=opts.quiet)
                     if ok:
                         res_sim = evaluate("fp32", primary, refs, _run_graph("onnx", simp, inputs, None, opts.threads))
                         if not res_sim.passed:

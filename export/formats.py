@@ -93,7 +93,7 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, n
     return GraphFiles(main=name, files=_onnx_files(path))
 
 
-def simplify_onnx(src: Path, dst: Path) -> tuple[bool, str]:
+def simplify_onnx(src: Path, dst: Path, quiet: bool = False) -> tuple[bool, str]:
     """onnxsim ``src`` into ``dst``. Returns (ok, reason). The caller decides whether to keep it."""
     try:
         import onnx
@@ -103,7 +103,7 @@ def simplify_onnx(src: Path, dst: Path) -> tuple[bool, str]:
     if src.stat().st_size > TWO_GB * 0.9 or len(_onnx_files(src)) > 1:
         return False, "model past the 2 GB protobuf limit (onnxsim cannot take it)"
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), silenced(quiet):
             warnings.simplefilter("ignore")
             m, ok = onnxsim.simplify(onnx.load(str(src)))
     except Exception as e:
@@ -179,21 +179,35 @@ def _quant_ignored_names_onnx(onnx_path: Path) -> list[str]:
 
 
 @contextlib.contextmanager
-def _silenced(quiet: bool):
-    """Silence third-party progress bars and warnings (NNCF's rich bars, ORT's quantiser log) when quiet."""
+def silenced(quiet: bool):
+    """Silence third-party output when quiet: NNCF's rich progress bars, ORT's quantiser log and onnxsim's C++
+    warnings (those write to file descriptors 1/2 directly, so the descriptors are redirected, not sys.stdout)."""
     if not quiet:
         yield
         return
     import logging
+    import sys
 
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)
-    with open(os.devnull, "w") as dn, contextlib.redirect_stdout(dn), contextlib.redirect_stderr(dn):
-        try:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = (os.dup(1), os.dup(2))
+    dn = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(dn, 1)
+        os.dup2(dn, 2)
+        with open(os.devnull, "w") as pyf, contextlib.redirect_stdout(pyf), contextlib.redirect_stderr(pyf):
             yield
-        finally:
-            root.setLevel(level)
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, dn):
+            os.close(fd)
+        root.setLevel(level)
 
 
 def onnx_to_int8(src: Path, dst: Path, quiet: bool = False) -> str:
@@ -204,7 +218,7 @@ def onnx_to_int8(src: Path, dst: Path, quiet: bool = False) -> str:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     excluded = _quant_ignored_names_onnx(src)
-    with _silenced(quiet):
+    with silenced(quiet):
         quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
                          op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
     return f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax nodes kept in float"
@@ -228,7 +242,7 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
     if model_type_transformer:
         kwargs["model_type"] = nncf.ModelType.TRANSFORMER
     scope = nncf.IgnoredScope(names=ignored, types=["Softmax"], validate=False)
-    with _silenced(quiet):
+    with silenced(quiet):
         q = nncf.quantize(model, dataset, subset_size=len(calib_inputs), ignored_scope=scope, **kwargs)
     xml = out_dir / f"{stem}.xml"
     ov.save_model(q, str(xml), compress_to_fp16=False)

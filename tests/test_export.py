@@ -108,8 +108,7 @@ def test_tiny_cnn_with_extenders_exports(tmp_path):
         for _, e in stack.items():
             e.E.normal_(0, 0.3)
     ck = tmp_path / "ext.safetensors"
-    save_extenders(ck, stack, ExtenderMeta(backbone_family="tiny", backbone_variant="cnn", layers=stack.layers,
-                                           num_extenders=8, rank=6, dims=[stack.dims[i] for i in stack.layers]))
+    save_extenders(ck, stack, ExtenderMeta.for_adapter(adapter, stack))
     out = tmp_path / "cnn"
     rep = export_bundle(ExportOptions(out=out, backbone="tiny", variant="cnn", ckpt=str(ck),
                                       precisions=("fp32", "fp16"), quiet=True))
@@ -200,8 +199,7 @@ def test_checkpoint_backbone_mismatch_is_named(tmp_path):
 
     stack = ExtenderStack.create({i: 384 for i in range(6)}, M=12, d=20)
     ck = tmp_path / "ext.pt"
-    save_extenders(ck, stack, ExtenderMeta(backbone_family="tiny", backbone_variant="vit", layers=stack.layers,
-                                           num_extenders=12, rank=20, dims=[384] * 6))
+    save_extenders(ck, stack, ExtenderMeta.from_stack(stack, "tiny", "vit"))
     with pytest.raises(CheckpointError, match=r"layer 0: E is 12×384, block 0 has D = 192"):
         export_bundle(ExportOptions(out=tmp_path / "b", backbone="tiny", ckpt=str(ck), quiet=True))
     assert not (tmp_path / "b").exists()

@@ -1,0 +1,88 @@
+"""dex-export on small random configurations of the real families: Depth Anything (transformers) and UniDepthV2."""
+from __future__ import annotations
+
+import pytest
+
+torch = pytest.importorskip("torch")
+transformers = pytest.importorskip("transformers")
+
+from export.api import ExportOptions, export_bundle  # noqa: E402
+from export.backbones import create_backbone  # noqa: E402
+from export.checkpoint import ExtenderMeta, save_extenders  # noqa: E402
+from export.extender import ExtenderStack  # noqa: E402
+from runtime.manifest import read_manifest, verify_files  # noqa: E402
+
+
+def _ckpt(adapter, path, seed=0):
+    stack = ExtenderStack.for_adapter(adapter, M=6, d=8, seed=seed)
+    with torch.no_grad():
+        for _, e in stack.items():
+            e.E.normal_(0, 0.3, generator=torch.Generator().manual_seed(seed))
+    save_extenders(path, stack, ExtenderMeta.for_adapter(adapter, stack))
+    return stack
+
+
+def _small_depthanything_dir(tmp_path):
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    bb = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+                      image_size=98, patch_size=14, out_features=["stage1", "stage2", "stage3", "stage4"],
+                      reshape_hidden_states=False)
+    cfg = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
+                              head_hidden_size=8, reassemble_hidden_size=32)
+    torch.manual_seed(0)
+    model = DepthAnythingForDepthEstimation(cfg).eval()
+    d = tmp_path / "da_small"
+    model.save_pretrained(d)
+    return d
+
+
+def test_depthanything_small_random_exports_and_passes(tmp_path):
+    wdir = _small_depthanything_dir(tmp_path)
+    adapter = create_backbone("depthanything", variant="v2-small", weights=str(wdir))
+    ck = tmp_path / "ext.safetensors"
+    _ckpt(adapter, ck)
+    out = tmp_path / "da"
+    rep = export_bundle(ExportOptions(out=out, backbone="depthanything", variant="v2-small", weights=str(wdir),
+                                      ckpt=str(ck), size=(98, 126), with_base=True, quiet=True))
+    assert rep.ok and len(rep.graphs) == 4
+    for g in rep.graphs:
+        assert g.parity.passed
+        for o in g.parity.outputs.values():
+            assert o.max_rel <= 1e-4 and o.cosine >= 0.99999
+    m = read_manifest(out)
+    verify_files(out, m)
+    assert m.backbone["family"] == "depthanything" and m.backbone["output_kind"] == "disparity"
+    assert list(m.raw["outputs_by_variant"]["base"]) == ["disparity"]
+    assert m.extenders["layers"] == [0, 1, 2, 3] and m.extenders["num_extenders"] == 6
+    assert m.outputs["affinity"]["shape"] == ["B", 4, 6]
+
+
+@pytest.fixture
+def small_unidepth(monkeypatch):
+    """A small UniDepthV2 configuration (same architecture, tiny widths) registered for the test only."""
+    from export.backbones import unidepthv2_net as net
+
+    cfg = net.UniDepthV2Config("test-small", dim=48, depth=4, heads=2, mlp_dim=96, out_blocks=(1, 2, 3, 4),
+                               hidden=32, decoder_heads=2)
+    monkeypatch.setitem(net.CONFIGS, "test-small", cfg)
+    return "test-small"
+
+
+def test_unidepthv2_small_random_exports_and_passes(tmp_path, small_unidepth):
+    adapter = create_backbone("unidepthv2", variant=small_unidepth)
+    ck = tmp_path / "ext.pt"
+    _ckpt(adapter, ck, seed=2)
+    out = tmp_path / "udv2"
+    rep = export_bundle(ExportOptions(out=out, backbone="unidepthv2", variant=small_unidepth, ckpt=str(ck),
+                                      size=(84, 112), quiet=True))
+    assert rep.ok and {(g.format, g.precision) for g in rep.graphs} == {("onnx", "fp32"), ("openvino", "fp32")}
+    for g in rep.graphs:
+        assert set(g.parity.outputs) == {"range", "affinity", "points", "confidence", "intrinsics"}
+        for o in g.parity.outputs.values():
+            assert o.max_rel <= 1e-4 and o.cosine >= 0.99999, (g.format, o)
+    m = read_manifest(out)
+    assert list(m.outputs) == ["range", "affinity", "points", "confidence", "intrinsics"]
+    assert m.outputs["range"]["unit"] == "m"
+    assert m.outputs["intrinsics"]["unit"] == "px"
+    assert m.extenders["dims"] == [48] * 4
