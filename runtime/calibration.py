@@ -33,6 +33,7 @@ import json
 import math
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -483,6 +484,7 @@ class Calibrator:
         self.auto = auto
         self._decoded: CalibrationState | None = None
         self._suspend = False
+        self._lock = threading.Lock()
 
     @classmethod
     def for_session(cls, session: Any, policy: IntrinsicsPolicy | None = None, auto: bool = True) -> "Calibrator":
@@ -498,15 +500,18 @@ class Calibrator:
         """First-frame hook: decode and set the camera if :meth:`pending`; returns the ms spent (0 if nothing)."""
         if affinity is None or not self.pending(session):
             return 0.0
-        a = np.asarray(affinity)
-        if a.ndim == 3 and a.shape[0] == 1:  # raw graph output (1, L, M)
-            a = a[0]
-        st = decode_camera(self.probe, a, width, height, self.policy)
-        t0 = time.perf_counter()
-        session.set_camera(st.camera, width, height, source="decoded")
-        st.decode_ms += (time.perf_counter() - t0) * 1e3
-        self._decoded = st
-        return st.decode_ms
+        with self._lock:  # concurrent first frames: one decodes, the others see it done
+            if not self.pending(session):
+                return 0.0
+            a = np.asarray(affinity)
+            if a.ndim == 3 and a.shape[0] == 1:  # raw graph output (1, L, M)
+                a = a[0]
+            st = decode_camera(self.probe, a, width, height, self.policy)
+            t0 = time.perf_counter()
+            session.set_camera(st.camera, width, height, source="decoded")
+            st.decode_ms += (time.perf_counter() - t0) * 1e3
+            self._decoded = st
+            return st.decode_ms
 
     def calibrate(self, session: Any, frames: Sequence[np.ndarray], bgr: bool = False) -> CalibrationState:
         """Decode k from the mean affinity of ``frames`` (H×W×3 images, one size), set the camera, return state."""
