@@ -5,7 +5,8 @@
 
 Each row streams ``--n`` views from ``render_views(seed, camera, size, size, n, views_per_scene)`` (new scene
 every ``views_per_scene`` views: scene generation, pose sampling, ray casting, shadows, texturing, output
-assembly all included) after one warm-up view (the per-camera ray table is built once and cached). Reports
+assembly all included) after one warm-up view (the per-camera ray table is built once and cached) and
+``warm_texture_bank()`` (the 192 procedural bank textures are generated once per process, ~0.5 s). Reports
 wall-clock and process-CPU views/s; CPU time is the steadier number on a shared machine. Goal: ≥ 20 views/s at
 256×256 in one process. Prints a table and writes ``benchmarks/results/render_speed.json`` (``--out``).
 """
@@ -28,7 +29,7 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 from calib.cameras import MEI, KannalaBrandt, Pinhole  # noqa: E402
-from calib.render import render_views  # noqa: E402
+from calib.render import render_views, warm_texture_bank  # noqa: E402
 
 GOAL_VIEWS_PER_S = 20.0
 
@@ -45,7 +46,8 @@ def cameras(size: int) -> dict[str, Any]:
 
 
 def bench(camera: Any, size: int, n: int, views_per_scene: int, seed: int) -> dict[str, float]:
-    next(render_views(seed + 99, camera, size, size, 1))            # warm-up: ray table, bank textures
+    warm_texture_bank()                                             # once per process (~0.5 s), not timed
+    next(render_views(seed + 99, camera, size, size, 1))            # warm-up: the camera's ray table
     w0, c0 = time.perf_counter(), time.process_time()
     valid = 0.0
     for r in render_views(seed, camera, size, size, n, views_per_scene=views_per_scene):
@@ -53,6 +55,30 @@ def bench(camera: Any, size: int, n: int, views_per_scene: int, seed: int) -> di
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     return {"views": n, "wall_s": wall, "cpu_s": cpu, "views_per_s_wall": n / wall, "views_per_s_cpu": n / cpu,
             "ms_per_view_wall": 1e3 * wall / n, "valid_fraction": valid / n}
+
+
+def write_samples(folder: Path, cams: dict[str, Any], size: int, seed: int) -> list[Path]:
+    """One scene and pose through every camera: RGB and a range map (0-8 m -> white-black) as PNGs."""
+    import cv2
+
+    from calib.render import Scene, random_pose, render
+
+    folder.mkdir(parents=True, exist_ok=True)
+    scene = Scene.random(seed)
+    pose = random_pose(scene, np.random.default_rng(seed))
+    out = []
+    for name, cam in cams.items():
+        r = render(scene, cam, size, size, pose)
+        rng = np.nan_to_num(r.range, nan=0.0)
+        grey = np.where(r.valid, 255 - np.clip(rng / 8.0 * 255, 0, 255), 0).astype(np.uint8)
+        for suffix, img in (("", cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR)), ("_range", grey)):
+            path = folder / f"render_sample_{name}{suffix}.png"
+            ok, buf = cv2.imencode(".png", img)
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_bytes(buf.tobytes())
+            os.replace(tmp, path)
+            out.append(path)
+    return out
 
 
 def _write_json_atomic(path: Path, obj: dict) -> None:
@@ -80,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="stream seed (default 0)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "render_speed.json",
                     help="JSON results file (default benchmarks/results/render_speed.json)")
+    ap.add_argument("--samples", type=Path, default=None,
+                    help="also write render_sample_<camera>.png (+ _range.png) of one shared scene and pose here")
     ap.add_argument("--json", action="store_true", help="print the JSON results to stdout instead of the table")
     ap.add_argument("--quiet", action="store_true", help="print nothing (still writes --out)")
     a = ap.parse_args(argv)
@@ -105,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         "min_views_per_s_wall": min(r["views_per_s_wall"] for r in rows),
     }
     _write_json_atomic(a.out, res)
+    if a.samples is not None:
+        write_samples(a.samples, {n: cams[n] for n in names}, a.size, a.seed)
     if a.json:
         print(json.dumps(res, indent=2))
     elif not a.quiet:

@@ -31,7 +31,7 @@ from calib.errors import DexError
 
 __all__ = [
     "RenderError", "Pose", "Texture", "Scene", "Render", "render", "render_rays", "random_pose",
-    "render_views", "look_at", "pose_from_euler", "scene_seed",
+    "render_views", "look_at", "pose_from_euler", "scene_seed", "warm_texture_bank",
 ]
 
 _EPS = 1e-9
@@ -305,6 +305,15 @@ def _ensure_bank(bank_id: int) -> None:
         if r > 1:
             x = np.float32(0.25) * (x[0::2, 0::2] + x[1::2, 0::2] + x[0::2, 1::2] + x[1::2, 1::2])
     _BANK_READY[bank_id] = True
+
+
+def warm_texture_bank() -> int:
+    """Generate every texture of the procedural bank now (about half a second) instead of lazily on first use;
+    call it before timing renders or before forking data-loader workers (the bank is then shared copy-on-write).
+    Returns the number of bank textures."""
+    for b in range(_BANK_READY.shape[0]):
+        _ensure_bank(b)
+    return int(_BANK_READY.shape[0])
 
 
 def _make_texture(rng: np.random.Generator, kind: str, period_m: float) -> Texture:

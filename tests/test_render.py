@@ -215,6 +215,13 @@ def test_fisheye_render_agrees_with_pinhole_render(scene, pose):
     assert planar.sum() > 0.5 * ok.sum() > 500
     np.testing.assert_allclose(fr[planar], range_from_pin[planar], rtol=1e-4)
     assert np.all(f.surface_id[ok][planar] == ids[0][planar])
+    # texture lives on the surfaces, not in the image: the fisheye sees the same colours along the same rays
+    img = p.rgb.astype(np.float64)
+    w00, w10, w01, w11 = (1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv
+    rgb_pin = (w00[:, None] * img[j0, i0] + w10[:, None] * img[j0, i0 + 1] + w01[:, None] * img[j0 + 1, i0]
+               + w11[:, None] * img[j0 + 1, i0 + 1])
+    diff = np.abs(rgb_pin - f.rgb[ok]).mean(axis=1)
+    assert np.median(diff[planar]) < 3.0
     # and the same rays cast directly give the same range as the fisheye render, exactly
     r_direct, _, _, _ = render_rays(scene, rays[ok], pose, chunk=4096)
     np.testing.assert_allclose(f.range[ok], r_direct.astype(np.float32), rtol=0, atol=0)
@@ -268,3 +275,21 @@ def test_render_does_not_import_torch_or_scipy():
     code = "import sys, calib.render; assert 'torch' not in sys.modules and 'scipy' not in sys.modules; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_texture_bank_does_not_depend_on_generation_order():
+    from calib.render import Texture, warm_texture_bank
+
+    code = ("import hashlib; from calib.render import Texture; "
+            "t = Texture(kind='wood', bank_index=7, period_m=1.0, tint=(1.0, 1.0, 1.0)); "
+            "print(hashlib.sha256(t.image(0).tobytes() + t.image(3).tobytes()).hexdigest())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    import hashlib
+
+    assert warm_texture_bank() == 192
+    t = Texture(kind="wood", bank_index=7, period_m=1.0, tint=(1.0, 1.0, 1.0))
+    img = t.image(0)
+    assert img.shape == (128, 128, 3) and 0.0 <= img.min() and img.max() <= 1.0 and img.std() > 0.01
+    np.testing.assert_allclose(t.image(7)[0, 0], img.mean(axis=(0, 1)), rtol=1e-4)   # the 1x1 mip = the mean
+    assert hashlib.sha256(img.tobytes() + t.image(3).tobytes()).hexdigest() == out.stdout.strip()
