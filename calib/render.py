@@ -437,7 +437,7 @@ class Scene:
         wall_b = wall_a if rng.random() < 0.6 else new_tex(["plaster", "stripes", "brick", "tiles", "wood"],
                                                            [3, 2, 2, 1, 1], (0.8, 2.5))
         floor = new_tex(["wood", "tiles", "plaster"], [4, 3, 1], (0.8, 3.0))
-        ceil = new_tex(["plaster", "tiles", "plain"], [4, 2, 2], (1.0, 3.0))
+        ceil = new_tex(["plaster", "tiles"], [5, 1], (1.0, 3.0))
         walls = [wall_a, wall_a, wall_a, wall_a]
         walls[int(rng.integers(4))] = wall_b
         room_tex = np.array(walls + [floor, ceil])
