@@ -132,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
         "min_views_per_s_cpu": min(r["views_per_s_cpu"] for r in rows),
         "min_views_per_s_wall": min(r["views_per_s_wall"] for r in rows),
     }
+    res["goal_met_cpu"] = res["min_views_per_s_cpu"] >= GOAL_VIEWS_PER_S
+    res["goal_met_wall"] = res["min_views_per_s_wall"] >= GOAL_VIEWS_PER_S
+    res["note"] = ("views/s cpu = views / process CPU seconds; equals wall-clock on an otherwise idle core. "
+                   "On a shared machine (load average above the CPU count) wall-clock drops with the share of the "
+                   "core this process gets.")
     _write_json_atomic(a.out, res)
     if a.samples is not None:
         write_samples(a.samples, {n: cams[n] for n in names}, a.size, a.seed)

@@ -293,3 +293,19 @@ def test_texture_bank_does_not_depend_on_generation_order():
     assert img.shape == (128, 128, 3) and 0.0 <= img.min() and img.max() <= 1.0 and img.std() > 0.01
     np.testing.assert_allclose(t.image(7)[0, 0], img.mean(axis=(0, 1)), rtol=1e-4)   # the 1x1 mip = the mean
     assert hashlib.sha256(img.tobytes() + t.image(3).tobytes()).hexdigest() == out.stdout.strip()
+
+
+def test_render_is_identical_in_a_fresh_process():
+    """No hidden state (ray cache, texture bank order, chunking) changes a single bit of a render."""
+    import hashlib
+
+    code = ("import hashlib, numpy as np; from calib.cameras import KannalaBrandt; from calib.render import *; "
+            "cam = KannalaBrandt(fx=20.0, fy=20.0, cx=23.5, cy=23.5, k1=-0.01, k2=0.0, k3=0.0, k4=0.0); "
+            "r = next(render_views(123, cam, 48, 48, 1)); "
+            "print(hashlib.sha256(r.rgb.tobytes() + r.range.tobytes() + r.normals.tobytes()).hexdigest())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    cam = KannalaBrandt(fx=20.0, fy=20.0, cx=23.5, cy=23.5, k1=-0.01, k2=0.0, k3=0.0, k4=0.0)
+    list(render_views(5, cam, 48, 48, 2))                 # other scenes first: other bank textures, cached rays
+    r = next(render_views(123, cam, 48, 48, 1, chunk=100))
+    assert hashlib.sha256(r.rgb.tobytes() + r.range.tobytes() + r.normals.tobytes()).hexdigest() == out.stdout.strip()
