@@ -1,0 +1,114 @@
+"""Same model, every engine: torch eager vs ONNX Runtime vs OpenVINO (fp32, bf16, int8), and INT8 agreement.
+
+All engines are loaded side by side and called round-robin (one call each per round, the order rotated every
+round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post.
+Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and δ1 of the range output.
+
+    python -m benchmarks.latency_bench [--model tiny|da-small] [--size HxW] [--runs 20] [--threads T]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import random_extenders, small_depthanything_like, write_result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="tiny", choices=("tiny", "da-small"))
+    ap.add_argument("--size", default=None, help="HxW (default: 224x224 tiny, 518x518 da-small)")
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--no-int8", action="store_true")
+    ap.add_argument("--out")
+    a = ap.parse_args(argv)
+
+    import torch
+
+    from export.api import ExportOptions, export_bundle
+    from export.backbones import create_backbone
+    from export.checkpoint import load_extenders
+    from export.graph import reference_form
+    from export.parity import compare_arrays, gate_images, to_nchw_float
+    from runtime.backends import load_backend
+    from runtime.manifest import read_manifest
+    from runtime.profiling import latency_stats
+
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    with tempfile.TemporaryDirectory() as td:
+        td = Path(td)
+        if a.model == "tiny":
+            family, variant, weights = "tiny", "vit", None
+            size = (224, 224)
+        else:
+            family, variant, weights = "depthanything", "v2-small", str(small_depthanything_like(td / "w"))
+            size = (518, 518)
+        if a.size:
+            size = tuple(int(x) for x in a.size.lower().split("x"))
+        adapter = create_backbone(family, variant=variant, weights=weights)
+        ck = random_extenders(adapter, td / "ext.safetensors")
+        stack = load_extenders(ck).stack.eval()
+        precs = ("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8")
+        t0 = time.perf_counter()
+        export_bundle(ExportOptions(out=td / "b", backbone=family, variant=variant, weights=weights, ckpt=str(ck),
+                                    size=size, precisions=precs, calib_samples=16, quiet=True, threads=a.threads))
+        export_s = time.perf_counter() - t0
+        m = read_manifest(td / "b")
+        engines = {}
+        x = np.random.default_rng(0).uniform(0, 255, (1, 3, *size)).astype(np.float32)
+        xt = torch.from_numpy(x)
+        ctx = reference_form(adapter, stack, "dex")
+        g = ctx.__enter__()
+
+        def torch_run(inp):
+            with torch.inference_mode():
+                return {"range": g(torch.from_numpy(inp))[0].numpy()}
+
+        engines["torch eager fp32"] = torch_run
+        for e in m.raw["graphs"]:
+            if e["variant"] != "dex":
+                continue
+            name = {"onnx": "onnxruntime", "openvino": "openvino"}[e["format"]]
+            be = load_backend(name, td / "b" / e["file"], threads=a.threads,
+                              inference_precision=e.get("inference_precision"))
+            engines[f"{name} {e['precision']}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
+        for f in engines.values():  # warm-up
+            f(x)
+            f(x)
+        names = list(engines)
+        samples = {n: [] for n in names}
+        for r in range(a.runs):
+            order = names[r % len(names):] + names[: r % len(names)]
+            for n in order:
+                t = time.perf_counter()
+                engines[n](x)
+                samples[n].append((time.perf_counter() - t) * 1e3)
+        imgs = [to_nchw_float(im) for im in gate_images(*size, n=4)]
+        refs = [torch_run(im)["range"] for im in imgs]
+        rows = []
+        base = np.median(samples["torch eager fp32"])
+        for n in names:
+            st = latency_stats(samples[n])
+            agree = [compare_arrays("range", r, engines[n](im)["range"]) for r, im in zip(refs, imgs)]
+            rows.append([n, f"{st.p50:.1f}", f"{st.p90:.1f}", f"{base / st.p50:.2f}x",
+                         f"{max(p.max_rel for p in agree):.1e}", f"{min(p.delta1 or 0 for p in agree):.4f}"])
+        ctx.__exit__(None, None, None)
+        del xt
+    write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch", "max-rel vs torch",
+                                        "δ1 vs torch"], rows,
+                 {"model": a.model, "size": list(size), "runs": a.runs, "threads": a.threads or "default",
+                  "export_s": export_s, "samples_ms": samples,
+                  "what": "graph call only, engines round-robin with rotating order; agreement on 4 gate images"},
+                 out=a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
