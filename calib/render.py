@@ -497,6 +497,23 @@ class Scene:
                 Rt = Rb @ _rot_z(rng.uniform(-0.5, 0.5))
                 bc.append([spot[0] + off3[0], spot[1] + off3[1], 2 * hz + sz]); bh.append([sx, sy, sz])
                 br.append(Rt); bt.append(pick_tex())
+        # a table (top + four legs) sometimes: thin structures, see-through occlusion edges
+        if rng.random() < 0.5:
+            tx, ty = rng.uniform(0.35, 0.9), rng.uniform(0.3, 0.6)
+            th_top, height = rng.uniform(0.015, 0.04), rng.uniform(0.45, 0.8)
+            leg = rng.uniform(0.02, 0.045)
+            spot = free_spot(math.hypot(tx, ty))
+            if spot is not None:
+                footprints.append((spot[0], spot[1], math.hypot(tx, ty)))
+                yaw = rng.uniform(0, math.pi)
+                Rt = _rot_z(yaw)
+                ttex, ltex = pick_tex(), pick_tex()
+                bc.append([spot[0], spot[1], height - th_top]); bh.append([tx, ty, th_top]); br.append(Rt); bt.append(ttex)
+                hl = 0.5 * (height - 2 * th_top)
+                for sx_, sy_ in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                    off = Rt @ np.array([sx_ * (tx - 1.5 * leg), sy_ * (ty - 1.5 * leg), 0.0])
+                    bc.append([spot[0] + off[0], spot[1] + off[1], hl]); bh.append([leg, leg, hl])
+                    br.append(Rt); bt.append(ltex)
         # wall decorations: pictures / doors / panels (thin boxes against walls)
         for _ in range(int(rng.integers(1, 5))):
             side = int(rng.integers(4))
