@@ -183,11 +183,17 @@ def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
     for name, meta in raw["files"].items():
         if not isinstance(meta, dict) or "sha256" not in meta or "size" not in meta:
             raise _fail(where, f"files[{name!r}]", "must have 'size' and 'sha256'")
+        if isinstance(meta["size"], bool) or not isinstance(meta["size"], int) or meta["size"] < 0:
+            raise _fail(where, f"files[{name!r}].size", f"must be a non-negative integer, got {meta['size']!r}")
+        if not isinstance(meta["sha256"], str) or len(meta["sha256"]) != 64:
+            raise _fail(where, f"files[{name!r}].sha256", "must be a 64-character hex string")
         if Path(name).is_absolute() or ".." in Path(name).parts:
             raise _fail(where, f"files[{name!r}]", "must be a relative path inside the bundle")
     if not isinstance(raw["graphs"], list) or not raw["graphs"]:
         raise _fail(where, "graphs", "must be a non-empty list")
     for i, g in enumerate(raw["graphs"]):
+        if not isinstance(g, dict):
+            raise _fail(where, f"graphs[{i}]", f"must be an object, got {type(g).__name__}")
         for k in ("id", "variant", "format", "precision", "file"):
             if k not in g:
                 raise _fail(where, f"graphs[{i}].{k}", "is missing")

@@ -265,6 +265,11 @@ def test_manifest_errors(bundle, tmp_path):
     (d / MANIFEST_NAME).write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="schema_version 2 is not supported"):
         Session(d)
+    raw["schema_version"] = 1
+    raw["files"]["dex_fp32.onnx"]["size"] = "big"
+    (d / MANIFEST_NAME).write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match=r"files\['dex_fp32.onnx'\]\.size"):
+        Session(d)
     (d / MANIFEST_NAME).write_text("{not json")
     with pytest.raises(BundleError, match="not valid JSON"):
         Session(d)
@@ -515,3 +520,16 @@ def test_cpu_info_flags(tmp_path):
                  "amx_bf16\n")
     c = cpu_info(str(f))
     assert c.model == "Test CPU 9000" and c.avx512_bf16 and c.amx and "amx_bf16" in c.flags
+
+
+def test_intrinsics_mapped_back_to_image():
+    from runtime.postprocess import intrinsics_to_image
+
+    for mode in ("squash", "letterbox"):
+        plan = make_plan((100, 200), (H, W), mode)
+        k = np.array([[50.0, 0, (W - 1) / 2], [0, 40.0, (H - 1) / 2], [0, 0, 1]])
+        ki = intrinsics_to_image(k, plan)
+        np.testing.assert_allclose(ki[0, 2], 99.5, atol=1e-4)   # the centre stays the centre
+        np.testing.assert_allclose(ki[1, 2], 49.5, atol=1e-4)
+        np.testing.assert_allclose(ki[0, 0], 50.0 * 200 / plan.content_w, rtol=1e-6)
+        np.testing.assert_allclose(ki[1, 1], 40.0 * 100 / plan.content_h, rtol=1e-6)
