@@ -93,7 +93,8 @@ class _MonotoneInverse:
         self.f_max = float(f(np.array([self.x_max]))[0])
         self.n = n
         ft = np.linspace(0.0, self.f_max, n)
-        xt = self._bisect(ft, np.zeros(n), np.full(n, self.x_max))
+        xt = np.empty(n)
+        xt[1:-1] = self._bisect(ft[1:-1], np.zeros(n - 2), np.full(n - 2, self.x_max))
         xt[0], xt[-1] = 0.0, self.x_max
         self.f_table, self.x_table = ft, xt
         h = self.f_max / (n - 1)
@@ -121,11 +122,29 @@ class _MonotoneInverse:
         self.first_bad = int(bad[0]) if bad.size else n - 1
         self.good = good
 
+    @cached_property
+    def linear_table32(self) -> tuple[np.ndarray, int, int]:
+        """Fine linear table for float32 consumers: ((n_f + 1, 2) float32 rows ``[x_i, x_{i+1} - x_i]`` on the
+        uniform grid ``f_i = i f_max / n_f``, index of the first cell whose linear interpolation is not
+        certified to 1e-8 (checked at the cell midpoints against the float64 inverse), n_f)."""
+        n_f = 32768
+        fn = np.linspace(0.0, self.f_max, n_f + 1)
+        xn, _ = self(fn)
+        xn[0], xn[-1] = 0.0, self.x_max
+        fm = 0.5 * (fn[:-1] + fn[1:])
+        xm, _ = self(fm)
+        err = np.abs(0.5 * (xn[:-1] + xn[1:]) - xm)
+        bad = np.flatnonzero(~(err <= 1e-8))
+        first_bad = int(bad[0]) if bad.size else n_f
+        d = np.append(np.diff(xn), 0.0)
+        table = np.ascontiguousarray(np.stack([xn, d], axis=1).astype(np.float32))
+        return table, first_bad, n_f
+
     def _bisect(self, target: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         f = self.f
-        for _ in range(200):  # bisection to adjacent floats
+        for _ in range(200):  # bisection to ~1 ulp (relative)
             mid = 0.5 * (lo + hi)
-            if np.all((mid == lo) | (mid == hi)):
+            if np.all((mid == lo) | (mid == hi) | (hi - lo <= 2.5e-16 * hi)):
                 break
             below = f(mid) < target
             lo = np.where(below, mid, lo)
@@ -206,35 +225,29 @@ def _radial_grid_rays(inverse: "_MonotoneInverse", a: np.ndarray, b: np.ndarray)
     offsets of the columns / rows, ``inverse`` maps the radius to θ. Returns ((H, W, 3) float32, (H, W) bool).
 
     Float32 fast path for lookup tables: validity is decided in float64 exactly as ``unproject`` does; θ comes
-    from the certified Hermite table evaluated in float32 (cells next to the fold: the float64 bracketed
-    solver), so the rays match ``unproject`` to float32 rounding."""
+    from a fine linear table of the float64 inverse, certified to 1e-8 rad per cell (the uncertified tail next
+    to the fold goes to the float64 bracketed solver), so the rays match ``unproject`` to float32 rounding."""
     h, w = b.size, a.size
     r64 = np.sqrt(np.add.outer(b * b, a * a))
     valid = r64 <= inverse.f_max
-    n1 = inverse.n - 1
+    lin, lin_first_bad, n_f = inverse.linear_table32
     r32 = r64.astype(np.float32)
-    s = r32 * np.float32(n1 / inverse.f_max) if inverse.f_max > 0 else np.zeros_like(r32)
-    np.minimum(s, np.float32(n1), out=s)
-    j = s.astype(np.int32)
-    np.minimum(j, n1 - 1, out=j)
-    s -= j
-    cj = np.take(inverse.coef32, j, axis=0)
-    th = cj[..., 3] * s
-    th += cj[..., 2]
-    th *= s
-    th += cj[..., 1]
-    th *= s
+    s = r32 * np.float32(n_f / inverse.f_max) if inverse.f_max > 0 else np.zeros_like(r32)
+    jf = np.floor(s)
+    s -= jf
+    j = jf.astype(np.int32)
+    cj = np.take(lin, j, axis=0, mode="clip")
+    th = cj[..., 1] * s
     th += cj[..., 0]
-    hard = j >= inverse.first_bad  # uncertified cells sit next to the fold: send the whole tail to the solver
+    hard = j >= lin_first_bad  # uncertified cells sit next to the fold: send the whole tail to the solver
     hard &= valid
     if hard.any():
         th[hard] = inverse(r64[hard])[0].astype(np.float32)
     rays = np.empty((h, w, 3), dtype=np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         sn = np.sin(th)
-        pos = r32 > 0
-        np.divide(sn, r32, out=sn, where=pos)
-        sn[~pos] = 1.0
+        np.maximum(r32, np.float32(1e-30), out=r32)  # at r = 0: θ = 0, a = b = 0 → ray (0, 0, 1)
+        sn /= r32
         np.multiply(a.astype(np.float32)[None, :], sn, out=rays[..., 0])
         np.multiply(b.astype(np.float32)[:, None], sn, out=rays[..., 1])
         np.cos(th, out=rays[..., 2])
