@@ -498,3 +498,26 @@ def test_pinhole_basics() -> None:
     rays, ok = cam.unproject(uv[:1])
     np.testing.assert_allclose(rays[0], P[0] / np.linalg.norm(P[0]), atol=1e-15)
     assert cam.max_theta == math.pi / 2
+
+
+@pytest.mark.parametrize("k", [(0.3, 0.1, 0.05, 0.01), (-0.3, 0.2, -0.05, 0.004), (0.0, 0.0, 0.0, 0.0),
+                               tuple(TUMVI[n] for n in ("k1", "k2", "k3", "k4")), (-1.3, -1.3, -1.3, -0.5)])
+def test_kb_inverse_exotic_coefficients_against_bisection(k: tuple[float, ...]) -> None:
+    cam = KannalaBrandt(250.0, 250.0, 0.0, 0.0, *k)
+    assert cam.theta_star == pytest.approx(_theta_star_grid(np.array(k)), abs=1e-10)
+    td = np.concatenate([np.linspace(0.0, cam.theta_d_max, 50001), cam.theta_d_max * (1 + np.geomspace(1e-12, 1, 50))])
+    th, valid = cam.theta_from_theta_d(td)
+    np.testing.assert_array_equal(valid, td <= cam.theta_d_max)
+    ref = _bisect_theta(cam, td[valid], cam.theta_star)
+    away = ref < cam.theta_star - 1e-5
+    assert np.max(np.abs(th[valid][away] - ref[away])) <= 1e-12
+    assert np.max(np.abs(cam.theta_d(th[valid]) - td[valid]) / np.maximum(1.0, td[valid])) <= 1e-14
+    assert np.all(np.isnan(th[~valid]))
+    # the LUT fast path agrees with the float64 path to float32 rounding
+    from calib.lut import build_lut
+
+    lut = build_lut(cam.cropped(-200.0, -150.0), 400, 300)
+    rays, ok = cam.cropped(-200.0, -150.0).unproject(
+        np.stack(np.meshgrid(np.arange(400.0), np.arange(300.0)), -1))
+    np.testing.assert_array_equal(ok, lut.valid)
+    assert np.nanmax(np.abs(rays - lut.rays)) < 5e-7
