@@ -31,7 +31,8 @@ from calib.errors import DexError
 
 __all__ = [
     "RenderError", "Pose", "Texture", "Scene", "Render", "render", "render_rays", "random_pose",
-    "render_views", "look_at", "pose_from_euler", "scene_seed", "warm_texture_bank",
+    "render_views", "look_at", "pose_from_euler", "scene_seed", "warm_texture_bank", "RenderBatch",
+    "render_batch",
 ]
 
 _EPS = 1e-9
@@ -1226,19 +1227,59 @@ def random_pose(scene: Scene, rng: np.random.Generator, max_pitch_deg: tuple[flo
     return last
 
 
+def _check_count(name: str, v: Any, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise RenderError(f"{name} must be an int >= {lo}, got {v!r}")
+    return int(v)
+
+
 def render_views(seed: int, camera: Any, width: int, height: int, n: int, views_per_scene: int = 1,
-                 chunk: int = 16384) -> Iterator[Render]:
-    """Yield ``n`` renders: scene ``i // views_per_scene`` is ``Scene.random(scene_seed(seed, i // vps))``, each
-    view posed by ``random_pose`` from a generator seeded by ``scene_seed(seed + 1_000_003, i)``.
-    Deterministic in ``seed``."""
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-        raise RenderError(f"render_views: n must be a non-negative int, got {n!r}")
-    if isinstance(views_per_scene, bool) or not isinstance(views_per_scene, (int, np.integer)) or views_per_scene < 1:
-        raise RenderError(f"render_views: views_per_scene must be a positive int, got {views_per_scene!r}")
-    scene = None
-    for i in range(int(n)):
-        si = i // int(views_per_scene)
-        if scene is None or i % int(views_per_scene) == 0:
-            scene = Scene.random(scene_seed(seed, si))
+                 chunk: int = 16384, start: int = 0) -> Iterator[Render]:
+    """Yield views ``start .. start+n-1`` of the stream ``seed``: view ``i`` shows scene
+    ``Scene.random(scene_seed(seed, i // views_per_scene))`` from ``random_pose`` seeded by
+    ``scene_seed(seed + 1_000_003, i)``. Deterministic in (seed, i), so workers can render disjoint ``start``
+    ranges in parallel and reproduce exactly the stream one process would."""
+    n = _check_count("render_views: n", n, 0)
+    vps = _check_count("render_views: views_per_scene", views_per_scene, 1)
+    start = _check_count("render_views: start", start, 0)
+    _check_count("render_views: seed", seed, 0)
+    scene, scene_index = None, -1
+    for i in range(start, start + n):
+        si = i // vps
+        if si != scene_index:
+            scene, scene_index = Scene.random(scene_seed(seed, si)), si
         pose = random_pose(scene, np.random.default_rng(scene_seed(int(seed) + 1_000_003, i)))
         yield render(scene, camera, width, height, pose, chunk=chunk)
+
+
+@dataclass
+class RenderBatch:
+    """Stacked views: ``rgb`` (n,H,W,3) uint8, ``range`` / ``depth_z`` (n,H,W) float32 (NaN as in
+    :class:`Render`), ``valid`` (n,H,W) bool, ``normals`` (n,H,W,3) float32, ``scene_seeds`` (n,) int64,
+    ``poses_R`` (n,3,3), ``poses_t`` (n,3) float64."""
+
+    rgb: np.ndarray
+    range: np.ndarray
+    depth_z: np.ndarray
+    valid: np.ndarray
+    normals: np.ndarray
+    scene_seeds: np.ndarray
+    poses_R: np.ndarray
+    poses_t: np.ndarray
+
+
+def render_batch(seed: int, camera: Any, width: int, height: int, n: int, views_per_scene: int = 1,
+                 start: int = 0) -> RenderBatch:
+    """Views ``start .. start+n-1`` of :func:`render_views` stacked into arrays (see :class:`RenderBatch`)."""
+    views = list(render_views(seed, camera, width, height, n, views_per_scene=views_per_scene, start=start))
+    if not views:
+        e = np.zeros((0, height, width), dtype=np.float32)
+        return RenderBatch(np.zeros((0, height, width, 3), np.uint8), e, e.copy(), np.zeros(e.shape, bool),
+                           np.zeros((0, height, width, 3), np.float32), np.zeros(0, np.int64),
+                           np.zeros((0, 3, 3)), np.zeros((0, 3)))
+    return RenderBatch(
+        rgb=np.stack([v.rgb for v in views]), range=np.stack([v.range for v in views]),
+        depth_z=np.stack([v.depth_z for v in views]), valid=np.stack([v.valid for v in views]),
+        normals=np.stack([v.normals for v in views]),
+        scene_seeds=np.array([v.scene_seed for v in views], dtype=np.int64),
+        poses_R=np.stack([v.pose.R for v in views]), poses_t=np.stack([v.pose.t for v in views]))

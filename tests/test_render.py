@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from calib.cameras import MEI, KannalaBrandt, Pinhole
+from calib.cameras import MEI, DoubleSphere, KannalaBrandt, Pinhole
 from calib.errors import DexError
 from calib.render import (
-    Pose, Render, RenderError, Scene, look_at, pose_from_euler, random_pose, render, render_rays, render_views,
-    scene_seed,
+    Pose, Render, RenderError, Scene, look_at, pose_from_euler, random_pose, render, render_batch, render_rays,
+    render_views, scene_seed,
 )
 
 W = H = 96
@@ -117,6 +117,16 @@ def test_render_views_is_deterministic():
     assert not np.array_equal(a[0].rgb, a[1].rgb)                      # another pose
     c = next(render_views(8, PIN, 48, 40, 1))
     assert not np.array_equal(a[0].rgb, c.rgb)
+    # random access: a worker starting at view 1 reproduces the tail of the stream exactly
+    tail = list(render_views(7, PIN, 48, 40, 2, views_per_scene=2, start=1))
+    for x, y in zip(a[1:], tail):
+        np.testing.assert_array_equal(x.rgb, y.rgb)
+        np.testing.assert_array_equal(x.range, y.range)
+    batch = render_batch(7, PIN, 48, 40, 3, views_per_scene=2)
+    assert batch.rgb.shape == (3, 40, 48, 3) and batch.range.shape == (3, 40, 48) and batch.valid.all()
+    np.testing.assert_array_equal(batch.rgb[2], a[2].rgb)
+    np.testing.assert_array_equal(batch.depth_z[0], a[0].depth_z)
+    assert batch.scene_seeds.tolist() == [x.scene_seed for x in a]
 
 
 # ------------------------------------------------------------------------------------------- ground truth
@@ -140,9 +150,12 @@ def test_cube_room_analytic_distances():
     assert set(np.unique(f.surface_id)) == {0, 1, 2, 3, 4, 5}         # sees all six faces, the back wall too
 
 
-def test_points_lie_on_the_reported_surfaces(scene, pose):
-    r = render(scene, KB, W, H, pose)
-    rays, valid = _rays(KB)
+@pytest.mark.parametrize("cam", [KB, DoubleSphere(fx=30.0, fy=30.0, cx=47.5, cy=47.5, xi=-0.2, alpha=0.6),
+                                 MEI(xi=1.2, k1=-0.05, k2=0.0, p1=0.001, p2=0.0, gamma1=40.0, gamma2=40.0,
+                                     u0=47.5, v0=47.5)], ids=["kb", "double_sphere", "mei"])
+def test_points_lie_on_the_reported_surfaces(scene, pose, cam):
+    r = render(scene, cam, W, H, pose)
+    rays, valid = _rays(cam)
     np.testing.assert_array_equal(r.valid, valid)
     P = (r.range[..., None].astype(np.float64) * rays) @ pose.R.T + pose.t      # world points
     sid = r.surface_id
@@ -267,8 +280,10 @@ def test_user_errors_raise_render_error(scene, pose):
         Scene.random(-1)
     with pytest.raises(RenderError, match="chunk"):
         render(scene, PIN, 10, 10, pose, chunk=0)
-    with pytest.raises(DexError):
+    with pytest.raises(DexError, match="n must be"):
         list(render_views(0, PIN, 10, 10, -1))
+    with pytest.raises(RenderError, match="start"):
+        list(render_views(0, PIN, 10, 10, 1, start=-2))
 
 
 def test_render_does_not_import_torch_or_scipy():
