@@ -185,8 +185,11 @@ def test_kb_unproject_past_90_where_opencv_fails(kb_fix: dict) -> None:
     theta = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])
     np.testing.assert_allclose(theta, td, atol=1e-12)  # equidistant: θ = θ_d, also past π/2
     assert (rays[td > math.pi / 2, 2] < 0).all()
-    tan_ok = np.abs(np.array([r["xn"] for r in e["rows"]])) < 1e6
-    np.testing.assert_allclose(rays[tan_ok, 0] / rays[tan_ok, 2], [r["exact_tan"] for r in e["rows"] if abs(r["xn"]) < 1e6],
+    # where OpenCV still answers (θ_d < π/2) our x/z is its x_n; past π/2 ours is the exact tan(θ_d) < 0
+    np.testing.assert_allclose(rays[:, 0] / rays[:, 2], [r["exact_tan"] for r in e["rows"]], rtol=1e-9)
+    tan_ok = td < math.pi / 2
+    cv_xn = [r["xn"] for r in e["rows"] if r["theta_d"] < math.pi / 2]
+    np.testing.assert_allclose((rays[:, 0] / rays[:, 2])[tan_ok], cv_xn,
                                rtol=1e-9)
 
 
