@@ -12,7 +12,13 @@ surface id per pixel. Textures are evaluated in surface coordinates (metres alon
 the pixel's footprint), so images carry perspective texture gradients and occlusion edges like real rooms.
 
 Everything is seeded and deterministic: ``Scene.random(seed)`` and ``render(...)`` give bit-identical results
-for the same inputs, whatever the chunk size.
+for the same inputs, whatever the chunk size, the process or the order of earlier renders. Textures come from a
+procedural bank (6 kinds x 32, tileable, generated lazily or by :func:`warm_texture_bank`), tinted and scaled per
+scene. Speed: ~30 views/s of CPU time at 256x256 in one process (``benchmarks/render_speed.py``); rays are
+unprojected once per (camera, size) and cached, objects are culled per ray by bounding spheres.
+
+The camera is used at the pixel grid it is given: for a camera calibrated at another size pass
+``camera.resized((src_w, src_h), (width, height))``.
 
 Frames: camera x right, y down, z forward; a :class:`Pose` holds ``R`` (camera -> world rotation, columns are the
 camera axes in world coordinates) and ``t`` (camera centre in world coordinates): ``X_w = R X_c + t``.
@@ -374,6 +380,9 @@ class Scene:
     - ``cyl_center`` (C,2) xy, ``cyl_z`` (C,2) [z0, z1], ``cyl_radius`` (C,), ``cyl_tex`` (C,) int.
     - ``textures``: list of :class:`Texture`; ``light_pos`` (L,3), ``light_rgb`` (L,3) intensity per channel,
       ``light_falloff_m`` (L,), ``ambient`` (3,), ``exposure`` float, ``shadows`` bool.
+
+    Build one with :meth:`random` or :meth:`empty_room` (or by hand: surface ids follow the object order boxes,
+    spheres, cylinders). Treat it as read-only once rendered: material tables and bounding spheres are cached.
     """
 
     size: np.ndarray
