@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass, fields
-from functools import cached_property
+from functools import cached_property, wraps
 from typing import Any, Callable, ClassVar
 
 import numpy as np
@@ -56,6 +56,38 @@ def _as_uv(uv: Any, name: str = "uv") -> np.ndarray:
     if q.ndim < 1 or q.shape[-1] != 2:
         raise CameraModelError(f"{name}: expected an array of shape (..., 2), got shape {q.shape}")
     return q
+
+
+_CHUNK = 1 << 15  # points per block: keeps the temporaries in cache (2-4x faster than whole-array numpy here)
+
+
+def _chunked(in_dim: int, out_dim: int) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Run a per-point method over flattened blocks of ``_CHUNK`` points and restore the leading shape."""
+
+    def deco(fn: Callable[..., Any]) -> Callable[..., Any]:
+        @wraps(fn)
+        def wrapper(self: Any, x: Any) -> tuple[np.ndarray, np.ndarray]:
+            a = np.asarray(x, dtype=np.float64)
+            if a.ndim < 1 or a.shape[-1] != in_dim:
+                what = "points" if in_dim == 3 else "uv"
+                raise CameraModelError(f"{what}: expected an array of shape (..., {in_dim}), got shape {a.shape}")
+            lead = a.shape[:-1]
+            flat = a.reshape(-1, in_dim)
+            n = flat.shape[0]
+            if n <= _CHUNK:
+                out, valid = fn(self, flat)
+            else:
+                out = np.empty((n, out_dim))
+                valid = np.empty(n, dtype=bool)
+                for i in range(0, n, _CHUNK):
+                    o, v = fn(self, flat[i:i + _CHUNK])
+                    out[i:i + _CHUNK] = o
+                    valid[i:i + _CHUNK] = v
+            return out.reshape(lead + (out_dim,)), valid.reshape(lead)
+
+        return wrapper
+
+    return deco
 
 
 def _finish_uv(u: np.ndarray, v: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -226,33 +258,44 @@ def _radial_grid_rays(inverse: "_MonotoneInverse", a: np.ndarray, b: np.ndarray)
 
     Float32 fast path for lookup tables: validity is decided in float64 exactly as ``unproject`` does; θ comes
     from a fine linear table of the float64 inverse, certified to 1e-8 rad per cell (the uncertified tail next
-    to the fold goes to the float64 bracketed solver), so the rays match ``unproject`` to float32 rounding."""
+    to the fold goes to the float64 bracketed solver), so the rays match ``unproject`` to float32 rounding.
+    Works in blocks of rows so the temporaries stay in cache."""
     h, w = b.size, a.size
-    r64 = np.sqrt(np.add.outer(b * b, a * a))
-    valid = r64 <= inverse.f_max
     lin, lin_first_bad, n_f = inverse.linear_table32
-    r32 = r64.astype(np.float32)
-    s = r32 * np.float32(n_f / inverse.f_max) if inverse.f_max > 0 else np.zeros_like(r32)
-    jf = np.floor(s)
-    s -= jf
-    j = jf.astype(np.int32)
-    cj = np.take(lin, j, axis=0, mode="clip")
-    th = cj[..., 1] * s
-    th += cj[..., 0]
-    hard = j >= lin_first_bad  # uncertified cells sit next to the fold: send the whole tail to the solver
-    hard &= valid
-    if hard.any():
-        th[hard] = inverse(r64[hard])[0].astype(np.float32)
+    scale = np.float32(n_f / inverse.f_max) if inverse.f_max > 0 else np.float32(0.0)
+    a2 = a * a
+    a32 = a.astype(np.float32)[None, :]
+    b32 = b.astype(np.float32)
     rays = np.empty((h, w, 3), dtype=np.float32)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sn = np.sin(th)
-        np.maximum(r32, np.float32(1e-30), out=r32)  # at r = 0: θ = 0, a = b = 0 → ray (0, 0, 1)
-        sn /= r32
-        np.multiply(a.astype(np.float32)[None, :], sn, out=rays[..., 0])
-        np.multiply(b.astype(np.float32)[:, None], sn, out=rays[..., 1])
-        np.cos(th, out=rays[..., 2])
-    if not valid.all():
-        rays[~valid] = np.nan
+    valid = np.empty((h, w), dtype=bool)
+    step = max(1, _CHUNK // max(w, 1))
+    for r0 in range(0, h, step):
+        r1 = min(h, r0 + step)
+        r64 = np.sqrt(np.add.outer(b[r0:r1] * b[r0:r1], a2))
+        vb = r64 <= inverse.f_max
+        valid[r0:r1] = vb
+        r32 = r64.astype(np.float32)
+        s = r32 * scale
+        jf = np.floor(s)
+        s -= jf
+        j = jf.astype(np.int32)
+        cj = np.take(lin, j, axis=0, mode="clip")
+        th = cj[..., 1] * s
+        th += cj[..., 0]
+        hard = j >= lin_first_bad  # uncertified cells sit next to the fold: the float64 solver does those
+        hard &= vb
+        if hard.any():
+            th[hard] = inverse(r64[hard])[0].astype(np.float32)
+        blk = rays[r0:r1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sn = np.sin(th)
+            np.maximum(r32, np.float32(1e-30), out=r32)  # at r = 0: θ = 0, a = b = 0 → ray (0, 0, 1)
+            sn /= r32
+            np.multiply(a32, sn, out=blk[..., 0])
+            np.multiply(b32[r0:r1, None], sn, out=blk[..., 1])
+            np.cos(th, out=blk[..., 2])
+        if not vb.all():
+            blk[~vb] = np.nan
     return rays, valid
 
 
@@ -370,6 +413,7 @@ class Pinhole(CameraModel):
         """3×3 intrinsic matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    @_chunked(3, 2)
     def project(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         p = _as_points(points)
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
@@ -379,6 +423,7 @@ class Pinhole(CameraModel):
             v = self.fy * (y / z) + self.cy
         return _finish_uv(u, v, valid)
 
+    @_chunked(2, 3)
     def unproject(self, uv: Any) -> tuple[np.ndarray, np.ndarray]:
         q = _as_uv(uv)
         a = (q[..., 0] - self.cx) / self.fx
@@ -520,6 +565,7 @@ class KannalaBrandt(CameraModel):
     def _inverse(self) -> _MonotoneInverse:
         return _MonotoneInverse(self.theta_d, self.dtheta_d, self.theta_star)
 
+    @_chunked(3, 2)
     def project(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         """Points (..., 3) → (uv (..., 2), valid); valid where 0 < |P| and θ ≤ θ*. Past 90° this follows the
         model (z < 0 allowed), unlike ``cv2.fisheye.projectPoints`` which mirrors such points."""
@@ -538,6 +584,7 @@ class KannalaBrandt(CameraModel):
         valid = (n > 0) & (th <= self.theta_star) & np.isfinite(n)
         return _finish_uv(u, v, valid)
 
+    @_chunked(2, 3)
     def unproject(self, uv: Any) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (..., 2) → unit rays; θ found on [0, θ*] by safeguarded Newton (converges to the unique root
         everywhere, also next to the fold); valid where θ_d ≤ θ_d(θ*). Rays past 90° have z < 0
@@ -637,6 +684,7 @@ class MEI(CameraModel):
         yd = yu * rad + p1 * (r2 + 2 * yu * yu) + 2 * p2 * xu * yu
         return xd, yd
 
+    @_chunked(3, 2)
     def project(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         """Points (..., 3) → (uv, valid); valid where the point is inside the model's field of view
         (``z_s > -min(ξ, 1/ξ)``), past 90° included."""
@@ -706,6 +754,7 @@ class MEI(CameraModel):
         ok = np.isfinite(res) & (res <= 1e-12 * np.maximum(1.0, np.hypot(xd, yd)))
         return xo, yo, ok
 
+    @_chunked(2, 3)
     def unproject(self, uv: Any) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (..., 2) → unit rays on the sphere (valid past 90°); invalid where ρ² > 1/(ξ²−1) or the
         undistortion has no solution."""
@@ -762,6 +811,7 @@ class DoubleSphere(CameraModel):
     def max_theta(self) -> float:
         return math.acos(max(-1.0, min(1.0, -self._w2)))
 
+    @_chunked(3, 2)
     def project(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         p = _as_points(points)
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
@@ -775,6 +825,7 @@ class DoubleSphere(CameraModel):
         valid = (d1 > 0) & (z > -self._w2 * d1) & (den > 0)
         return _finish_uv(u, v, valid)
 
+    @_chunked(2, 3)
     def unproject(self, uv: Any) -> tuple[np.ndarray, np.ndarray]:
         q = _as_uv(uv)
         a, xi = self.alpha, self.xi
@@ -863,6 +914,7 @@ class WoodScapePoly(CameraModel):
     def _inverse(self) -> _MonotoneInverse:
         return _MonotoneInverse(self.rho, self.drho, self.theta_star)
 
+    @_chunked(3, 2)
     def project(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
         p = _as_points(points)
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
@@ -879,6 +931,7 @@ class WoodScapePoly(CameraModel):
         valid = (n > 0) & (th <= self.theta_star) & np.isfinite(n)
         return _finish_uv(u, v, valid)
 
+    @_chunked(2, 3)
     def unproject(self, uv: Any) -> tuple[np.ndarray, np.ndarray]:
         q = _as_uv(uv)
         dx = q[..., 0] - self.cx
