@@ -192,6 +192,21 @@ def _run_graph(fmt: str, path: Path, inputs: list[np.ndarray], inference_precisi
     return [b.run({"image": x}) for x in inputs]
 
 
+def _with_batch_check(res: ParityResult, fmt: str, path: Path, inputs: list[np.ndarray],
+                      refs: list[dict[str, np.ndarray]], inference_precision: str | None,
+                      threads: int | None) -> ParityResult:
+    """For ``--batch dynamic``: run the first two gate inputs as one batch of 2 and gate that too."""
+    batched = np.concatenate(inputs[:2], axis=0)
+    ref_b = {k: np.concatenate([refs[0][k], refs[1][k]], axis=0) for k in refs[0]}
+    out_b = _run_graph(fmt, path, [batched], inference_precision, threads)
+    rb = evaluate(res.precision, res.primary, [ref_b], out_b, gate=res.gate)
+    if not rb.passed:
+        res.failures += [f"batch of 2: {f}" for f in rb.failures]
+        res.passed = False
+    res.gate = dict(res.gate, checked_batch_sizes=[1, 2])
+    return res
+
+
 def _check_out(out: Path, force: bool) -> None:
     if out.exists() and not force:
         raise ExportError(f"--out {out}: already exists; pass --force to replace it")
@@ -405,6 +420,8 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                         secs = None
                     else:  # pragma: no cover - _plan refuses these
                         raise ExportError(f"{fmt} does not offer {prec}")
+                    if opts.batch == "dynamic":
+                        res = _with_batch_check(res, fmt, work / gfiles.main, inputs, refs, ip, opts.threads)
                     if secs is None:
                         secs = time.perf_counter() - t0
                     size = F.total_size(work, gfiles.files)

@@ -96,6 +96,15 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"ok": False, "error": str(e)}))
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    except Exception as e:  # a bug or a tool failure, not a user mistake: keep the traceback for the report
+        import traceback
+
+        traceback.print_exc()
+        print(f"internal error: {type(e).__name__}: {e} (nothing was written; please report this)", file=sys.stderr)
+        return 3
     if args.json:
         print(json.dumps(rep.to_dict(), indent=2))
     else:

@@ -227,3 +227,19 @@ def test_int8_both_formats_gated(tmp_path):
     ops = [n.op_type for n in g.graph.node]
     assert "DynamicQuantizeLinear" in ops or "MatMulInteger" in ops
     assert sum(o == "Softmax" for o in ops) >= 6  # softmaxes (incl. the 6 Extenders') stay float
+
+
+def test_dynamic_batch_is_gated_at_batch_two(tmp_path):
+    import onnxruntime as ort
+
+    out = tmp_path / "dyn"
+    rep = export_bundle(ExportOptions(out=out, formats=("onnx",), batch="dynamic", quiet=True))
+    assert rep.graphs[0].parity.gate["checked_batch_sizes"] == [1, 2]
+    m = read_manifest(out)
+    assert m.input["batch"] == "dynamic"
+    s = ort.InferenceSession(str(out / "dex_fp32.onnx"), providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(0).uniform(0, 255, (3, 3, 224, 224)).astype(np.float32)
+    rng, aff = s.run(None, {"image": x})
+    assert rng.shape == (3, 1, 224, 224) and aff.shape == (3, 6, 12)
+    one = s.run(None, {"image": x[1:2]})[0]
+    np.testing.assert_allclose(rng[1:2], one, rtol=1e-5, atol=1e-5 * float(one.max()))
