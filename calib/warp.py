@@ -174,12 +174,13 @@ def _remap_tables(src: CameraModel, src_size: tuple[int, int], dst: CameraModel,
     """For every pixel of ``dst``: the ``src`` pixel its ray projects to ((h, w, 2) float32) and validity."""
     dw, dh = dst_size
     sw, sh = src_size
-    rays, ok = dst.unproject(_grid(dw, dh))
-    uv, ok2 = src.project(np.where(ok[..., None], rays, 0.0))
+    rays, ok = dst.grid_rays(dw, dh)  # float32 rays (≤ 3e-7 off the float64 ones): ample for float32 maps
     with np.errstate(invalid="ignore"):
+        uv, ok2 = src.project(rays)  # NaN rays (no ray) project to invalid
         inside = (uv[..., 0] >= 0) & (uv[..., 0] <= sw - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= sh - 1)
     valid = ok & ok2 & inside
-    m = np.where(valid[..., None], uv, -1.0).astype(np.float32)
+    m = uv.astype(np.float32)
+    m[~valid] = -1.0
     m.flags.writeable = False
     valid.flags.writeable = False
     return m, valid
