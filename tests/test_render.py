@@ -324,3 +324,30 @@ def test_render_is_identical_in_a_fresh_process():
     list(render_views(5, cam, 48, 48, 2))                 # other scenes first: other bank textures, cached rays
     r = next(render_views(123, cam, 48, 48, 1, chunk=100))
     assert hashlib.sha256(r.rgb.tobytes() + r.range.tobytes() + r.normals.tobytes()).hexdigest() == out.stdout.strip()
+
+
+def test_shadows():
+    """A box hanging between the light and the floor casts a shadow there, and nowhere else."""
+    import dataclasses
+
+    room = Scene.empty_room(4.0, 4.0, 3.0)
+    lamp = np.array([2.0, 2.0, 2.7])
+    box = dataclasses.replace(
+        room, box_center=np.array([[2.0, 2.0, 1.5]]), box_half=np.array([[0.3, 0.3, 0.05]]),
+        box_rot=np.eye(3)[None], box_tex=np.array([0]), light_pos=lamp[None], _tex_cache={})
+    no_shadow = dataclasses.replace(box, shadows=False, _tex_cache={})
+    pose = look_at([0.5, 0.5, 1.0], [2.0, 2.0, 0.0])                   # the floor under the box, seen below it
+    top = Pinhole(fx=60.0, fy=60.0, cx=47.5, cy=47.5)
+    a = render(box, top, W, H, pose)
+    b = render(no_shadow, top, W, H, pose)
+    floor = (a.surface_id == 4)
+    P = (a.range[..., None].astype(np.float64) * _rays(top)[0]) @ pose.R.T + pose.t
+    under = floor & (np.hypot(P[..., 0] - 2.0, P[..., 1] - 2.0) < 0.4)   # the umbra: light blocked by the box
+    assert under.sum() > 20
+    lum_a = a.rgb.astype(float).mean(axis=2)
+    lum_b = b.rgb.astype(float).mean(axis=2)
+    assert np.all(lum_a[under] < lum_b[under] - 10)                    # shadowed
+    np.testing.assert_array_equal(a.rgb[floor & ~under & (np.hypot(P[..., 0] - 2.0, P[..., 1] - 2.0) > 1.0)],
+                                  b.rgb[floor & ~under & (np.hypot(P[..., 0] - 2.0, P[..., 1] - 2.0) > 1.0)])
+    # geometry is the same with and without shadows
+    np.testing.assert_array_equal(a.range, b.range)
