@@ -381,6 +381,17 @@ class _Graph(torch.nn.Module):
         return o["points"], o["confidence"], o["intrinsics"]
 
 
+def test_batch_of_two_equals_singles(adapter):
+    rng = np.random.RandomState(4)
+    x = torch.from_numpy(rng.uniform(-2, 2, size=(2, 3, 42, 56)).astype(np.float32))
+    with torch.no_grad():
+        both = adapter.forward(x)
+        singles = [adapter.forward(x[i:i + 1]) for i in range(2)]
+    assert both["points"].shape == (2, 3, 42, 56) and both["intrinsics"].shape == (2, 3, 3)
+    for k in both:
+        torch.testing.assert_close(both[k], torch.cat([s[k] for s in singles]), rtol=1e-4, atol=1e-4)
+
+
 def test_hook_on_block_output_reaches_decoder(adapter):
     x = torch.from_numpy(np.random.RandomState(2).uniform(-2, 2, size=(1, 3, 42, 56)).astype(np.float32))
     d0: dict = {}
@@ -403,18 +414,20 @@ def test_onnx_and_openvino_match_torch_small(adapter, tmp_path):
     ort = pytest.importorskip("onnxruntime")
     ov = pytest.importorskip("openvino")
     x = torch.from_numpy(np.random.RandomState(0).uniform(-2, 2, size=(1, 3, 126, 168)).astype(np.float32))
+    # the graph is traced on x and run on another image: nothing data-dependent may be baked in
+    x2 = torch.from_numpy(np.random.RandomState(1).uniform(-1, 1, size=(1, 3, 126, 168)).astype(np.float32))
     g = _Graph(adapter).eval()
     with torch.no_grad():
-        ref = [t.numpy() for t in g(x)]
+        ref = [t.numpy() for t in g(x2)]
     path = tmp_path / "u.onnx"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(g, (x,), str(path), dynamo=False, opset_version=17, input_names=["image"],
                           output_names=["points", "confidence", "intrinsics"])
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got_ort = sess.run(None, {"image": x.numpy()})
+    got_ort = sess.run(None, {"image": x2.numpy()})
     compiled = ov.Core().compile_model(ov.convert_model(str(path)), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
-    res = compiled({0: x.numpy()})
+    res = compiled({0: x2.numpy()})
     got_ov = [res[compiled.output(i)] for i in range(3)]
     for tag, got in (("ort", got_ort), ("openvino", got_ov)):
         pts_rel = (np.linalg.norm(got[0] - ref[0], axis=1) / np.linalg.norm(ref[0], axis=1)).max()
