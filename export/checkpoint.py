@@ -250,6 +250,12 @@ def _read_pt(path: Path) -> tuple[dict[str, torch.Tensor], dict | None]:
         if meta is not None and not isinstance(meta, Mapping):
             raise CheckpointError(f"{path}: 'meta' must be a dict, got {type(meta).__name__}")
         return dict(sd), (dict(meta) if meta is not None else None)
+    nested = [k for k, v in obj.items() if isinstance(v, Mapping) and any(isinstance(n, str) and _NAME.match(n)
+                                                                          for n in v)]
+    if nested and not any(isinstance(k, str) and _NAME.match(k) for k in obj):
+        raise CheckpointError(f"{path}: the Extender tensors sit under {nested[0]!r}, not at the top level or under "
+                              "'state_dict' (a dex-train resume state?); pass the ext.pt / ext.safetensors that "
+                              "save_extenders wrote")
     return dict(obj), None
 
 

@@ -182,3 +182,9 @@ def test_save_refusals_and_atomicity(tmp_path, stack):
     save_extenders(target, stack)
     assert load_extenders(target).meta.layers == [0, 2, 3]
     assert sorted(os.listdir(tmp_path)) == ["ext.pt"]
+
+
+def test_nested_state_is_pointed_out(tmp_path, stack):
+    torch.save({"format": "dex-train-state", "step": 3, "stack": dict(stack.state_dict())}, tmp_path / "ext.pt.state")
+    with pytest.raises(CheckpointError, match=r"sit under 'stack'.*resume state"):
+        load_extenders(tmp_path / "ext.pt.state")
