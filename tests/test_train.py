@@ -31,7 +31,7 @@ def _threads():
 
 def _cfg(tmp_path, **kw) -> TrainConfig:
     base = dict(backbone="tiny", images="builtin:32", out=str(tmp_path / "ext.pt"), steps=4, batch=2,
-                size=(56, 56), seed=0, ckpt_every=0, quiet=True)
+                size=(56, 56), seed=0, ckpt_every=0, quiet=True, micro_batch=2)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -114,6 +114,17 @@ def test_folder_images_and_errors(tmp_path):
     # centre-cropped to 4:3 before resizing; the assumed FOV is that of the cropped image
     cam = pinhole_from_fov(56, 42, 70.0)
     np.testing.assert_allclose(s["ray_norm"][0].numpy(), range_from_z(np.ones((42, 56)), cam), rtol=1e-6)
+    # with a calibration file: the intrinsics follow the crop (160x90 -> 120x90 at x0 = 20) and the resize
+    from calib.cameras import KannalaBrandt
+    from calib.io import write_camera_json
+
+    cam_file = write_camera_json(tmp_path / "cam.json", Pinhole(100.0, 101.0, 80.2, 44.7), 160, 90)
+    dsc = PerspectiveDataset(str(d), (56, 42), camera=str(cam_file))
+    expect = Pinhole(100.0 * 56 / 120, 101.0 * 42 / 90, (80.2 - 20 + 0.5) * 56 / 120 - 0.5, (44.7 + 0.5) * 42 / 90 - 0.5)
+    np.testing.assert_allclose(dsc[(0, 0)]["ray_norm"][0].numpy(), range_from_z(np.ones((42, 56)), expect), rtol=1e-5)
+    fish_file = write_camera_json(tmp_path / "fish.json", KannalaBrandt(50, 50, 80, 45, -0.1, 0, 0, 0), 160, 90)
+    with pytest.raises(Exception, match="pinhole"):
+        PerspectiveDataset(str(d), (56, 42), camera=str(fish_file))
     (tmp_path / "empty").mkdir()
     with pytest.raises(TrainDataError, match="no images found"):
         PerspectiveDataset(str(tmp_path / "empty"), (56, 56))
@@ -298,3 +309,24 @@ def test_cli_json_summary_checkpoint_and_errors(tmp_path, capsys):
     assert main(["--backbone", "tiny", "--images", "builtin", "--size", "50x50", "--out", str(out),
                  "--quiet"]) == 2
     assert "multiples of 14" in capsys.readouterr().err
+
+
+def test_torchrun_ddp_two_processes(tmp_path):
+    """Unchanged under torchrun: 2 gloo processes split the batch, rank 0 writes and reports once."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp" / "ext.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    port = str(29500 + (os.getpid() % 400))
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                        port, "-m", "train.cli", "--backbone", "tiny", "--images", "builtin:8", "--size", "56x56",
+                        "--steps", "2", "--batch", "4", "--layers", "0,5", "--out", str(out), "--json", "--quiet",
+                        "--device", "cpu"], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count('"world_size": 2') == 1
+    res = json.loads(r.stdout[r.stdout.index("{"):r.stdout.rindex("}") + 1])
+    assert res["micro_batch"] == 2 and res["steps"] == 2 and math.isfinite(res["final_loss"])
+    ck = load_extenders(out)
+    assert ck.meta.training["world_size"] == 2 and ck.meta.layers == [0, 5]

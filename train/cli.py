@@ -124,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - last resort: one line, exit 3
         print(f"error: internal error: {type(e).__name__}: {e}", file=sys.stderr)
         return 3
+    if not res.is_main:                                   # torchrun: rank 0 reports
+        return 0
     if args.json:
         print(res.to_json())
     elif not args.quiet:

@@ -82,6 +82,7 @@ class TrainResult:
     out: str
     state: str
     steps: int
+    is_main: bool
     start_step: int
     epochs: float
     images_seen: int
@@ -162,6 +163,9 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     os.close(fd)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         torch.save(obj, tmp)
         os.replace(tmp, path)
     except BaseException:
@@ -458,7 +462,13 @@ class Trainer:
             if p.grad is not None and not torch.isfinite(p.grad).all():
                 raise TrainError(f"non-finite gradient at step {self.step} (try a smaller --lr)")
         self.optimizer.step()
-        return float(total / count)
+        mean = (total / count).detach()
+        if self.dist.world_size > 1:                       # log the mean over ranks
+            import torch.distributed as dist
+
+            dist.all_reduce(mean)
+            mean = mean / self.dist.world_size
+        return float(mean)
 
     # -- the loop --------------------------------------------------------------------------------------------
     def data_iter(self):
@@ -513,7 +523,8 @@ class Trainer:
         self.save_checkpoint(final)
         tail = self.loss_history[-10:]
         return TrainResult(
-            out=str(c.out), state=str(state_path(c.out)), steps=self.step, start_step=start,
+            out=str(c.out), state=str(state_path(c.out)), steps=self.step, is_main=self.dist.is_main,
+            start_step=start,
             epochs=self.step * c.batch / max(1, len(self.dataset)), images_seen=self.step * c.batch,
             final_loss=final, mean_loss_last=(sum(tail) / len(tail)) if tail else None, images_per_s=rate,
             batch=c.batch, micro_batch=int(self.micro_batch or self.local_batch), world_size=self.dist.world_size,
