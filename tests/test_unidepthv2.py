@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from export.backbones.unidepthv2 import (
-    HUB_IDS, UniDepthV2Net, bilinear_aa_matrix, build_unidepthv2, camera_rays, fill_fixture_weights,
+    HUB_IDS, _image_chw, UniDepthV2Net, bilinear_aa_matrix, build_unidepthv2, camera_rays, fill_fixture_weights,
     load_unidepthv2_state_dict, plan_infer)
 from export.errors import BackboneError
 from tests.conftest import shared_path
@@ -144,9 +144,9 @@ def test_fixture_b_infer_path(adapter):
         _report("B", name, ours, fb[name])
         assert ours.shape == fb[name].shape, name
         np.testing.assert_allclose(ours, fb[name], **TOL, err_msg=name)
-    # HWC input is the same image
-    pred2 = adapter.infer(np.ascontiguousarray(chw.transpose(1, 2, 0)))
-    np.testing.assert_array_equal(pred2.radius, pred.radius)
+    # HWC (and batched / torch) input is read as the same image
+    np.testing.assert_array_equal(_image_chw(np.ascontiguousarray(chw.transpose(1, 2, 0))), chw)
+    np.testing.assert_array_equal(_image_chw(torch.from_numpy(chw)[None]), chw)
     # intrinsics_opencv: the same network camera mapped by the exact per-axis ratios, OpenCV convention
     f = pred.plan.scale
     k_up = pred.intrinsics[0].astype(np.float64)  # upstream: K_net / f, then minus the padding (0 left, 12 top)
@@ -319,7 +319,7 @@ def test_load_formats_wrappers_and_refusals(adapter, tmp_path):
     old = {"pixel_encoder.patch_embed.proj.weight": torch.zeros(384, 3, 14, 14),
            "pixel_decoder.depth_layer.ups.0.up.1.weight": torch.zeros(128, 1, 7, 7)}
     torch.save(old, tmp_path / "v2old.bin")
-    with pytest.raises(BackboneError, match="v2old"):
+    with pytest.raises(BackboneError, match="2024 'v2old' UniDepthV2 release .*incompatible"):
         build_unidepthv2(weights=tmp_path / "v2old.bin")
     # no pickle of untrusted objects
     with open(tmp_path / "evil.bin", "wb") as fh:

@@ -28,6 +28,7 @@ Deliberate divergences from upstream ``UniDepthV2.infer`` (documented and tested
 from __future__ import annotations
 
 import math
+import re
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,17 +94,17 @@ def _expected_shapes(variant: str) -> dict[str, tuple[int, ...]]:
     return {k: tuple(v.shape) for k, v in net.state_dict().items()}
 
 
-def _is_v2old(keys: dict[str, Any]) -> bool:
-    """The 2024 'v2old' UniDepthV2 release: its decoder has depthwise 7x7 convs at ``ups.N.up.1``
-    (e.g. ``...ups.0.up.1.weight`` [128,1,7,7]); the current release has a parameter-free Upsample there."""
-    for k, v in keys.items():
-        parts = k.split(".")
-        if len(parts) >= 4 and parts[-4] == "ups" and parts[-2] == "1" and parts[-3] == "up" and \
-                parts[-1] == "weight":
-            return True
-        if k.endswith("up.1.weight") and getattr(v, "ndim", 0) == 4 and v.shape[1] == 1:
-            return True
-    return False
+_V2OLD_KEY = re.compile(r"(^|\.)ups\.\d+\.up\.1\.weight$")
+
+
+def _is_v2old(sd: dict[str, Any]) -> bool:
+    """The 2024 'v2old' UniDepthV2 release: about 600 keys (77.6M parameters for vits14) and a decoder with
+    depthwise 7x7 convs at ``ups.N.up.1`` (e.g. ``...ups.0.up.1.weight`` [128,1,7,7]); the current release has a
+    parameter-free Upsample there and 352 (ViT-S/B) or 520 (ViT-L) keys."""
+    if any(_V2OLD_KEY.search(k) for k in sd):
+        return True
+    return 560 <= len(sd) <= 680 and any(k.startswith("pixel_decoder.") for k in sd) and \
+        "pixel_decoder.depth_layer.prompt_camera.0.layers.0.q.weight" not in sd
 
 
 def _read_file(path: Path) -> dict:
@@ -189,8 +190,9 @@ def load_unidepthv2_state_dict(weights: str | Path,
     sd = _unwrap(_read_file(p), src)
     if _is_v2old(sd):
         raise BackboneError(
-            f"weights {src}: this is the 2024 'v2old' UniDepthV2 release ({len(sd)} keys, decoder with depthwise "
-            "7x7 convs at ups.N.up.1), which has a different, incompatible decoder. dex-edge supports the current "
+            f"weights {src}: this is the 2024 'v2old' UniDepthV2 release ({len(sd)} keys, "
+            f"{sum(v.numel() for v in sd.values()) / 1e6:.1f}M parameters, decoder with depthwise 7x7 convs at "
+            "ups.N.up.1), which has a different, incompatible architecture. dex-edge supports the current "
             "UniDepthV2 release: lpiccinelli/unidepth-v2-vit{s,b,l}14 (352/352/520 keys)")
     pe = sd.get("pixel_encoder.patch_embed.proj.weight")
     if pe is None:
