@@ -249,6 +249,25 @@ def test_camera_rays_exact_pixel_mapping():
         camera_rays(np.eye(2), plan)
 
 
+def test_k_rescale_uses_exact_per_axis_ratio():
+    """Divergence: upstream scales K by the scalar f (1.964 for 120x360) although the image is resized by
+    714/360 = 1.983 and 294/144 = 2.042; we map each network pixel centre back exactly."""
+    plan = plan_infer(120, 360)
+    k = np.array([[200.0, 0, 179.5], [0, 200.0, 59.5], [0, 0, 1]])
+    rays, _ = camera_rays(k, plan)
+    i, j = 280, 700  # a network pixel near the bottom-right corner
+    u = (j + 0.5) * 360 / 714 - 0.5
+    v = (i + 0.5) * 144 / 294 - 0.5 - 12
+    r = np.array([(u - 179.5) / 200.0, (v - 59.5) / 200.0, 1.0])
+    np.testing.assert_allclose(rays[i, j], r / np.linalg.norm(r), atol=1e-6)
+    # upstream: K[:2] *= f in its +0.5 pixel-centre convention, cy shifted by the padding first
+    f = plan.scale
+    fx, cx, cy = 200.0 * f, (179.5 + 0.5) * f, (59.5 + 0.5 + 12) * f
+    r_up = np.array([(j + 0.5 - cx) / fx, (i + 0.5 - cy) / fx, 1.0])
+    ang = np.arccos(np.clip(np.dot(r_up / np.linalg.norm(r_up), rays[i, j]), -1, 1))
+    assert ang > 2e-3  # about 0.2 degrees at this pixel
+
+
 def test_given_rays_replace_prediction(adapter):
     x = torch.from_numpy(np.random.RandomState(5).uniform(-2, 2, size=(1, 3, 56, 84)).astype(np.float32))
     cam = _Pin(40.0, 40.0, 41.5, 27.5)
