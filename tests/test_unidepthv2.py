@@ -265,7 +265,7 @@ def test_k_rescale_uses_exact_per_axis_ratio():
     fx, cx, cy = 200.0 * f, (179.5 + 0.5) * f, (59.5 + 0.5 + 12) * f
     r_up = np.array([(j + 0.5 - cx) / fx, (i + 0.5 - cy) / fx, 1.0])
     ang = np.arccos(np.clip(np.dot(r_up / np.linalg.norm(r_up), rays[i, j]), -1, 1))
-    assert ang > 2e-3  # about 0.2 degrees at this pixel
+    assert ang > 1e-2  # about 1.1 degrees at this pixel
 
 
 def test_given_rays_replace_prediction(adapter):
