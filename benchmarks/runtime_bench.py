@@ -7,7 +7,7 @@
   compile, one warm-up inference); median of ``--startup-reps``. Goal ≤ 2 s for a ViT-S bundle.
 * overhead: pre (resize 1752×1168 → export size, HWC uint8 → NCHW float32) + post (outputs back to 1752×1168,
   depth and points through the LUT) as a % of inference, per run, median over ``--runs``. Goal ≤ 3 %.
-* RSS: resident memory after a warm-up and after ``--rss-runs`` runs. Goal: growth < 2 %.
+* RSS: resident memory after a warm-up and after ``--rss-runs`` runs, in a fresh process. Goal: growth < 2 %.
 
 Without ``--bundle`` the script builds, with tests/bundle_factory.py, a "heavy" 518×518 factory bundle (a
 ViT-S-like token MLP stack, 24 blocks, D = 384: 28 M parameters, ≈ 78 GFLOP, about Depth Anything small) with a KB camera at 1752×1168, and, for the RSS
@@ -118,7 +118,25 @@ def bench_overhead(bundle: Path, backend: str, threads: int | None, image: np.nd
         "post_ms": latency_stats(post_a).to_dict(),
         "overhead_pct_median_ratio": float(np.median(per_run)),
         "overhead_pct_of_medians": float((np.median(pre_a) + np.median(post_a)) / np.median(inf_a) * 100.0),
+        # best-case (least contended) runs: robust when other processes share the cores
+        "overhead_pct_of_minimums": float((pre_a.min() + post_a.min()) / inf_a.min() * 100.0),
     }
+
+
+def bench_rss_subprocess(bundle: Path, backend: str, threads: int | None, size: tuple[int, int], runs: int,
+                         camera: bool) -> dict[str, Any]:
+    """The RSS loop in a fresh interpreter (as deployed): earlier sessions of this script would otherwise leave
+    a fragmented heap behind and blur a leak measurement."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--rss-worker", str(bundle), "--rss-backend", backend,
+           "--rss-runs", str(runs), "--image-size", f"{size[0]}x{size[1]}", "--quiet"]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    if not camera:
+        cmd.append("--no-camera")
+    out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=7200)
+    if out.returncode != 0:
+        raise RuntimeError(f"RSS worker failed: {out.stderr.strip()[-500:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def bench_rss(bundle: Path, backend: str, threads: int | None, image: np.ndarray, runs: int, camera: Any,
@@ -150,7 +168,9 @@ def bench_rss(bundle: Path, backend: str, threads: int | None, image: np.ndarray
     if bar is not None:
         bar.close()
     rss1 = samples[-1][1]
-    return {"backend": backend, "graph": s.graph.id, "bundle": str(bundle), "warmup_runs": warm, "runs": runs,
+    half = [(i, r) for i, r in samples if i >= runs // 2]
+    slope = float(np.polyfit([i for i, _ in half], [r for _, r in half], 1)[0] * 1000) if len(half) >= 2 else 0.0
+    return {"mib_per_1000_runs_second_half": slope, "backend": backend, "graph": s.graph.id, "bundle": str(bundle), "warmup_runs": warm, "runs": runs,
             "wall_s": wall, "rss_after_warmup_mb": rss0, "rss_end_mb": rss1, "rss_max_mb": max(r for _, r in samples),
             "growth_pct": (rss1 - rss0) / rss0 * 100.0, "samples": samples, "peak_rss_mb": peak_rss_mb()}
 
@@ -168,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-camera", action="store_true", help="range only (no depth/points) in post-processing")
     ap.add_argument("--json", type=Path, default=REPO / "benchmarks" / "results" / "runtime_bench.json")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--rss-worker", type=Path, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     try:
         w, h = (int(v) for v in a.image_size.lower().split("x"))
@@ -177,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     backends = [b.strip() for b in a.backends.split(",") if b.strip()]
     image = _image(w, h)
     camera = None if a.no_camera else _default_camera(w, h)
+    if a.rss_worker is not None:
+        print(json.dumps(bench_rss(a.rss_worker, a.rss_backend, a.threads, image, a.rss_runs, camera, True)))
+        return 0
     tmp = None
     notes = []
     t_build = None
@@ -216,7 +240,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{b}] overhead ×{a.runs} …", file=sys.stderr)
         res["overhead"][b] = bench_overhead(main_bundle, b, a.threads, image, a.runs, camera)
     if a.rss_runs > 0:
-        res["rss"] = bench_rss(rss_bundle, a.rss_backend, a.threads, image, a.rss_runs, camera, a.quiet)
+        if not a.quiet:
+            print(f"[{a.rss_backend}] RSS over {a.rss_runs} runs (fresh process) …", file=sys.stderr)
+        res["rss"] = bench_rss_subprocess(rss_bundle, a.rss_backend, a.threads, (w, h), a.rss_runs, camera is not None)
 
     res["loadavg_after"] = list(os.getloadavg())
     rows = []
@@ -226,18 +252,22 @@ def main(argv: list[str] | None = None) -> int:
                      f"≤ {GOALS['startup_s']:g} s", "ok" if st["total_s"] <= GOALS["startup_s"] else "MISS"])
         rows.append([b, "  of which Session() (verify, load, warm-up)", f"{st['session_s']:.2f} s", "", ""])
         rows.append([b, "  first inference", f"{st['first_inference_ms']:.0f} ms", "", ""])
-        rows.append([b, f"pre p50 ({w}x{h} → {ov['export_size'][1]}x{ov['export_size'][0]})",
-                     f"{ov['pre_ms']['p50']:.2f} ms", "", ""])
-        rows.append([b, "infer p50", f"{ov['infer_ms']['p50']:.1f} ms", "", ""])
-        rows.append([b, "post p50 (" + ("range, depth, points" if ov["depth_and_points"] else "range") + ")",
-                     f"{ov['post_ms']['p50']:.2f} ms", "", ""])
+        rows.append([b, f"pre p50 (min) ({w}x{h} → {ov['export_size'][1]}x{ov['export_size'][0]})",
+                     f"{ov['pre_ms']['p50']:.2f} ms ({ov['pre_ms']['min']:.2f})", "", ""])
+        rows.append([b, "infer p50 (min)", f"{ov['infer_ms']['p50']:.1f} ms ({ov['infer_ms']['min']:.1f})", "", ""])
+        rows.append([b, "post p50 (min) (" + ("range, depth, points" if ov["depth_and_points"] else "range") + ")",
+                     f"{ov['post_ms']['p50']:.2f} ms ({ov['post_ms']['min']:.2f})", "", ""])
         rows.append([b, "pre+post / infer (median per run)", f"{ov['overhead_pct_median_ratio']:.2f} %",
                      f"≤ {GOALS['overhead_pct']:g} %",
                      "ok" if ov["overhead_pct_median_ratio"] <= GOALS["overhead_pct"] else "MISS"])
+        rows.append([b, "pre+post / infer (minimum of each)", f"{ov['overhead_pct_of_minimums']:.2f} %",
+                     f"≤ {GOALS['overhead_pct']:g} %",
+                     "ok" if ov["overhead_pct_of_minimums"] <= GOALS["overhead_pct"] else "MISS"])
     if res["rss"] is not None:
         r = res["rss"]
         rows.append([r["backend"], f"RSS growth over {r['runs']} runs",
-                     f"{r['growth_pct']:+.2f} % ({r['rss_after_warmup_mb']:.0f} → {r['rss_end_mb']:.0f} MiB)",
+                     f"{r['growth_pct']:+.2f} % ({r['rss_after_warmup_mb']:.0f} → {r['rss_end_mb']:.0f} MiB; "
+                     f"{r['mib_per_1000_runs_second_half']:+.2f} MiB/1000 runs in the 2nd half)",
                      f"< {GOALS['rss_growth_pct']:g} %", "ok" if r["growth_pct"] < GOALS["rss_growth_pct"] else "MISS"])
     c = res["cpu"]
     print(f"machine: {c['model']}, {c['logical_cores']} logical cores, flags: {' '.join(c['flags'])}; load average "
