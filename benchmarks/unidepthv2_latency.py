@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if a.threads:
         torch.set_num_threads(a.threads)
-    ad = build_unidepthv2(a.variant)
+    ad = build_unidepthv2(a.variant, weights="random")
     fill_fixture_weights(ad.model)
     h, w = a.size
     x = torch.from_numpy(np.random.RandomState(0).uniform(-2, 2, size=(1, 3, h, w)).astype(np.float32))

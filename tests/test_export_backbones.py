@@ -70,11 +70,11 @@ def small_unidepth(monkeypatch):
 
 
 def test_unidepthv2_small_random_exports_and_passes(tmp_path, small_unidepth):
-    adapter = create_backbone("unidepthv2", variant=small_unidepth)
+    adapter = create_backbone("unidepthv2", variant=small_unidepth, weights="random")
     ck = tmp_path / "ext.pt"
     _ckpt(adapter, ck, seed=2)
     out = tmp_path / "udv2"
-    rep = export_bundle(ExportOptions(out=out, backbone="unidepthv2", variant=small_unidepth, ckpt=str(ck),
+    rep = export_bundle(ExportOptions(out=out, backbone="unidepthv2", variant=small_unidepth, weights="random", ckpt=str(ck),
                                       size=(84, 112), quiet=True))
     assert rep.ok and {(g.format, g.precision) for g in rep.graphs} == {("onnx", "fp32"), ("openvino", "fp32")}
     for g in rep.graphs:

@@ -32,7 +32,7 @@ def _report(tag: str, name: str, ours: np.ndarray, ref: np.ndarray) -> None:
 @pytest.fixture(scope="module")
 def adapter():
     torch.manual_seed(0)
-    ad = build_unidepthv2("vits14")
+    ad = build_unidepthv2("vits14", weights="random")
     fill_fixture_weights(ad.model)
     return ad
 
@@ -63,7 +63,7 @@ def test_state_dict_equals_official_keys(variant):
 def test_adapter_contract_all_variants():
     expect = {"vits14": (12, 384), "vitb14": (12, 768), "vitl14": (24, 1024)}
     for variant, (n, d) in expect.items():
-        ad = build_unidepthv2(variant, device="meta")
+        ad = build_unidepthv2(variant, weights="random", device="meta")
         assert (ad.family, ad.variant, ad.output_kind, ad.output_name) == ("unidepthv2", variant, "range", "range")
         sites = ad.sites()
         assert [s.index for s in sites] == list(range(n))
@@ -85,12 +85,12 @@ def test_adapter_contract_all_variants():
 def test_registered_in_backbone_registry():
     from export.backbones import BACKBONES, create_backbone, list_backbones
     assert "unidepthv2" in list_backbones() and "unidepthv2" in BACKBONES
-    ad = create_backbone("unidepthv2", variant="vitb14", device="meta")
+    ad = create_backbone("unidepthv2", variant="vitb14", weights="random", device="meta")
     assert ad.variant == "vitb14" and len(ad.sites()) == 12
     with pytest.raises(BackboneError, match="variants are"):
-        create_backbone("unidepthv2", variant="vitg14", device="meta")
+        create_backbone("unidepthv2", variant="vitg14", weights="random", device="meta")
     with pytest.raises(BackboneError, match="unknown option"):
-        create_backbone("unidepthv2", device="meta", colour="red")
+        create_backbone("unidepthv2", weights="random", device="meta", colour="red")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -365,6 +365,9 @@ def test_hub_ids_offline_and_online(monkeypatch, tmp_path, adapter):
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", offline)
     with pytest.raises(BackboneError, match=r"lpiccinelli/unidepth-v2-vits14.*Offline\?"):
         build_unidepthv2(weights="lpiccinelli/unidepth-v2-vits14")
+    # no --weights means the official release of the variant (never a silent random model)
+    with pytest.raises(BackboneError, match=r"lpiccinelli/unidepth-v2-vitb14.*Offline\?"):
+        build_unidepthv2("vitb14")
 
     # online: safetensors missing on the hub -> falls back to pytorch_model.bin; variant from the file
     bin_path = tmp_path / "pytorch_model.bin"

@@ -460,8 +460,10 @@ def build_unidepthv2(variant: str | None = None, weights: str | Path | None = No
     """Build the UniDepthV2 adapter.
 
     ``variant``: vits14 (default), vitb14, vitl14; read from the weights when None. ``weights``: a local
-    checkpoint, a folder, or a hub id (see :func:`load_unidepthv2_state_dict`); None builds the architecture with
-    random initialisation (tests, export dry runs). ``device="meta"`` builds it without memory (shapes only).
+    checkpoint, a folder, or a hub id (see :func:`load_unidepthv2_state_dict`); None means the official release
+    of the variant (``lpiccinelli/unidepth-v2-<variant>``, downloaded when online), as for every family;
+    ``"random"`` builds the architecture with random initialisation (tests, export dry runs, benchmarks).
+    ``device="meta"`` builds it without memory (shapes only).
     Unknown keyword arguments raise :class:`BackboneError`.
     """
     if kw:
@@ -470,7 +472,9 @@ def build_unidepthv2(variant: str | None = None, weights: str | Path | None = No
         raise BackboneError(f"--variant {variant!r}: UniDepthV2 variants are {', '.join(VARIANTS)}")
     sd = None
     source = "random initialisation"
-    if weights is not None:
+    if weights is None:
+        weights = f"lpiccinelli/unidepth-v2-{variant or DEFAULT_VARIANT}"
+    if str(weights) != "random":
         sd, variant, source = load_unidepthv2_state_dict(weights, variant)
     variant = variant or DEFAULT_VARIANT
     with torch.device(device):
