@@ -188,11 +188,12 @@ def test_objective_with_zero_E_equals_backbone_and_grads_reach_only_extenders():
 # ------------------------------------------------------------------------------------------------- training
 def test_training_lowers_heldout_consistency_loss_vs_E0(tmp_path, capsys):
     """The real check: a short run on the tiny ViT lowers the held-out loss by >= 20 % vs E = 0."""
-    cfg = TrainConfig(backbone="tiny", images="builtin:256", out=str(tmp_path / "ext.pt"), steps=40, batch=8,
-                      lr=1e-2, size=(112, 112), seed=0, ckpt_every=0, quiet=True)
+    # 40 steps of 4 images at 84x84, lr 1e-2: 30.1 / 30.0 / 33.3 % lower for seeds 0 / 1 / 2 when tuned
+    cfg = TrainConfig(backbone="tiny", images="builtin:256", out=str(tmp_path / "ext.pt"), steps=40, batch=4,
+                      micro_batch=4, lr=1e-2, size=(84, 84), seed=0, ckpt_every=0, quiet=True)
     t = Trainer(cfg)
     before = {k: v.clone() for k, v in t.adapter.model.state_dict().items()}
-    held = PerspectiveDataset("builtin:32", (112, 112), seed=10_000, fixed_epoch=0)
+    held = PerspectiveDataset("builtin:32", (84, 84), seed=10_000, fixed_epoch=0)
     base = evaluate(t.adapter, ExtenderStack.for_adapter(t.adapter, zero_E=True), held)
     res = t.run()
     trained = evaluate(t.adapter, t.stack, held)

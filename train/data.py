@@ -8,7 +8,9 @@ and the two sampling grids between them, ready for :func:`torch.nn.functional.gr
 * ``grid_p`` (H, W, 2):   for every perspective pixel, where to read the fisheye output (T⁻¹),
 
 with their validity masks. The maps come from :class:`calib.warp.FisheyeWarp` (one per camera pair, cached here
-as torch tensors); the distortion coefficients come from :func:`calib.warp.sample_kb` in the paper's ranges.
+as torch tensors); the distortion coefficients come from :func:`calib.warp.sample_kb` in the paper's ranges, and
+the fisheye focal from :func:`calib.warp.kb_camera_for_perspective`: the perspective field of view (up to the
+KB fold) fills the fisheye image's inscribed circle. Fisheye and perspective images have the same size.
 Everything a sample contains is a pure function of ``(seed, epoch, index)``, which is what makes ``--resume``
 bit-exact and keeps every DDP rank consistent.
 
@@ -22,7 +24,7 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator
 
 import numpy as np
 import torch

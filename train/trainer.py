@@ -487,7 +487,6 @@ class Trainer:
         start = self.step
         t0 = time.perf_counter()
         frozen_backbone_check(self.adapter)
-        backbone_before = None
         if self.total_steps > start:
             it = self.data_iter()
             bar = tqdm(total=self.total_steps, initial=start, disable=c.quiet or not self.dist.is_main,
@@ -517,7 +516,6 @@ class Trainer:
             rate = images / max(time.perf_counter() - t_loop, 1e-9)
         else:
             rate = None
-        del backbone_before
         frozen_backbone_check(self.adapter)
         final = self.loss_history[-1] if self.loss_history else None
         self.save_checkpoint(final)
