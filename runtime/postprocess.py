@@ -84,7 +84,7 @@ def prepare_lut(lut: Any, source: str, how: str) -> PreparedLut:
         ok_z = valid & np.isfinite(cos) & (cos > 0)
     cos_z = np.where(ok_z, cos, np.float32(np.nan)).astype(np.float32)
     ok_r = valid & np.isfinite(rays).all(axis=-1)
-    rays_m = np.where(ok_r[None], rays.transpose(2, 0, 1), np.float32(np.nan)).astype(np.float32)
+    rays_m = np.ascontiguousarray(np.where(ok_r[None], rays.transpose(2, 0, 1), np.float32(np.nan)), dtype=np.float32)
     return PreparedLut(width=int(lut.width), height=int(lut.height), cos_z=cos_z, rays=rays_m, valid=ok_r,
                        camera=lut.camera, source=source, how=how)
 

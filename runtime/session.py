@@ -104,7 +104,14 @@ class Session:
                 of each image), ``(CameraModel, (w, h))``, a ``calib.io.CameraFile`` or a camera file path.
     variant:    "dex" (Extender graph, predicts range) or "base" (the backbone alone).
     backend_options: extra backend settings (ORT SessionOptions attributes / config entries; OpenVINO compile
-                config, e.g. ``{"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": 2}``).
+                config, e.g. ``{"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": 2}``, or ``{"CACHE_DIR": dir}``
+                to cache compiled models between start-ups).
+    verify:     check size and sha256 of every file the session uses (default; fail closed, naming the file).
+
+    Loading: reads and validates ``manifest.json`` (schema version), picks the graph for variant × backend ×
+    precision, verifies its files (+ ``lut.npz`` and the probe), loads it (ONNX Runtime: ORT_ENABLE_ALL,
+    ``threads`` intra-op threads; OpenVINO: LATENCY hint, ``threads``, inference precision f32 for fp32 graphs or
+    the graph entry's ``inference_precision``) and runs one warm-up inference (``first_inference_ms``).
 
     Thread safety: ``run`` may be called from several threads at once. Inputs go through per-thread buffers,
     ONNX Runtime sessions are re-entrant and OpenVINO gets one infer request per thread; the LUT cache is locked.
