@@ -1,0 +1,332 @@
+"""Supervised "teacher" training of the built-in ``tiny`` ViT on perspective renders (issue 10).
+
+The demo's backbone is a perspective depth model in miniature: the default ``tiny`` ViT (D = 192, 6 blocks,
+patch 14) trained, supervised, on perspective views of :mod:`calib.render`'s procedural rooms (pinhole cameras,
+horizontal field of view drawn in ``fov_range``), with a scale-invariant + L1 loss on log z-depth over valid
+pixels, Adam. It never sees a fisheye image: that is the Extenders' job.
+
+Two stages, both deterministic in their seeds:
+
+* :func:`render_dataset` ray-casts ``n`` views to an ``.npz`` cache (``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W)
+  float16 z metres (0 where invalid), ``fov`` (N,) degrees), in parallel worker processes (numpy only);
+* :func:`train_teacher` trains and writes the state dict as safetensors (fp16 storage, read back as fp32 by
+  ``create_backbone("tiny", weights=...)``) and returns a :class:`TeacherResult` with held-out AbsRel / δ1.
+
+``python -m train.teacher --help`` runs both; ``benchmarks/make_demo.py`` chains it with the Extenders and the probe.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["render_dataset", "load_dataset", "train_teacher", "evaluate_teacher", "TeacherResult",
+           "pinhole_for_fov", "depth_metrics", "DepthMetrics"]
+
+
+def pinhole_for_fov(width: int, height: int, fov_deg: float):
+    """Centred square-pixel pinhole with horizontal field of view ``fov_deg``."""
+    from calib.cameras import Pinhole
+
+    f = (width / 2.0) / math.tan(math.radians(float(fov_deg)) / 2.0)
+    return Pinhole(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
+
+
+def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    seed, start, stop, width, height, fov_lo, fov_hi = args
+    from calib.render import Scene, random_pose, render, scene_seed
+
+    n = stop - start
+    rgb = np.zeros((n, height, width, 3), np.uint8)
+    dep = np.zeros((n, height, width), np.float16)
+    fov = np.zeros(n, np.float32)
+    for j, i in enumerate(range(start, stop)):
+        rng = np.random.default_rng(scene_seed(seed + 7, i))
+        f = float(rng.uniform(fov_lo, fov_hi)) if fov_hi > fov_lo else float(fov_lo)
+        scene = Scene.random(scene_seed(seed, i))
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)))
+        r = render(scene, pinhole_for_fov(width, height, f), width, height, pose)
+        ok = r.valid & np.isfinite(r.depth_z) & (r.depth_z > 0)
+        rgb[j] = r.rgb
+        dep[j] = np.where(ok, r.depth_z, 0.0).astype(np.float16)
+        fov[j] = f
+    return rgb, dep, fov
+
+
+def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[int, int] = (168, 112),
+                   fov_range: tuple[float, float] = (60.0, 90.0), workers: int = 2, quiet: bool = False) -> Path:
+    """Render ``n`` perspective views (``size`` = (W, H)) to the ``.npz`` cache ``path`` (atomic write).
+
+    View ``i``: scene ``Scene.random(scene_seed(seed, i))``, its ``random_pose``, horizontal FOV uniform in
+    ``fov_range``. Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    w, h = int(size[0]), int(size[1])
+    step = 25
+    jobs = [(int(seed), s, min(s + step, n), w, h, float(fov_range[0]), float(fov_range[1]))
+            for s in range(0, n, step)]
+    parts = []
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as ex:
+        for res in tqdm(ex.map(_render_chunk, jobs), total=len(jobs), disable=quiet, desc=f"render {n}"):
+            parts.append(res)
+    rgb = np.concatenate([p[0] for p in parts])
+    dep = np.concatenate([p[1] for p in parts])
+    fov = np.concatenate([p[2] for p in parts])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+    os.close(fd)
+    np.savez(tmp, rgb=rgb, depth=dep, fov=fov, seed=np.int64(seed), size=np.array([w, h]))
+    os.replace(tmp, path)
+    return path
+
+
+def load_dataset(path: str | os.PathLike, size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+    """The cache's arrays; ``size`` (W, H) resizes the views (RGB: area average; z: nearest, so depth values stay
+    exact surface samples and invalid pixels stay 0). The field of view is unchanged by a resize."""
+    with np.load(str(path)) as z:
+        d = {k: z[k] for k in z.files}
+    if size is not None and tuple(d["rgb"].shape[2:0:-1]) != tuple(size):
+        import cv2
+
+        w, h = int(size[0]), int(size[1])
+        d["rgb"] = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in d["rgb"]])
+        d["depth"] = np.stack([cv2.resize(dp.astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+                               for dp in d["depth"]]).astype(np.float16)
+        d["size"] = np.array([w, h])
+    return d
+
+
+@dataclass
+class DepthMetrics:
+    """AbsRel, δ1 (max(p/g, g/p) < 1.25), RMSE (m) and RMSE of log depth over valid pixels."""
+
+    abs_rel: float
+    delta1: float
+    rmse: float
+    rmse_log: float
+    pixels: int
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> DepthMetrics:
+    """pred, gt (...) metres, valid (...) bool -> :class:`DepthMetrics` pooled over all valid pixels."""
+    m = valid & np.isfinite(gt) & (gt > 0) & np.isfinite(pred) & (pred > 0)
+    p, g = pred[m].astype(np.float64), gt[m].astype(np.float64)
+    if p.size == 0:
+        return DepthMetrics(float("nan"), float("nan"), float("nan"), float("nan"), 0)
+    ratio = np.maximum(p / g, g / p)
+    return DepthMetrics(abs_rel=float(np.mean(np.abs(p - g) / g)), delta1=float(np.mean(ratio < 1.25)),
+                        rmse=float(np.sqrt(np.mean((p - g) ** 2))),
+                        rmse_log=float(np.sqrt(np.mean((np.log(p) - np.log(g)) ** 2))), pixels=int(p.size))
+
+
+@dataclass
+class TeacherResult:
+    out: str
+    steps: int
+    batch: int
+    train_views: int
+    val_views: int
+    size_wh: list[int]
+    train_s: float
+    final_loss: float
+    val: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+def _normalise(rgb_u8, adapter):
+    import torch
+
+    x = torch.from_numpy(rgb_u8).permute(0, 3, 1, 2).float() / 255.0
+    mean = torch.tensor(adapter.mean, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(adapter.std, dtype=torch.float32).view(1, 3, 1, 1)
+    return (x - mean) / std
+
+
+def predict_depth(adapter, rgb_u8: np.ndarray, batch: int = 32) -> np.ndarray:
+    """(N,H,W,3) uint8 -> (N,H,W) float32 metres from the adapter's output (no grad)."""
+    import torch
+
+    outs = []
+    with torch.no_grad():
+        for s in range(0, len(rgb_u8), batch):
+            y = adapter.forward(_normalise(rgb_u8[s:s + batch], adapter))[adapter.output_name]
+            outs.append(y[:, 0].float().numpy())
+    return np.concatenate(outs)
+
+
+def evaluate_teacher(adapter, data: dict[str, np.ndarray]) -> DepthMetrics:
+    pred = predict_depth(adapter, data["rgb"])
+    gt = data["depth"].astype(np.float32)
+    return depth_metrics(pred, gt, gt > 0)
+
+
+def _loss(pred, gt):
+    """Scale-invariant log loss (λ = 0.85, as in Eigen et al.) + L1 on log depth, over gt > 0."""
+    import torch
+
+    m = gt > 0
+    lp = torch.log(pred.clamp_min(1e-3))
+    lg = torch.log(gt.clamp_min(1e-3))
+    d = (lp - lg) * m
+    n = m.flatten(1).sum(1).clamp_min(1)
+    mean = d.flatten(1).sum(1) / n
+    mean2 = (d ** 2).flatten(1).sum(1) / n
+    si = torch.sqrt((mean2 - 0.85 * mean ** 2).clamp_min(1e-8))
+    l1 = d.abs().flatten(1).sum(1) / n
+    return (si + l1).mean()
+
+
+def save_state_fp16(model, path: str | os.PathLike) -> Path:
+    """Atomic safetensors write of ``model.state_dict()`` in fp16 (``tiny``'s loader converts back)."""
+    import torch
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().to(torch.float16).contiguous() for k, v in model.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".safetensors")
+    os.close(fd)
+    save_file(sd, tmp, metadata={"what": "dex-edge demo teacher: tiny ViT trained on perspective renders"})
+    os.replace(tmp, path)
+    return path
+
+
+def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out: str | os.PathLike,
+                  steps: int = 3000, batch: int = 16, lr: float = 1e-3, seed: int = 0, time_budget_s: float | None = None,
+                  eval_every: int = 500, threads: int | None = 1, size: tuple[int, int] | None = None,
+                  init: str | os.PathLike | None = None, quiet: bool = False) -> TeacherResult:
+    """Train the default ``tiny`` ViT on the cached renders; write ``out`` (fp16 safetensors).
+
+    Adam (lr with 5 % warm-up and cosine decay), random horizontal flips. Stops at ``steps`` or when
+    ``time_budget_s`` is spent (the schedule then keeps its length: the lr simply was not annealed fully).
+    ``threads`` = 1 by default: on a shared, oversubscribed CPU one intra-op thread is several times faster than
+    two spinning ones. ``size`` (W, H) resizes the cached views (see :func:`load_dataset`). ``init``: start from
+    these weights (a second phase; fresh Adam state and schedule) instead of the seeded initialisation."""
+    import torch
+    from tqdm import tqdm
+
+    from export.backbones import create_backbone
+
+    if threads:
+        torch.set_num_threads(int(threads))
+    torch.manual_seed(seed)
+    tr = load_dataset(train_npz, size)
+    va = load_dataset(val_npz, size)
+    adapter = create_backbone("tiny", seed=seed, weights=str(init) if init is not None else None)
+    model = adapter.model
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    warm = max(1, steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * (0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)) * 0.95 + 0.05))
+    rng = np.random.default_rng(seed)
+    N = len(tr["rgb"])
+    hist = []
+    t0 = time.perf_counter()
+    ema = None
+    bar = tqdm(range(steps), disable=quiet, desc="teacher")
+    done = 0
+    for step in bar:
+        idx = rng.integers(0, N, batch)
+        rgb = tr["rgb"][idx]
+        gt = tr["depth"][idx].astype(np.float32)
+        if rng.random() < 0.5:
+            rgb, gt = rgb[:, :, ::-1], gt[:, :, ::-1]
+        x = _normalise(np.ascontiguousarray(rgb), adapter)
+        g = torch.from_numpy(np.ascontiguousarray(gt)).unsqueeze(1)
+        pred = adapter.forward(x)[adapter.output_name]
+        loss = _loss(pred, g)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        done = step + 1
+        loss = loss.detach()
+        ema = float(loss) if ema is None else 0.98 * ema + 0.02 * float(loss)
+        bar.set_postfix(loss=f"{ema:.4f}")
+        if eval_every and done % eval_every == 0:
+            model.eval()
+            m = evaluate_teacher(adapter, {k: v[:64] for k, v in va.items() if k in ("rgb", "depth")})
+            model.train()
+            hist.append({"step": done, "loss": ema, "val_abs_rel": m.abs_rel, "val_delta1": m.delta1,
+                         "elapsed_s": time.perf_counter() - t0})
+            if not quiet:
+                print(f"step {done}: loss {ema:.4f} val AbsRel {m.abs_rel:.4f} d1 {m.delta1:.4f}", file=sys.stderr)
+        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+            break
+    train_s = time.perf_counter() - t0
+    model.eval()
+    save_state_fp16(model, out)
+    # evaluate what ships: reload the fp16 file
+    shipped = create_backbone("tiny", weights=str(out))
+    m = evaluate_teacher(shipped, va)
+    return TeacherResult(out=str(out), steps=done, batch=batch, train_views=N, val_views=len(va["rgb"]),
+                         size_wh=[int(tr["rgb"].shape[2]), int(tr["rgb"].shape[1])], train_s=train_s,
+                         final_loss=float(ema if ema is not None else float("nan")), val=asdict(m), history=hist)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m train.teacher", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cache", default="/tmp/dex_teacher", help="folder for the render caches (default /tmp/dex_teacher)")
+    p.add_argument("--n-train", type=int, default=3000, help="training views (default 3000)")
+    p.add_argument("--n-val", type=int, default=200, help="held-out views (default 200)")
+    p.add_argument("--size", default="168x112", help="render/training size WxH (default 168x112)")
+    p.add_argument("--fov", default="60,90", help="horizontal FOV range in degrees (default 60,90)")
+    p.add_argument("--train-size", default="126x84", help="training size WxH (cache resized; default 126x84)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--time-budget-s", type=float, help="stop training after this many seconds")
+    p.add_argument("--workers", type=int, default=2, help="render processes")
+    p.add_argument("--out", default="export/assets/demo_teacher.safetensors")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    w, h = (int(v) for v in a.size.lower().split("x"))
+    lo, hi = (float(v) for v in a.fov.split(","))
+    cache = Path(a.cache)
+    trp = cache / f"train_{a.seed}_{a.n_train}_{w}x{h}.npz"
+    vap = cache / f"val_{a.seed}_{a.n_val}_{w}x{h}.npz"
+    t0 = time.perf_counter()
+    if not trp.exists():
+        render_dataset(trp, a.n_train, seed=a.seed, size=(w, h), fov_range=(lo, hi), workers=a.workers, quiet=a.quiet)
+    if not vap.exists():
+        render_dataset(vap, a.n_val, seed=a.seed + 999_331, size=(w, h), fov_range=(lo, hi), workers=a.workers,
+                       quiet=a.quiet)
+    render_s = time.perf_counter() - t0
+    res = train_teacher(trp, vap, a.out, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
+                        time_budget_s=a.time_budget_s, quiet=a.quiet,
+                        size=tuple(int(v) for v in a.train_size.lower().split("x")))
+    d = asdict(res)
+    d["render_s"] = render_s
+    if a.json:
+        print(json.dumps(d, indent=2))
+    elif not a.quiet:
+        print(f"teacher: {res.steps} steps in {res.train_s:.0f} s (render {render_s:.0f} s); held-out AbsRel "
+              f"{res.val['abs_rel']:.4f} delta1 {res.val['delta1']:.4f} -> {res.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
