@@ -42,7 +42,7 @@ def cpu_info() -> dict:
                 break
     except OSError:
         pass
-    return {"model": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "flags": flags}
+    return {"model": model, "cores": os.cpu_count(), "flags": flags}
 
 
 def da_v2_small_dir(tmp: Path) -> Path:
@@ -95,29 +95,36 @@ def measure(name: str, backbone: str, size: tuple[int, int], batch: int, steps: 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer steps, no 518x518 run")
-    ap.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    ap.add_argument("--threads", default="1,2",
+                    help="comma-separated torch thread counts to measure (default 1,2; on a shared 2-core machine "
+                         "2 OpenMP threads under contention ran ~10x slower than 1)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "train_throughput.json"))
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    threads = [int(t) for t in str(args.threads).split(",") if t.strip()]
     rows = []
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         steps = 2 if args.quick else 4
-        rows.append(measure("tiny-vit 112x112", "tiny", (112, 112), 8, steps, tmp))
-        rows.append(measure("tiny-vit 224x224", "tiny", (224, 224), 8, steps, tmp))
         da = str(da_v2_small_dir(tmp))
-        rows.append(measure("da-v2-small 266x266", "depthanything", (266, 266), 2, 1 if args.quick else 2, tmp,
-                            weights=da, variant="v2-small"))
-        if not args.quick:
-            rows.append(measure("da-v2-small 518x518", "depthanything", (518, 518), 2, 1, tmp, weights=da,
-                                variant="v2-small"))
+        for nt in threads:
+            torch.set_num_threads(nt)
+            part = [measure("tiny-vit 112x112", "tiny", (112, 112), 8, steps, tmp),
+                    measure("tiny-vit 224x224", "tiny", (224, 224), 8, steps, tmp),
+                    measure("da-v2-small 266x266", "depthanything", (266, 266), 2, 1 if args.quick else 2, tmp,
+                            weights=da, variant="v2-small")]
+            if not args.quick:
+                part.append(measure("da-v2-small 518x518", "depthanything", (518, 518), 2, 1, tmp, weights=da,
+                                    variant="v2-small"))
+            for r in part:
+                r["threads"] = nt
+            rows.extend(part)
     info = cpu_info()
-    print(f"dex-train throughput on CPU ({info['model']}, {info['cores']} cores, {info['torch_threads']} torch "
-          f"threads; flags {' '.join(info['flags'])})")
-    print(f"{'model':<22} {'batch':>5} {'img/s':>8} {'s/step':>8} {'data %':>7} {'backbone':>10} {'extenders':>10}")
+    print(f"dex-train throughput on CPU ({info['model']}, {info['cores']} cores; flags {' '.join(info['flags'])}; "
+          f"load average {os.getloadavg()[0]:.1f})")
+    print(f"{'model':<22} {'thr':>3} {'batch':>5} {'img/s':>8} {'s/step':>8} {'data %':>7} {'backbone':>10} "
+          f"{'extenders':>10}")
     for r in rows:
-        print(f"{r['name']:<22} {r['batch']:>5} {r['images_per_s']:>8.2f} {r['s_per_step']:>8.2f} "
+        print(f"{r['name']:<22} {r['threads']:>3} {r['batch']:>5} {r['images_per_s']:>8.2f} {r['s_per_step']:>8.2f} "
               f"{100 * r['data_fraction']:>6.1f}% {r['backbone_params'] / 1e6:>9.1f}M {r['extender_params']:>10,}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -23,8 +23,9 @@ from train.trainer import (TrainConfig, Trainer, TrainError, choose_micro_batch,
 
 @pytest.fixture(autouse=True)
 def _threads():
+    # one thread: on a shared 2-core machine two OpenMP threads run ~10x slower than one under contention
     n = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
 
@@ -236,6 +237,22 @@ def test_resume_is_bit_exact(tmp_path):
     assert not torch.equal(init["extenders.0.E"], sa["extenders.0.E"])
 
 
+def test_checkpoints_every_n_steps_and_at_the_end(tmp_path):
+    t = Trainer(_cfg(tmp_path, steps=5, ckpt_every=2))
+    saved = []
+    real = t.save_checkpoint
+
+    def spy(final_loss):
+        saved.append((t.step, final_loss))
+        real(final_loss)
+
+    t.save_checkpoint = spy
+    t.run()
+    assert [s for s, _ in saved] == [2, 4, 5]
+    assert saved[-1][1] == t.loss_history[-1]
+    assert load_extenders(t.config.out).meta.training["steps"] == 5 and load_state(state_path(t.config.out))["step"] == 5
+
+
 def test_resume_refuses_a_different_run(tmp_path):
     Trainer(_cfg(tmp_path, steps=1)).run()
     with pytest.raises(TrainError, match="lr was 0.001"):
@@ -291,7 +308,7 @@ def test_cli_json_summary_checkpoint_and_errors(tmp_path, capsys):
     out = tmp_path / "run" / "ext.pt"
     rc = main(["--backbone", "tiny", "--images", "builtin:8", "--size", "56x56", "--steps", "3", "--batch", "2",
                "--layers", "0-2", "-M", "4", "-d", "5", "--ckpt-every", "2", "--out", str(out), "--json",
-               "--quiet"])
+               "--quiet", "--threads", "1"])
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     assert res["steps"] == 3 and res["layers"] == [0, 1, 2] and res["num_extenders"] == 4 and res["rank"] == 5

@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
     g.add_argument("--seed", type=int, default=0, help="seed of Extender init, data order and fisheye cameras")
     g.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
+    g.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; on a CPU shared with other "
+                                               "jobs, 1 is often much faster than all cores)")
     g = p.add_argument_group("checkpoints and output")
     g.add_argument("--out", required=True, help="Extender checkpoint to write (.pt or .safetensors)")
     g.add_argument("--ckpt-every", type=int, default=500, help="checkpoint every N steps (0: only at the end)")
@@ -104,6 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.micro_batch is not None and args.micro_batch <= 0:
         print(f"error: --micro-batch {args.micro_batch}: expected a positive integer", file=sys.stderr)
         return 2
+    if args.threads is not None:
+        if args.threads <= 0:
+            print(f"error: --threads {args.threads}: expected a positive integer", file=sys.stderr)
+            return 2
+        import torch
+
+        torch.set_num_threads(args.threads)
     if args.ckpt_every < 0:
         print(f"error: --ckpt-every {args.ckpt_every}: expected >= 0", file=sys.stderr)
         return 2
