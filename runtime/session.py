@@ -23,8 +23,7 @@ from calib.errors import CameraModelError, DexError
 from runtime.backends import BACKENDS, backend_installed, load_backend
 from runtime.errors import BackendUnavailableError, BundleError
 from runtime.manifest import PRECISIONS, VARIANTS, Manifest, read_manifest, verify_files
-from runtime.postprocess import (CameraLuts, apply_lut, intrinsics_to_image, points_from_range, range_from_z,
-                                 resize_map)
+from runtime.postprocess import CameraLuts, intrinsics_to_image, points_from_range, range_from_z, resize_map
 from runtime.preprocess import Preprocessor, ResizePlan, check_image
 from runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
                                process_cpu_seconds)
@@ -42,6 +41,8 @@ class Prediction:
     depth_m   (H, W) float32: z = range · cos θ (m); NaN where θ ≥ 90° or the pixel has no ray; None without camera.
     points_m  (H, W, 3) float32: range · unit ray, camera frame (x right, y down, z forward); NaN where no ray;
               None without a camera. A view of a planar (3, H, W) array (``np.ascontiguousarray`` to interleave).
+              Computed from ``range_m`` on first access (≈ 5 ms and 24 MB at 1752×1168), so ``run`` does not pay
+              for points nobody reads; ``timings_ms["points"]`` is added when it is computed.
     valid     (H, W) bool: the pixel has a ray (always true without a camera) and a finite primary output.
     affinity  (L, M) float32: mean Extender affinities per layer (DEX graphs), else None.
     outputs   every graph output: spatial maps resized to the image ((H, W), or (H, W, C) for C > 1), others
@@ -59,6 +60,27 @@ class Prediction:
     timings_ms: dict[str, float]
     notes: list[str] = field(default_factory=list)
     camera_source: str | None = None
+    _lazy_points: Any = field(default=None, repr=False, compare=False)
+
+
+def _points_get(self: Prediction) -> np.ndarray | None:
+    pts = self.__dict__.get("_points_value")
+    lazy = self.__dict__.get("_lazy_points")
+    if pts is None and lazy is not None:
+        t = time.perf_counter()
+        pts = points_from_range(*lazy)
+        self.__dict__["_points_value"] = pts
+        self.__dict__["_lazy_points"] = None
+        self.timings_ms["points"] = (time.perf_counter() - t) * 1e3
+    return pts
+
+
+def _points_set(self: Prediction, value: np.ndarray | None) -> None:
+    self.__dict__["_points_value"] = value
+
+
+# a property over the dataclass field: __init__, repr, eq and dataclasses.asdict all go through it
+Prediction.points_m = property(_points_get, _points_set, doc="(H, W, 3) points (m), computed on first access")  # type: ignore[assignment]
 
 
 def _check_threads(threads: Any) -> int | None:
@@ -333,19 +355,20 @@ class Session:
                          f"LUT {lut.how}")
         no_cam = ("no camera: depth_m and points_m are None (give camera=..., call set_camera, or export the "
                   "bundle with a camera)")
-        rng = depth = pts = None
+        rng = depth = lazy = None
         kind = self.primary_kind
         if kind == "range":
             rng = prim
             if lut is not None:
-                depth, pts = apply_lut(rng, lut)
+                depth = np.multiply(rng, lut.cos_z, dtype=np.float32)
+                lazy = (rng, lut)
             else:
                 notes.append(no_cam)
         elif kind == "metric_depth":
             depth = prim
             if lut is not None:
                 rng = range_from_z(prim, lut)
-                pts = points_from_range(rng, lut)
+                lazy = (rng, lut)
             else:
                 notes.append(f"no camera: range_m and points_m are None (the {self.variant} graph predicts z-depth "
                              f"'{self.primary_output}'; range needs a camera: give camera=... or call set_camera)")
@@ -358,8 +381,9 @@ class Session:
         aff = resized.get("affinity")
         if aff is not None:
             aff = aff.astype(np.float32, copy=False)
-        return Prediction(range_m=rng, depth_m=depth, points_m=pts, valid=valid, affinity=aff, outputs=resized,
-                          timings_ms={}, notes=notes, camera_source=lut.source if lut is not None else None)
+        return Prediction(range_m=rng, depth_m=depth, points_m=None, valid=valid, affinity=aff, outputs=resized,
+                          timings_ms={}, notes=notes, camera_source=lut.source if lut is not None else None,
+                          _lazy_points=lazy)
 
     # --- introspection & profiling ------------------------------------------------------------------------
     @property

@@ -350,8 +350,10 @@ def test_kb_bundle_camera_native_size_uses_bundle_lut(kb_bundle, backend):
     s = Session(kb_bundle, backend=backend)
     assert s.camera_source == "bundle" and s.camera_size == (CAM_W, CAM_H) and s.camera == KB
     p = s.run(_img(CAM_H, CAM_W, 7))
+    assert "points" not in p.timings_ms  # points are computed on first access
     lut = build_lut(KB, CAM_W, CAM_H)
     _assert_geometry(p, lut)
+    assert p.timings_ms["points"] >= 0 and p.points_m is p.points_m
     assert (~lut.valid).any() and (lut.valid & (lut.cos_theta <= 0)).any()  # the case has no-ray and >90° pixels
     assert np.isnan(p.depth_m[lut.valid & (lut.cos_theta <= 0)]).all()
     assert any("lut.npz" in n for n in p.notes)
@@ -366,6 +368,7 @@ def test_kb_bundle_camera_rescaled_and_cached(kb_bundle):
     lut1 = s._luts.get(CAM_W // 2, CAM_H // 2)
     s.run(_img(CAM_H // 2, CAM_W // 2, 9))
     assert s._luts.get(CAM_W // 2, CAM_H // 2) is lut1  # built once per size
+    assert lut1.rays.shape == (3, CAM_H // 2, CAM_W // 2) and lut1.rays.flags.c_contiguous  # fast planar R·ray
     with pytest.raises(CameraMismatchError, match=r"128x96.*100x100.*aspect"):
         s.run(_img(100, 100))
 
