@@ -241,8 +241,15 @@ def _normalise_layers_weights(W_L: np.ndarray, W_D: np.ndarray) -> tuple[np.ndar
 
 
 def _ridge_solve(X: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
-    """argmin ||X w - y||² + lam ||w||² via lstsq on the augmented system (stable, handles lam = 0, rank loss)."""
+    """argmin ||X w - y||² + lam ||w||². lam > 0: normal equations (Cholesky-sized solve, fast); lam = 0 (or a
+    singular system): lstsq, stable and minimum-norm under rank loss."""
     if lam > 0:
+        A = X.T @ X
+        A[np.diag_indices_from(A)] += lam
+        try:
+            return np.linalg.solve(A, X.T @ y)
+        except np.linalg.LinAlgError:
+            pass
         n = X.shape[1]
         X = np.concatenate([X, math.sqrt(lam) * np.eye(n)], axis=0)
         y = np.concatenate([y, np.zeros((n,) + y.shape[1:])], axis=0)
@@ -435,6 +442,52 @@ def fit_probe(affinities: np.ndarray, extenders_E: np.ndarray, k_true: np.ndarra
             best, best_F = res, Fs[-1]
     assert best is not None
     return best
+
+
+@dataclass
+class RidgeSelection:
+    """Result of :func:`select_ridge`: the chosen ``ridge``, and per candidate the mean validation MSE over folds."""
+
+    ridge: float
+    grid: list[float]
+    cv_mse: list[float]
+    folds: int
+
+
+def select_ridge(affinities: np.ndarray, extenders_E: np.ndarray, k_true: np.ndarray,
+                 groups: np.ndarray | None = None, grid: Sequence[float] = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0),
+                 folds: int = 4, iters: int = 60, seed: int = 0) -> RidgeSelection:
+    """Pick the relative ridge of :func:`fit_probe` by K-fold cross-validation (MSE over the 4 coefficients).
+
+    ``groups`` (N,) keeps samples of one source image in one fold (so validation means unseen content); without
+    it the folds are a seeded random partition. Fits use ``iters`` ALS iterations and no polish (the ranking, not
+    the last digit, matters). Shapes as in :func:`fit_probe`."""
+    a = np.asarray(affinities, dtype=np.float64)
+    k = np.asarray(k_true, dtype=np.float64)
+    N = a.shape[0]
+    if folds < 2 or N < 2 * folds:
+        raise ProbeError(f"select_ridge: need folds >= 2 and at least {2 * folds} samples, got folds={folds}, N={N}")
+    rng = np.random.default_rng(seed + 104729)
+    if groups is not None and len(np.unique(groups)) >= folds:
+        ug = np.unique(groups)
+        perm = rng.permutation(len(ug))
+        fold_of_group = {g: i % folds for i, g in zip(range(len(ug)), ug[perm])}
+        fold = np.array([fold_of_group[g] for g in np.asarray(groups)])
+    else:
+        fold = rng.permutation(N) % folds
+    scores = []
+    for lam in grid:
+        errs = []
+        for f in range(folds):
+            tr, va = fold != f, fold == f
+            if tr.sum() < 2 or va.sum() == 0:
+                continue
+            r = fit_probe(a[tr], extenders_E, k[tr], ridge=float(lam), iters=iters, seed=seed, polish=False,
+                          tol=1e-9)
+            errs.append(float(np.mean((r.probe.decode_each(a[va]) - k[va]) ** 2)))
+        scores.append(float(np.mean(errs)) if errs else math.inf)
+    best = int(np.argmin(scores))
+    return RidgeSelection(ridge=float(grid[best]), grid=[float(g) for g in grid], cv_mse=scores, folds=folds)
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -94,7 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=0, help="seed of the k sampler, renders and split (default 0)")
     f.add_argument("--ckpt", metavar="EXT", default=None,
                    help="Extender checkpoint (.safetensors / .npz) when the bundle stores no Extenders")
-    f.add_argument("--ridge", type=float, default=1e-3, help="relative ridge on W_D (default 1e-3)")
+    f.add_argument("--ridge", default="auto",
+                   help="relative ridge on W_D: a number, or 'auto' (default) = 4-fold cross-validation over "
+                        "1e-5..10 on the training split, folds by source image")
     f.add_argument("--iters", type=int, default=200, help="max ALS iterations (default 200)")
     f.add_argument("--restarts", type=int, default=1, help="ALS starts (1 = uniform W_L; more add random ones)")
     f.add_argument("--size", type=_size_arg, default=None, metavar="WxH",
@@ -145,7 +147,7 @@ def _session(args: argparse.Namespace, auto_decode: bool = True):
 
 
 def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
-    from calib.probe import fit_probe, format_tables, probe_metrics
+    from calib.probe import fit_probe, format_tables, probe_metrics, select_ridge
     from runtime.calibration import (builtin_images, collect_samples, list_images, read_extenders, utc_now,
                                      write_probe_to_bundle)
     from runtime.manifest import read_manifest
@@ -177,7 +179,19 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
     t_collect = time.perf_counter() - t0
     tr, te = samples.split(args.heldout, args.seed)
     t1 = time.perf_counter()
-    res = fit_probe(samples.affinities[tr], ext.E, samples.k[tr], ridge=args.ridge, iters=args.iters,
+    sel = None
+    if str(args.ridge).lower() == "auto":
+        sel = select_ridge(samples.affinities[tr], ext.E, samples.k[tr], groups=samples.image_index[tr],
+                           folds=min(4, max(2, len(tr) // 4)), seed=args.seed)
+        ridge = sel.ridge
+        say("ridge by cross-validation: " + ", ".join(f"{g:g}: {m:.3e}" for g, m in zip(sel.grid, sel.cv_mse))
+            + f" -> {ridge:g}")
+    else:
+        try:
+            ridge = float(args.ridge)
+        except ValueError:
+            raise DexError(f"--ridge: expected a number >= 0 or 'auto', got {args.ridge!r}") from None
+    res = fit_probe(samples.affinities[tr], ext.E, samples.k[tr], ridge=ridge, iters=args.iters,
                     seed=args.seed, layers=ext.layers, restarts=args.restarts)
     t_fit = time.perf_counter() - t1
     m_tr = probe_metrics(res.probe.decode_each(samples.affinities[tr]), samples.k[tr])
@@ -191,7 +205,8 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
                          samples.k[te] if len(te) else samples.k[tr])
     table = format_tables(splits, fmt=args.table_format)
     fit_info = {
-        "created_utc": utc_now(), "n_train": int(len(tr)), "n_heldout": int(len(te)), "ridge": args.ridge,
+        "created_utc": utc_now(), "n_train": int(len(tr)), "n_heldout": int(len(te)), "ridge": ridge,
+        "ridge_selection": None if sel is None else {"grid": sel.grid, "cv_mse": sel.cv_mse, "folds": sel.folds},
         "seed": args.seed, "iterations": res.iterations, "converged": res.converged, "notes": res.notes,
         "images": img_desc, "size": list(samples.size), "extenders_source": ext.source,
         "metrics": {"train": m_tr.to_dict(), "heldout": None if m_te is None else m_te.to_dict(),
@@ -292,7 +307,8 @@ def _print_fit(r: dict) -> None:
     print()
     print(r["baseline_table"])
     f = r["fit"]
-    print(f"\nALS: {f['iterations']} iterations, converged={f['converged']}; W_L = "
+    print(f"\nridge {f['ridge']:g}" + (" (cross-validated)" if f.get("ridge_selection") else "")
+          + f"; ALS: {f['iterations']} iterations, converged={f['converged']}; W_L = "
           + " ".join(f"{v:+.3f}" for v in r["W_L"]))
     print(f"samples: {f['n_train']} train + {f['n_heldout']} held-out, {f['images']}, size "
           f"{f['size'][0]}x{f['size'][1]}; Extenders from {f['extenders_source']}")

@@ -8,7 +8,7 @@ import pytest
 
 from calib.errors import ProbeError
 from calib.probe import (
-    IntrinsicsPolicy, Probe, edge_theta_focal, fit_probe, format_table, format_tables, kb_theta_d,
+    IntrinsicsPolicy, Probe, edge_theta_focal, fit_probe, select_ridge, format_table, format_tables, kb_theta_d,
     kb_theta_fold, load_probe, pad_extenders, probe_metrics, save_probe,
 )
 
@@ -99,6 +99,27 @@ def test_fit_is_invariant_to_extender_scale_and_ridge_shrinks():
     r_big = fit_probe(a, E, noisy_k, ridge=10.0)
     assert np.linalg.norm(r_big.W_D) < np.linalg.norm(r1.W_D)
     assert r_big.train_mse > r1.train_mse
+
+
+def test_select_ridge_by_cross_validation():
+    # exact data: the smallest ridge wins
+    a, E, k, _, _ = exact_case(seed=5, N=80, D=5)
+    sel = select_ridge(a, E, k, grid=(1e-6, 1e-2, 1.0), folds=4)
+    assert sel.ridge == 1e-6 and sel.cv_mse[0] < 1e-3 and len(sel.cv_mse) == 3
+    assert sel.cv_mse[0] < sel.cv_mse[1] < sel.cv_mse[2]
+    # few noisy samples, many parameters: shrinkage wins, and helps on fresh data
+    rng = np.random.default_rng(0)
+    N, L_, M_, D_ = 40, 4, 8, 30
+    a = rng.dirichlet(np.ones(M_), size=(N + 200, L_))
+    E = rng.normal(size=(L_, M_, D_))
+    k = a[:, 0, :4] * 0.5 + rng.normal(scale=0.05, size=(N + 200, 4))
+    groups = np.arange(N) // 2
+    sel = select_ridge(a[:N], E, k[:N], groups=groups, folds=4)
+    assert sel.ridge > 1e-5
+    mse = lambda r: float(np.mean((fit_probe(a[:N], E, k[:N], ridge=r).probe.decode_each(a[N:]) - k[N:]) ** 2))
+    assert mse(sel.ridge) < mse(1e-5)
+    with pytest.raises(ProbeError, match="at least 8 samples"):
+        select_ridge(a[:5], E, k[:5], folds=4)
 
 
 def test_fit_input_errors():
