@@ -7,8 +7,9 @@ objective: procedural image → fisheye warp, frozen perspective pass, Extender-
 loss, backward into the Extenders (M = 12, d = 20 after every block), Adam. Images/s counts training images
 (each is seen twice by the backbone: perspective and fisheye) over the timed steps after one warm-up step.
 
-    python benchmarks/train_throughput.py            # table + benchmarks/results/train_throughput.json
+    python benchmarks/train_throughput.py            # 1 and 2 threads; table + results/train_throughput.json
     python benchmarks/train_throughput.py --quick    # fewer steps, smaller sizes only
+    python benchmarks/train_throughput.py --threads 2
 """
 from __future__ import annotations
 
