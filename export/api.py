@@ -157,26 +157,33 @@ def toolchain_versions() -> dict[str, str]:
     return v
 
 
-def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None, dict]:
-    """(adapter, ExtenderStack or None, checkpoint meta) from the options."""
+def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None, dict, object | None]:
+    """(adapter, ExtenderStack or None, checkpoint meta, calib.probe.Probe or None) from the options."""
     from export.backbones import create_backbone
 
     if opts.backbone is None:
-        from export.demo import demo_model
+        from export import demo
 
-        adapter, stack, meta = demo_model()
         if opts.ckpt is not None:
             raise ExportError("--ckpt needs --backbone (the demo model brings its own Extenders)")
-        return adapter, stack, meta
+        adapter, stack, meta = demo.demo_model()
+        probe = demo.demo_probe() if hasattr(demo, "demo_probe") else None
+        return adapter, stack, meta, probe
     adapter = create_backbone(opts.backbone, variant=opts.variant, weights=opts.weights)
     if opts.ckpt is None:
-        return adapter, None, {}
+        return adapter, None, {}, None
     from export.checkpoint import check_compatible, load_extenders
 
     ck = load_extenders(opts.ckpt)
     check_compatible(ck, adapter)
-    meta = ck.meta.to_dict() if hasattr(ck.meta, "to_dict") else dict(vars(ck.meta))
-    return adapter, ck.stack, meta
+    meta = ck.meta.to_dict()
+    probe = None
+    if ck.probe is not None:  # a checkpoint that carries probe.W_D / probe.W_L: the bundle gets α = E W_D and W_L
+        from calib.probe import Probe
+
+        arr = ck.probe.to_npz_arrays(ck.stack)
+        probe = Probe(alpha=arr["alpha"], W_L=arr["W_L"], layers=arr["layers"])
+    return adapter, ck.stack, meta, probe
 
 
 def _runner(fmt: str, path: Path, inference_precision: str | None, threads: int | None):
@@ -285,7 +292,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
         torch.set_num_threads(opts.threads)
 
     with prog.stage("build backbone"):
-        adapter, stack, ck_meta = _resolve_model(opts)
+        adapter, stack, ck_meta, probe = _resolve_model(opts)
         adapter.model.eval()
         if stack is not None:
             stack.eval()
@@ -455,8 +462,25 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                 lut.save(tmp / "lut.npz")
                 lut_name = "lut.npz"
                 cam_dict = dict(camera_info.camera.to_dict(), width=camera_info.width, height=camera_info.height)
+            ext_file = None
+            if stack is not None:  # the Extenders themselves, for dex-calib fit (a torch-free reader exists)
+                from export.checkpoint import ExtenderMeta, save_extenders
+
+                save_extenders(tmp / "extenders.safetensors", stack,
+                               ExtenderMeta.for_adapter(adapter, stack, training=(ck_meta or {}).get("training")))
+                ext_file = "extenders.safetensors"
+            probe_entry = None
+            if probe is not None:
+                from calib.probe import save_probe
+
+                probe.check_matches(stack.layers, stack.num_extenders, where="--ckpt probe")
+                save_probe(tmp / "probe.npz", probe)
+                probe_entry = {"file": "probe.npz", "layers": [int(x) for x in probe.layers],
+                               "num_extenders": int(stack.num_extenders), "keys": ["alpha", "W_L", "layers"],
+                               "decode": "k = sum_l W_L[l] * affinity[l] @ alpha[l]",
+                               "source": "demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}"}
             manifest = _manifest(opts, adapter, stack, ck_meta, (h, w), folded, graphs_manifest, outputs_meaning,
-                                 cam_dict, lut_name, tmp)
+                                 cam_dict, lut_name, tmp, ext_file, probe_entry)
             from runtime.manifest import write_manifest_atomic
 
             write_manifest_atomic(tmp, manifest)
@@ -503,7 +527,7 @@ def _outputs_meaning(adapter: BackboneAdapter, stack, variant: str, h: int, w: i
 
 def _manifest(opts: ExportOptions, adapter: BackboneAdapter, stack, ck_meta: dict, size: tuple[int, int],
               folded: bool, graphs: list[dict], outputs: dict, camera: dict | None, lut: str | None,
-              bundle_dir: Path) -> dict:
+              bundle_dir: Path, ext_file: str | None = None, probe: dict | None = None) -> dict:
     from runtime.manifest import SCHEMA_VERSION, file_entry
 
     h, w = size
@@ -511,8 +535,9 @@ def _manifest(opts: ExportOptions, adapter: BackboneAdapter, stack, ck_meta: dic
     for g in graphs:
         for f in g["files"]:
             files[f] = file_entry(bundle_dir / f)
-    if lut:
-        files[lut] = file_entry(bundle_dir / lut)
+    for extra in (lut, ext_file, probe["file"] if probe else None):
+        if extra:
+            files[extra] = file_entry(bundle_dir / extra)
     ext = None
     if stack is not None:
         ext = {"layers": list(stack.layers), "num_extenders": int(stack.num_extenders), "rank": int(stack.rank),
@@ -520,7 +545,7 @@ def _manifest(opts: ExportOptions, adapter: BackboneAdapter, stack, ck_meta: dic
                "layout": sorted(set(stack.layouts.values()))[0] if len(set(stack.layouts.values())) == 1
                else "mixed", "layouts": [stack.layouts[i] for i in stack.layers],
                "parameters": int(sum(p.numel() for p in stack.parameters())),
-               "checkpoint": ck_meta or None}
+               "checkpoint": ck_meta or None, "file": ext_file}
     primary_out = outputs.get("dex", outputs.get("base"))
     return {
         "schema_version": SCHEMA_VERSION,
@@ -537,7 +562,7 @@ def _manifest(opts: ExportOptions, adapter: BackboneAdapter, stack, ck_meta: dic
         "extenders": ext,
         "camera": camera,
         "lut": lut,
-        "probe": None,
+        "probe": probe,
         "graphs": [{k: v for k, v in g.items()} for g in graphs],
         "files": files,
         "toolchain": toolchain_versions(),

@@ -243,3 +243,34 @@ def test_dynamic_batch_is_gated_at_batch_two(tmp_path):
     assert rng.shape == (3, 1, 224, 224) and aff.shape == (3, 6, 12)
     one = s.run(None, {"image": x[1:2]})[0]
     np.testing.assert_allclose(rng[1:2], one, rtol=1e-5, atol=1e-5 * float(one.max()))
+
+
+def test_checkpoint_probe_and_extenders_go_into_the_bundle(tmp_path):
+    """A checkpoint carrying probe.W_D / probe.W_L gives the bundle probe.npz (α = E W_D, W_L) and the Extenders
+    themselves (extenders.safetensors, readable without torch) for dex-calib."""
+    from calib.probe import load_probe
+    from export.backbones import create_backbone
+    from export.checkpoint import ExtenderMeta, save_extenders
+    from export.extender import ExtenderStack
+    from runtime.calibration import read_extenders
+
+    adapter = create_backbone("tiny")
+    stack = ExtenderStack.for_adapter(adapter, M=12, d=20, seed=4)
+    rng = np.random.default_rng(0)
+    W_D, W_L = rng.standard_normal((192, 4)), rng.standard_normal(6)
+    ck = tmp_path / "ext.safetensors"
+    save_extenders(ck, stack, ExtenderMeta.for_adapter(adapter, stack), probe={"W_D": W_D, "W_L": W_L})
+    out = tmp_path / "b"
+    export_bundle(ExportOptions(out=out, backbone="tiny", ckpt=str(ck), formats=("onnx",), quiet=True))
+    m = read_manifest(out)
+    verify_files(out, m)
+    assert m.probe["file"] == "probe.npz" and m.probe["source"].startswith("checkpoint")
+    p = load_probe(out / "probe.npz", layers=m.extenders["layers"], num_extenders=12)
+    want = np.stack([stack[i].E.detach().double().numpy() @ W_D.astype(np.float32).astype(np.float64)
+                     for i in stack.layers])
+    np.testing.assert_allclose(p.alpha, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(p.W_L, W_L.astype(np.float32), rtol=1e-6)
+    assert m.extenders["file"] == "extenders.safetensors"
+    src = read_extenders(out, m)
+    assert src.layers == stack.layers and src.E.shape == (6, 12, 192)
+    np.testing.assert_array_equal(src.E[0], stack[0].E.detach().numpy())
