@@ -129,6 +129,9 @@ class Session:
                 config, e.g. ``{"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": 2}``, or ``{"CACHE_DIR": dir}``
                 to cache compiled models between start-ups).
     verify:     check size and sha256 of every file the session uses (default; fail closed, naming the file).
+    intrinsics: a ``calib.probe.IntrinsicsPolicy`` for cameras decoded from the Extenders (default: the
+                bundle's). With a probe in the bundle and no camera, the first frame decodes k (``calibration``,
+                ``calibrate(frames)``; see :mod:`runtime.calibration`).
 
     Loading: reads and validates ``manifest.json`` (schema version), picks the graph for variant × backend ×
     precision, verifies its files (+ ``lut.npz`` and the probe), loads it (ONNX Runtime: ORT_ENABLE_ALL,
@@ -144,7 +147,8 @@ class Session:
 
     def __init__(self, bundle_dir: str | os.PathLike, backend: str = "auto", precision: str = "fp32",
                  threads: int | None = None, camera: Any = None, variant: str = "dex", *,
-                 backend_options: dict[str, Any] | None = None, verify: bool = True) -> None:
+                 backend_options: dict[str, Any] | None = None, verify: bool = True,
+                 intrinsics: Any = None) -> None:
         t0 = time.perf_counter()
         self.bundle_dir = Path(bundle_dir)
         if backend not in ("auto",) + BACKENDS:
@@ -199,6 +203,10 @@ class Session:
             self.set_camera(camera)
         else:
             self._set_bundle_camera()
+
+        from runtime.calibration import Calibrator
+
+        self._calibrator = Calibrator.for_session(self, policy=intrinsics)
 
         # warm-up: the first inference (allocations, kernel selection) happens here, not in the user's first run
         x = np.empty((1, 3) + self.export_hw, dtype=np.float32)
@@ -273,6 +281,16 @@ class Session:
             return
         model, native, src = _as_camera(camera, width, height)
         self._luts.set(model, native, source or src)
+
+    def calibrate(self, frames: Sequence[np.ndarray], bgr: bool = False) -> Any:
+        """Decode the camera from the mean Extender affinity of ``frames`` (one size) with the bundle's probe, use
+        it from now on, and return the ``runtime.calibration.CalibrationState``. Raises ProbeError without a probe."""
+        return self._calibrator.calibrate(self, frames, bgr=bgr)
+
+    @property
+    def calibration(self) -> Any:
+        """Where the camera came from (``CalibrationState``: k, source decoded / bundle / user / None, frames)."""
+        return self._calibrator.state(self)
 
     @property
     def camera(self) -> Any:
@@ -349,6 +367,11 @@ class Session:
             else:
                 resized[name] = np.array(a[b] if a.ndim >= 1 and a.shape[0] > b else a, copy=True)
         prim = resized[self.primary_output]
+        aff_raw = outs.get("affinity")
+        if aff_raw is not None and self._calibrator.pending(self):  # first frame: decode the camera (issue 7)
+            self._calibrator.maybe_decode(self, np.asarray(aff_raw)[b], plan.src_w, plan.src_h)
+            if self.camera_source == "decoded":
+                notes.append("camera decoded from the Extender affinities of this frame")
         lut = self._luts.get(plan.src_w, plan.src_h)
         if lut is not None:
             notes.append(f"camera: {lut.source} ({getattr(lut.camera, 'model', type(lut.camera).__name__)}), "

@@ -10,7 +10,8 @@ from tests.conftest import REPO
 
 MODULES = ["calib", "calib.cameras", "calib.lut", "calib.warp", "calib.io", "calib.probe", "runtime",
            "runtime.session", "runtime.backends", "runtime.preprocess", "runtime.postprocess", "runtime.profiling",
-           "runtime.manifest", "runtime.errors"]
+           "runtime.manifest", "runtime.errors", "runtime.calibration", "runtime.overhead", "runtime.flops",
+           "runtime.profile_cli", "runtime.calib_cli"]
 REQUIRED = ["calib", "runtime", "runtime.session"]
 FORBIDDEN = ["torch", "transformers", "onnx", "onnxsim", "onnxscript"]
 

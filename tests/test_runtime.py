@@ -536,3 +536,14 @@ def test_intrinsics_mapped_back_to_image():
         np.testing.assert_allclose(ki[1, 2], 49.5, atol=1e-4)
         np.testing.assert_allclose(ki[0, 0], 50.0 * 200 / plan.content_w, rtol=1e-6)
         np.testing.assert_allclose(ki[1, 1], 40.0 * 100 / plan.content_h, rtol=1e-6)
+
+
+def test_calibration_state_without_probe(bundle):
+    from calib.errors import ProbeError
+
+    s = Session(bundle, backend="onnxruntime")
+    assert s.calibration.source is None and s.camera is None
+    s.set_camera(KB, CAM_W, CAM_H)
+    assert s.calibration.source == "user"
+    with pytest.raises(ProbeError, match="no probe"):
+        s.calibrate([_img(CAM_H, CAM_W)])
