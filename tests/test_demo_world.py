@@ -1,0 +1,136 @@
+"""The shipped demo model (issue 10): trained teacher + Extenders + probe load, and they work.
+
+Bounds were measured on the shipped assets (benchmarks/results/make_demo.json, eval_world.json) and are set
+with a margin; see the comments at each bound.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from export import demo as demo_mod  # noqa: E402
+from export.demo import DEMO_SIZE, EXTENDERS_PATH, PROBE_PATH, TEACHER_PATH, demo_model, demo_probe  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not (TEACHER_PATH.is_file() and EXTENDERS_PATH.is_file()),
+                                reason="trained demo assets are not in this tree (export/assets)")
+
+# Measured on the 6 held-out perspective renders below (shipped teacher): δ1 0.487, AbsRel 0.287 (the seeded
+# random backbone: δ1 0.316, AbsRel 0.761). Renders are deterministic; the bounds leave a margin for BLAS/platform.
+TEACHER_D1_BOUND = 0.40
+TEACHER_ABSREL_BOUND = 0.40
+
+
+def _persp_views(n: int, seed: int = 424_242):
+    from calib.render import Scene, random_pose, render, scene_seed
+    from train.teacher import pinhole_for_fov
+
+    w, h = DEMO_SIZE[1], DEMO_SIZE[0]
+    out = []
+    for i in range(n):
+        scene = Scene.random(scene_seed(seed, i))
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1, i)))
+        r = render(scene, pinhole_for_fov(w, h, 75.0), w, h, pose)
+        out.append(r)
+    return out
+
+
+def test_asset_sizes_and_format():
+    from safetensors import safe_open
+
+    assert TEACHER_PATH.stat().st_size <= 8 << 20
+    assert EXTENDERS_PATH.stat().st_size <= 1 << 20
+    with safe_open(str(TEACHER_PATH), "pt") as f:
+        keys = list(f.keys())
+        assert "patch_embed.weight" in keys and len(keys) > 50
+        assert f.get_tensor("patch_embed.weight").dtype == torch.float16
+
+
+def test_teacher_gives_sensible_depth_on_perspective_renders():
+    from export.backbones import create_backbone
+    from train.teacher import depth_metrics, predict_depth
+
+    adapter = create_backbone("tiny", weights=str(TEACHER_PATH))   # default config loads it
+    assert next(adapter.model.parameters()).dtype == torch.float32
+    views = _persp_views(6)
+    rgb = np.stack([v.rgb for v in views])
+    gt = np.stack([v.depth_z for v in views])
+    pred = predict_depth(adapter, rgb)
+    m = depth_metrics(pred, gt, np.stack([v.valid for v in views]))
+    assert m.pixels == gt.size
+    assert m.delta1 >= TEACHER_D1_BOUND, m
+    assert m.abs_rel <= TEACHER_ABSREL_BOUND, m
+    # and it is far better than the seeded random backbone on the same views
+    rnd = depth_metrics(predict_depth(create_backbone("tiny"), rgb), gt, np.stack([v.valid for v in views]))
+    assert m.abs_rel < 0.7 * rnd.abs_rel, (m, rnd)
+
+
+def test_demo_model_returns_the_trained_stack():
+    from export.checkpoint import load_extenders
+
+    adapter, stack, meta = demo_model()
+    ck = load_extenders(EXTENDERS_PATH)
+    assert stack.layers == [0, 1, 2, 3, 4, 5] and stack.num_extenders == 12 and stack.rank == 20
+    for i in stack.layers:
+        torch.testing.assert_close(stack[i].E, ck.stack[i].E, rtol=0, atol=0)
+        torch.testing.assert_close(stack[i].W1, ck.stack[i].W1, rtol=0, atol=0)
+    assert float(stack[0].E.detach().abs().sum()) > 0
+    assert meta["training"]["kind"].startswith("trained demo")
+    assert meta["layers"] == [0, 1, 2, 3, 4, 5] and meta["num_extenders"] == 12 and meta["rank"] == 20
+    # the backbone is the shipped teacher (not the seeded random one)
+    from safetensors.torch import load_file
+
+    sd = load_file(str(TEACHER_PATH))
+    torch.testing.assert_close(adapter.model.patch_embed.weight, sd["patch_embed.weight"].float())
+    a2, _, _ = demo_model(size=DEMO_SIZE)
+    assert tuple(a2.default_size) == DEMO_SIZE
+
+
+def test_shipped_checkpoint_is_compatible_and_carries_the_probe():
+    from export.backbones import create_backbone
+    from export.checkpoint import check_compatible, load_extenders
+
+    ck = load_extenders(EXTENDERS_PATH)
+    check_compatible(ck, create_backbone("tiny", weights=str(TEACHER_PATH)))
+    assert ck.meta.backbone_family == "tiny"
+    assert ck.probe is not None
+    assert tuple(ck.probe.W_D.shape) == (192, 4) and tuple(ck.probe.W_L.shape) == (6,)
+    p = demo_probe()
+    assert p is not None and PROBE_PATH.is_file()
+    np.testing.assert_allclose(p.alpha, ck.probe.alpha(ck.stack), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(p.W_L, ck.probe.W_L.numpy(), rtol=1e-5, atol=1e-7)
+
+
+def test_missing_assets_fall_back_with_a_note(tmp_path, monkeypatch):
+    monkeypatch.setattr(demo_mod, "TEACHER_PATH", tmp_path / "nope.safetensors")
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        adapter, stack, meta = demo_mod.demo_model()
+    assert any("missing" in str(x.message) for x in w)
+    assert "untrained" in meta["training"]["kind"]
+    assert any("nope.safetensors" in n for n in meta["training"]["notes"])
+    ref, _, _ = demo_mod.demo_model(trained=False)
+    torch.testing.assert_close(adapter.model.patch_embed.weight, ref.model.patch_embed.weight)
+
+
+def test_dex_beats_base_on_the_scannetpp_like_kb_camera():
+    """eval_world's headline on 3 held-out views: base z -> R through the LUT is far worse than DEX's R
+    (measured over 24 views: RMSE 2.42 m vs 1.14 m)."""
+    from benchmarks.eval_world import EVAL_SCENE_SEED, SIZE, TorchModels, range_metrics, render_set, scannetpp_kb
+    from calib.lut import build_lut, range_from_depth
+
+    cam = scannetpp_kb()
+    lut = build_lut(cam, *SIZE)
+    tm = TorchModels()
+    base, dex = [], []
+    for v in render_set(cam, 3, EVAL_SCENE_SEED):
+        z = tm.run(v["rgb"], "base")["depth"][0]
+        rb = range_from_depth(z.astype(np.float32), lut).astype(np.float64)
+        rd = tm.run(v["rgb"], "dex")["range"][0].astype(np.float64)
+        base.append(range_metrics(rb, v["range"], v["valid"], np.isfinite(rb))["rmse"])
+        dex.append(range_metrics(rd, v["range"], v["valid"], np.isfinite(rd))["rmse"])
+        assert tm.run(v["rgb"], "dex")["affinity"].shape == (6, 12)
+    assert np.mean(dex) < 0.8 * np.mean(base), (dex, base)
