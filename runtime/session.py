@@ -498,7 +498,7 @@ class Session:
             latency=latency_stats(total), stages={k: latency_stats(v) for k, v in stages.items()},
             throughput_fps=runs / wall if wall > 0 else float("inf"),
             cpu_usage_percent=100.0 * cpu_s / wall / (ci.logical_cores or 1) if wall > 0 else 0.0,
-            rss_before_mb=rss0, rss_after_mb=current_rss_mb(), peak_rss_mb=peak_rss_mb(), cpu=ci,
+            rss_before_mb=rss0, rss_after_mb=(rss1 := current_rss_mb()), peak_rss_mb=max(peak_rss_mb(), rss1), cpu=ci,
             versions=versions, notes=[])
 
     def __repr__(self) -> str:
