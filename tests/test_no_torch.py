@@ -11,8 +11,8 @@ from tests.conftest import REPO
 MODULES = ["calib", "calib.cameras", "calib.lut", "calib.warp", "calib.io", "calib.probe", "runtime",
            "runtime.session", "runtime.backends", "runtime.preprocess", "runtime.postprocess", "runtime.profiling",
            "runtime.manifest", "runtime.errors", "runtime.calibration", "runtime.overhead", "runtime.flops",
-           "runtime.profile_cli", "runtime.calib_cli"]
-REQUIRED = ["calib", "runtime", "runtime.session"]
+           "runtime.profile_cli", "runtime.calib_cli", "calib.render", "calib.atomic", "calib.cli"]
+REQUIRED = MODULES  # every one of them exists: a missing module is a failure, not a skip
 FORBIDDEN = ["torch", "transformers", "onnx", "onnxsim", "onnxscript"]
 
 _SCRIPT = r"""
