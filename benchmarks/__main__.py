@@ -14,7 +14,6 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 from benchmarks.common import RESULTS, machine, markdown
 

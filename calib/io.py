@@ -61,7 +61,6 @@ import math
 import numbers
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -863,22 +862,12 @@ def write_camera_json(path: PathLike, camera: CameraModel, width: int, height: i
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise CalibrationFileError(f"{p}: directory {parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=parent)
+    from calib.atomic import write_text_atomic
+
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, p)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise CalibrationFileError(f"{p}: cannot write ({e.strerror or e})") from e
-        raise
+        write_text_atomic(p, text)
+    except OSError as e:
+        raise CalibrationFileError(f"{p}: cannot write ({e.strerror or e})") from e
     return p
 
 

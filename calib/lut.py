@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,19 +104,10 @@ class Lut:
             "data_sha256": np.array(_data_sha256(arrays["cos_theta"], arrays["rays"], arrays["valid"])),
             "lut_format_version": np.array(LUT_FORMAT_VERSION, dtype=np.int64),
         }
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=str(p.parent or Path(".")))
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays, **meta)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, p)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        from calib.atomic import atomic_path
+
+        with atomic_path(p, suffix=".tmp") as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays, **meta)
         return p
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -160,18 +159,11 @@ def _check_probe_arrays(alpha: np.ndarray, W_L: np.ndarray, layers: np.ndarray, 
 def save_probe(path: str | os.PathLike, probe: Probe) -> Path:
     """Write ``probe`` to ``path`` (.npz) through a temp file in the same directory + os.replace."""
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, alpha=probe.alpha, W_L=probe.W_L, layers=probe.layers,
-                     version=np.array(PROBE_VERSION, dtype=np.int64))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from calib.atomic import atomic_path
+
+    with atomic_path(p, suffix=".tmp") as tmp, open(tmp, "wb") as f:
+        np.savez(f, alpha=probe.alpha, W_L=probe.W_L, layers=probe.layers,
+                 version=np.array(PROBE_VERSION, dtype=np.int64))
     return p
 
 

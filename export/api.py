@@ -8,7 +8,6 @@ temp dir beside ``out`` and renamed only when every gate passed.
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 import platform
 import shutil
@@ -24,7 +23,7 @@ import torch
 
 from export import formats as F
 from export.backbones.base import BackboneAdapter
-from export.errors import BackboneError, ExportError, ParityGateError
+from export.errors import ExportError, ParityGateError
 from export.graph import export_form, graph_spec, run_reference
 from export.parity import ParityResult, evaluate, gate_images, to_nchw_float
 

@@ -24,11 +24,9 @@ Writes are atomic (temp file in the same directory, then ``os.replace``).
 from __future__ import annotations
 
 import json
-import math
 import os
 import pickle
 import re
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -167,18 +165,11 @@ def _tensors(stack: ExtenderStack, probe: ExtenderProbe | None) -> dict[str, tor
 
 
 def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    """``write(tmp_path)`` then rename onto ``path`` (calib.atomic: one mechanism for every writer)."""
+    from calib.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        write(str(tmp))
 
 
 def save_extenders(path: str | os.PathLike, stack: ExtenderStack, meta: ExtenderMeta | None = None,

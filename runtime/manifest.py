@@ -32,7 +32,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -261,17 +260,6 @@ def file_entry(path: str | os.PathLike) -> dict:
 def write_manifest_atomic(bundle_dir: str | os.PathLike, raw: dict) -> None:
     """Validate ``raw`` and write it as ``bundle_dir/manifest.json`` through a temp file + rename."""
     validate_manifest(raw)
-    d = Path(bundle_dir)
-    fd, tmp = tempfile.mkstemp(prefix=".manifest.", suffix=".tmp", dir=d)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(raw, f, indent=2)
-            f.write("\n")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600
-        os.replace(tmp, d / MANIFEST_NAME)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from calib.atomic import write_text_atomic
+
+    write_text_atomic(Path(bundle_dir) / MANIFEST_NAME, json.dumps(raw, indent=2) + "\n")
