@@ -217,8 +217,12 @@ def cloud_metrics(P: np.ndarray, Q: np.ndarray, rng: np.random.Generator, n: int
 
 
 def _mean(rows: list[dict]) -> dict:
+    import warnings
+
     keys = rows[0].keys()
-    return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+    with warnings.catch_warnings():          # all-NaN columns (a model with no prediction) stay NaN quietly
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
 
 
 # ----------------------------------------------------------------------------------------------- pictures
@@ -370,13 +374,15 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(a.work) if a.work else Path(tempfile.mkdtemp(prefix="dex_eval_"))
         bdir = work / "bundle"
         export_demo_bundle(bdir, quiet=True, formats=("onnx", "openvino"), with_base=True)
-        if probe is not None:   # dex-export does not write the probe yet: store it the way dex-calib fit does
+        if probe is not None:   # dex-export writes the demo's probe into the bundle; the bundle decodes use it
             from runtime.calibration import bundle_probe, write_probe_to_bundle
 
-            write_probe_to_bundle(bdir, probe, {"source": "export/assets/demo_probe.npz"})
             bundle_pr = bundle_probe(bdir)
+            if bundle_pr is None:
+                write_probe_to_bundle(bdir, probe, {"source": "export/assets/demo_probe.npz"})
+                bundle_pr = bundle_probe(bdir)
             np.testing.assert_allclose(bundle_pr.alpha, probe.alpha, rtol=1e-6, atol=1e-9)
-            doc["bundle_probe"] = "probe.npz written with runtime.calibration.write_probe_to_bundle; bundle decodes use it"
+            doc["bundle_probe"] = "the bundle's probe.npz (written by dex-export from the demo assets)"
         bundles = {b: BundleModels(bdir, b) for b in ("onnxruntime", "openvino")}
         doc["timings_s"]["export"] = time.perf_counter() - t0
         log(f"exported {bdir} in {doc['timings_s']['export']:.0f} s")

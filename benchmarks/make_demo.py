@@ -204,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ext-batch", type=int, default=16)
     p.add_argument("--resume-ext", action="store_true")
     p.add_argument("--n-probe-images", type=int, default=120)
-    p.add_argument("--n-probe", type=int, default=400, help="synthetic warps for the probe (80 % fit, 20 % held out)")
+    p.add_argument("--n-probe", type=int, default=400, help="synthetic warps for the probe (80 %% fit, 20 %% held out)")
     p.add_argument("--probe-seed", type=int, default=0)
     p.add_argument("--ridge", type=float, default=1e-3)
     p.add_argument("--json", action="store_true")
@@ -227,7 +227,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --stages: unknown stage {name!r} (choose from {', '.join(STAGES)})", file=sys.stderr)
             return 2
         t0 = time.perf_counter()
-        out = STAGES[name](work, a)
+        from calib.errors import DexError
+
+        try:
+            out = STAGES[name](work, a)
+        except DexError as e:
+            print(f"error: stage {name}: {e}", file=sys.stderr)
+            return 2
         dt = time.perf_counter() - t0
         doc["stages"][name] = {"wall_s": round(dt, 1), "result": out}
         if not a.quiet:

@@ -107,9 +107,12 @@ def demo_model(seed: int = DEMO_SEED, trained: bool = True, size: tuple[int, int
 
 
 def demo_probe():
-    """The shipped calibration probe as a :class:`calib.probe.Probe` (bundle form), or None when not shipped."""
+    """The shipped calibration probe as a :class:`calib.probe.Probe` (bundle form), or None when not shipped.
+
+    ``dex-export`` writes it into the demo bundle as ``probe.npz``."""
     if not PROBE_PATH.is_file():
         return None
     from calib.probe import load_probe
 
     return load_probe(PROBE_PATH)
+

@@ -134,3 +134,23 @@ def test_dex_beats_base_on_the_scannetpp_like_kb_camera():
         dex.append(range_metrics(rd, v["range"], v["valid"], np.isfinite(rd))["rmse"])
         assert tm.run(v["rgb"], "dex")["affinity"].shape == (6, 12)
     assert np.mean(dex) < 0.8 * np.mean(base), (dex, base)
+
+
+def test_demo_bundle_carries_the_shipped_probe(tmp_path):
+    from benchmarks.make_demo import export_demo_bundle
+    from runtime import Session
+    from runtime.calibration import bundle_probe
+    from runtime.manifest import read_manifest, verify_files
+
+    out = tmp_path / "demo"
+    export_demo_bundle(out, quiet=True)                     # ONNX fp32 at the trained size 84x126
+    m = read_manifest(out)
+    assert m.probe["file"] == "probe.npz"
+    verify_files(out, m)
+    assert m.input_size == DEMO_SIZE
+    p = bundle_probe(out)
+    np.testing.assert_allclose(p.alpha, demo_probe().alpha, rtol=1e-12)
+    s = Session(out, backend="onnxruntime", threads=1)
+    img = np.random.default_rng(0).integers(0, 255, (84, 126, 3), dtype=np.uint8)
+    k = p.decode(s.run(img).affinity)
+    assert k.shape == (4,) and np.isfinite(k).all()

@@ -12,7 +12,9 @@ Two stages, both deterministic in their seeds:
 * :func:`train_teacher` trains and writes the state dict as safetensors (fp16 storage, read back as fp32 by
   ``create_backbone("tiny", weights=...)``) and returns a :class:`TeacherResult` with held-out AbsRel / δ1.
 
-``python -m train.teacher --help`` runs both; ``benchmarks/make_demo.py`` chains it with the Extenders and the probe.
+``python -m train.teacher --help`` runs both (one phase); ``python -m benchmarks.make_demo`` reproduces the shipped
+weights exactly as they were made (two phases: 550 steps at lr 7e-4, then 1300 from those weights at lr 1e-3) and
+chains them with the Extenders and the probe.
 """
 from __future__ import annotations
 
@@ -315,9 +317,15 @@ def main(argv: list[str] | None = None) -> int:
         render_dataset(vap, a.n_val, seed=a.seed + 999_331, size=(w, h), fov_range=(lo, hi), workers=a.workers,
                        quiet=a.quiet)
     render_s = time.perf_counter() - t0
-    res = train_teacher(trp, vap, a.out, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
-                        time_budget_s=a.time_budget_s, quiet=a.quiet,
-                        size=tuple(int(v) for v in a.train_size.lower().split("x")))
+    from calib.errors import DexError
+
+    try:
+        res = train_teacher(trp, vap, a.out, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,
+                            time_budget_s=a.time_budget_s, quiet=a.quiet,
+                            size=tuple(int(v) for v in a.train_size.lower().split("x")))
+    except DexError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     d = asdict(res)
     d["render_s"] = render_s
     if a.json:
