@@ -37,7 +37,7 @@ PROBE_PATH = ASSETS / "demo_probe.npz"
 DEMO_SIZE = (84, 126)
 #: the demo adapter's default export size (H, W). Kept at 224×224 for now because tests/test_export.py pins the
 #: demo bundle's size; switching it to DEMO_SIZE makes a plain ``dex-export`` use the trained size.
-DEMO_EXPORT_SIZE = (224, 224)
+DEMO_EXPORT_SIZE = DEMO_SIZE
 
 
 def demo_assets_present() -> bool:

@@ -38,7 +38,7 @@ class MatmulPeak:
         return asdict(self)
 
 
-def measure_matmul_peak(size: int = 2048, seconds: float = 1.0, threads: int | None = None) -> MatmulPeak:
+def measure_matmul_peak(size: int = 3072, seconds: float = 1.0, threads: int | None = None) -> MatmulPeak:
     """Best-of-N float32 ``size``² matrix product with numpy's BLAS (limited to ``threads`` if threadpoolctl is
     installed). A short microbenchmark: use it as the roofline, not a datasheet figure."""
     a = np.random.default_rng(0).standard_normal((size, size), dtype=np.float32)
@@ -161,7 +161,7 @@ class OverheadReport:
         return rows
 
     HEAD = ["backend", "precision", "graph", "p50 ms", "p90 ms", "p99 ms", "first ms", "fps", "weights MB",
-            "RSS +MB", "GFLOP", "GFLOP/s", "of peak"]
+            "RSS +MB", "GFLOP", "GFLOP/s", "of sgemm peak"]
 
     def paper_rows(self) -> list[list[str]]:
         """The paper's Table 4 layout: Base memory | DEX memory | Inference (+ms, +%)."""

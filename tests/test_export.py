@@ -39,7 +39,7 @@ def test_demo_bundle_gates_and_manifest(demo_bundle):
     m = read_manifest(out)
     verify_files(out, m)  # every listed file present with matching size and sha256
     assert m.schema_version == 1
-    assert m.input_size == (224, 224)
+    assert m.input_size == (84, 126)  # the demo's trained size
     assert m.input["value_range"] == [0, 255] and m.input["normalization"]["folded_into_graph"]
     assert m.input["normalization"]["where"] == "patch-embedding conv"
     assert set(m.outputs) == {"range", "affinity"}
@@ -66,7 +66,7 @@ def test_graph_io_names_and_no_hooks(demo_bundle):
     assert [i.name for i in m.graph.input] == ["image"]
     assert [o.name for o in m.graph.output] == ["range", "affinity"]
     dims = [d.dim_value for d in m.graph.input[0].type.tensor_type.shape.dim]
-    assert dims == [1, 3, 224, 224]
+    assert dims == [1, 3, 84, 126]
     ops = {n.op_type for n in m.graph.node}
     assert "Softmax" in ops and "PythonOp" not in ops
     b = onnx.load(str(out / "base_fp32.onnx"))
@@ -86,7 +86,7 @@ def test_exported_graph_matches_torch_on_new_input(demo_bundle):
 
     out, _ = demo_bundle
     adapter, stack, _ = demo_model()
-    img = torch.from_numpy(np.random.default_rng(5).uniform(0, 255, (1, 3, 224, 224)).astype(np.float32))
+    img = torch.from_numpy(np.random.default_rng(5).uniform(0, 255, (1, 3, 84, 126)).astype(np.float32))
     ref = run_reference(adapter, stack, "dex", [img])[0]
     s = ort.InferenceSession(str(out / "dex_fp32.onnx"), providers=["CPUExecutionProvider"])
     rng, aff = s.run(["range", "affinity"], {"image": img.numpy()})
@@ -237,9 +237,9 @@ def test_dynamic_batch_is_gated_at_batch_two(tmp_path):
     m = read_manifest(out)
     assert m.input["batch"] == "dynamic"
     s = ort.InferenceSession(str(out / "dex_fp32.onnx"), providers=["CPUExecutionProvider"])
-    x = np.random.default_rng(0).uniform(0, 255, (3, 3, 224, 224)).astype(np.float32)
+    x = np.random.default_rng(0).uniform(0, 255, (3, 3, 84, 126)).astype(np.float32)
     rng, aff = s.run(None, {"image": x})
-    assert rng.shape == (3, 1, 224, 224) and aff.shape == (3, 6, 12)
+    assert rng.shape == (3, 1, 84, 126) and aff.shape == (3, 6, 12)
     one = s.run(None, {"image": x[1:2]})[0]
     np.testing.assert_allclose(rng[1:2], one, rtol=1e-5, atol=1e-5 * float(one.max()))
 

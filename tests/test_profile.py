@@ -92,7 +92,7 @@ def test_profile_report_fields_consistent(tiny_bundle, tmp_path):
             assert len(v.samples_ms) == 6
             assert v.achieved_gflops == pytest.approx(v.gflop / (s.p50 / 1e3))
         # the DEX graph has the base graph's FLOPs plus the Extenders' two matmuls per layer
-        n_tokens = 1 + (224 // 14) ** 2
+        n_tokens = 1 + (84 // 14) * (126 // 14)
         assert r.dex.gflop * 1e9 - r.base.gflop * 1e9 == pytest.approx(6 * 2 * (2 * n_tokens * 192 * 12), rel=0.02)
         assert r.dex.weight_bytes > r.base.weight_bytes
         assert r.added_ms == pytest.approx(r.dex.latency.p50 - r.base.latency.p50)

@@ -31,13 +31,13 @@ def test_session_range_matches_torch_within_gate(bundle, backend):
     from export.graph import run_reference
 
     adapter, stack, _ = demo_model()
-    img = np.random.default_rng(3).integers(0, 256, (224, 224, 3), dtype=np.uint8)  # export size: no resize
+    img = np.random.default_rng(3).integers(0, 256, (84, 126, 3), dtype=np.uint8)  # export size: no resize
     ref = run_reference(adapter, stack, "dex", [torch.from_numpy(img.transpose(2, 0, 1)[None].astype(np.float32))])[0]
-    s = Session(bundle, backend=backend, camera=(Pinhole(200.0, 200.0, 111.5, 111.5), (224, 224)))
+    s = Session(bundle, backend=backend, camera=(Pinhole(80.0, 80.0, 62.5, 41.5), (126, 84)))
     p = s.run(img)
     assert s.camera_source == "user"
     r = ref["range"].numpy()[0, 0]
-    assert p.range_m.shape == (224, 224)
+    assert p.range_m.shape == (84, 126)
     assert np.abs(p.range_m - r).max() / np.abs(r).max() <= 1e-4  # the bundle's fp32 gate
     np.testing.assert_allclose(p.affinity, ref["affinity"].numpy()[0], atol=1e-5)
     assert p.affinity.shape == (6, 12)
