@@ -32,12 +32,35 @@ SUITE: dict[str, tuple[str, list[str], list[str], list[str]]] = {
 }
 
 
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
 def _render(doc: dict) -> str:
+    """A Markdown table from a result file: its ``table``, else its list of row dicts, else its scalars."""
     t = doc.get("table")
     if isinstance(t, dict) and "headers" in t:
         return markdown(t["headers"], t["rows"])
-    scalars = [(k, v) for k, v in doc.items() if isinstance(v, (int, float, str)) and k not in ("name", "command")]
-    return markdown(["field", "value"], scalars)
+    for key in ("rows", "latency", "results"):
+        rows = doc.get(key)
+        if isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
+            head = [k for k, v in rows[0].items() if isinstance(v, (int, float, str, bool)) or v is None]
+            return markdown(head, [[_fmt(r.get(k)) for k in head] for r in rows])
+    flat: list[tuple[str, str]] = []
+
+    def walk(d: dict, pre: str, depth: int) -> None:
+        for k, v in d.items():
+            if k in ("name", "command", "machine", "cpu", "camera"):
+                continue
+            if isinstance(v, dict) and depth < 3:
+                walk(v, f"{pre}{k}.", depth + 1)
+            elif isinstance(v, (int, float, str, bool)):
+                flat.append((pre + k, _fmt(v)))
+
+    walk(doc, "", 0)
+    return markdown(["field", "value"], flat)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip", default="")
     ap.add_argument("--full", action="store_true", help="larger models and more runs")
     ap.add_argument("--list", action="store_true")
+    ap.add_argument("--collect-only", action="store_true", help="rebuild summary.md/json from existing results")
     a = ap.parse_args(argv)
     if a.list:
         for k, (mod, q, f, _) in SUITE.items():
@@ -63,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, "-m", mod] + (full if a.full else quick)
         print(f"\n=== {n}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
-        rc = subprocess.call(cmd)
+        rc = 0 if a.collect_only else subprocess.call(cmd)
         status[n] = {"rc": rc, "seconds": round(time.perf_counter() - t0, 1), "command": " ".join(["python"] + cmd[1:])}
     parts = [f"# dex-edge benchmarks\n\nMachine: {machine()['cpu']}, {machine()['logical_cores']} logical cores, "
              f"flags {', '.join(machine()['flags'])}. Command: `python -m benchmarks{' --full' if a.full else ''}`.\n"]
