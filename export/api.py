@@ -390,7 +390,8 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                         gnote, secs = "fp16 weights and compute, fp32 I/O", None
                     elif fmt == "onnx" and prec == "int8":
                         dst = work / f"{variant}_int8.onnx"
-                        gnote = F.onnx_to_int8(final_onnx, dst, quiet=opts.quiet)
+                        gnote = F.onnx_to_int8(final_onnx, dst, quiet=opts.quiet,
+                                               float_scopes=list(adapter.int8_float_patterns))
                         gfiles = F.GraphFiles(main=dst.name, files=F._onnx_files(dst))
                         res = evaluate(prec, primary, refs, _run_graph("onnx", dst, inputs, None, opts.threads))
                         secs = None
@@ -419,7 +420,8 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                             calib_inputs = _calibration_inputs(opts, h, w)
                         gfiles, gnote = F.openvino_to_int8(work / f"{variant}_fp32.xml", work, f"{variant}_int8",
                                                            calib_inputs, model_type_transformer=True,
-                                                           quiet=opts.quiet)
+                                                           quiet=opts.quiet,
+                                                           float_scopes=list(adapter.int8_float_patterns))
                         ip = "f32"
                         res = evaluate(prec, primary, refs,
                                        _run_graph("openvino", work / gfiles.main, inputs, ip, opts.threads))

@@ -166,16 +166,16 @@ def bf16_supported() -> tuple[bool, str]:
     return False, "this CPU has neither AMX (amx_bf16) nor avx512_bf16"
 
 
-def _quant_ignored_names_onnx(onnx_path: Path) -> list[str]:
-    """Node names that stay in float for INT8: the Extenders' ops and every Softmax."""
+def _keep_float(name: str, float_scopes: list[str]) -> bool:
+    return "xtender" in name or any(s in name for s in float_scopes)
+
+
+def _quant_ignored_names_onnx(onnx_path: Path, float_scopes: list[str]) -> list[str]:
+    """Node names that stay in float for INT8: the Extenders' ops, every Softmax, the adapter's float scopes."""
     import onnx
 
     m = onnx.load(str(onnx_path), load_external_data=False)
-    keep = []
-    for n in m.graph.node:
-        if n.op_type == "Softmax" or "xtender" in n.name:
-            keep.append(n.name)
-    return keep
+    return [n.name for n in m.graph.node if n.op_type == "Softmax" or _keep_float(n.name, float_scopes)]
 
 
 @contextlib.contextmanager
@@ -210,22 +210,24 @@ def silenced(quiet: bool):
         root.setLevel(level)
 
 
-def onnx_to_int8(src: Path, dst: Path, quiet: bool = False) -> str:
+def onnx_to_int8(src: Path, dst: Path, quiet: bool = False, float_scopes: list[str] | None = None) -> str:
     """ONNX Runtime dynamic INT8 (ORT's recommendation for transformers): MatMul/Gemm weights in int8.
 
     Extender ops and softmaxes stay in float. Returns a note for the report.
     """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    excluded = _quant_ignored_names_onnx(src)
+    excluded = _quant_ignored_names_onnx(src, list(float_scopes or []))
     with silenced(quiet):
         quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
                          op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
-    return f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax nodes kept in float"
+    return (f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax/head nodes kept in float"
+            f" (head: {', '.join(float_scopes or []) or 'none'})")
 
 
 def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: list[np.ndarray],
-                     model_type_transformer: bool, quiet: bool = False) -> tuple[GraphFiles, str]:
+                     model_type_transformer: bool, quiet: bool = False,
+                     float_scopes: list[str] | None = None) -> tuple[GraphFiles, str]:
     """NNCF post-training INT8 quantisation of the fp32 IR with the given (1,3,H,W) float32 inputs."""
     try:
         import nncf
@@ -236,7 +238,7 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
     core = ov.Core()
     model = core.read_model(str(fp32_xml))
     names = [op.get_friendly_name() for op in model.get_ops()]
-    ignored = [n for n in names if "xtender" in n]
+    ignored = [n for n in names if _keep_float(n, list(float_scopes or []))]
     dataset = nncf.Dataset(calib_inputs)
     kwargs = {}
     if model_type_transformer:
@@ -246,8 +248,8 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
         q = nncf.quantize(model, dataset, subset_size=len(calib_inputs), ignored_scope=scope, **kwargs)
     xml = out_dir / f"{stem}.xml"
     ov.save_model(q, str(xml), compress_to_fp16=False)
-    note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender ops and every "
-            "Softmax kept in float")
+    note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender/head ops and every "
+            f"Softmax kept in float (head: {', '.join(float_scopes or []) or 'none'})")
     return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin"), note
 
 

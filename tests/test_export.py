@@ -218,6 +218,7 @@ def test_int8_both_formats_gated(tmp_path):
     for fmt in ("onnx", "openvino"):
         q, f = by[(fmt, "int8")], by[(fmt, "fp32")]
         assert q.parity.passed and q.parity.primary_metrics.delta1 >= 0.95
+        assert q.parity.primary_metrics.max_rel < 0.15  # the head stays float (it was 0.27 quantised)
         assert q.size_bytes < 0.6 * f.size_bytes
         assert "kept in float" in q.note
     import onnx
@@ -226,6 +227,8 @@ def test_int8_both_formats_gated(tmp_path):
     ops = [n.op_type for n in g.graph.node]
     assert "DynamicQuantizeLinear" in ops or "MatMulInteger" in ops
     assert sum(o == "Softmax" for o in ops) >= 6  # softmaxes (incl. the 6 Extenders') stay float
+    head = [n for n in g.graph.node if n.name.startswith("/model/out/")]
+    assert head and not any(n.op_type in ("MatMulInteger", "ConvInteger") for n in head)
 
 
 def test_dynamic_batch_is_gated_at_batch_two(tmp_path):

@@ -22,6 +22,17 @@ def _ckpt(adapter, path, seed=0):
     return stack
 
 
+def _assert_float_scopes_match(adapter, onnx_path):
+    """Every sub-module INT8 keeps in float names real nodes of the exported graph (a renamed module would
+    otherwise silently quantise the head)."""
+    import onnx
+
+    names = [n.name for n in onnx.load(str(onnx_path), load_external_data=False).graph.node]
+    assert adapter.int8_float_patterns
+    for pat in adapter.int8_float_patterns:
+        assert any(pat in n for n in names), f"{pat} matches no node of {onnx_path.name}"
+
+
 def _small_depthanything_dir(tmp_path):
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
@@ -56,6 +67,7 @@ def test_depthanything_small_random_exports_and_passes(tmp_path):
     assert list(m.raw["outputs_by_variant"]["base"]) == ["disparity"]
     assert m.extenders["layers"] == [0, 1, 2, 3] and m.extenders["num_extenders"] == 6
     assert m.outputs["affinity"]["shape"] == ["B", 4, 6]
+    _assert_float_scopes_match(adapter, out / "dex_fp32.onnx")
 
 
 @pytest.fixture
@@ -86,3 +98,4 @@ def test_unidepthv2_small_random_exports_and_passes(tmp_path, small_unidepth):
     assert m.outputs["range"]["unit"] == "m"
     assert m.outputs["intrinsics"]["unit"] == "px"
     assert m.extenders["dims"] == [48] * 4
+    _assert_float_scopes_match(adapter, out / "dex_fp32.onnx")

@@ -57,6 +57,11 @@ class BackboneAdapter:
     fixed_size: tuple[int, int] | None = None
     description: str = ""
     extras_meaning: dict[str, dict] = field(default_factory=dict)
+    #: node-name patterns (substrings) of the exported graph whose ops INT8 keeps in float, besides every
+    #: Extender op and Softmax: the prediction head, where an exp/softplus turns small quantisation errors into
+    #: large range errors (the tiny demo's head alone moves OpenVINO INT8 δ1 agreement from 0.69 to 1.00).
+    #: Names are the TorchScript exporter's scopes (``/model/<module>/...``); a test checks each pattern matches.
+    int8_float_patterns: tuple[str, ...] = ()
 
     # --- what subclasses implement -------------------------------------------------------------------------
     def sites(self) -> list[BlockSite]:

@@ -227,7 +227,8 @@ def build_depthanything(variant: str | None = None, weights=None, **unknown) -> 
             f", {len(model.backbone.encoder.layer)} blocks of D={cfg.backbone_config.hidden_size}, from {source}")
     return DepthAnythingAdapter(family="depthanything", variant=variant, model=model, mean=mean, std=std,
                                 size_multiple=patch, default_size=(518, 518), output_kind=kind,
-                                output_unit="m" if metric else None, description=desc)
+                                output_unit="m" if metric else None, description=desc,
+                                int8_float_patterns=("/model/head/",))
 
 
 # --- MiDaS / DPT ----------------------------------------------------------------------------------------------
@@ -295,4 +296,5 @@ def build_midas(variant: str | None = None, weights=None, **unknown) -> MidasAda
             f"{', BiT CNN stages' if cfg.is_hybrid else ''}, from {source}")
     return MidasAdapter(family="midas", variant=variant, model=model, mean=mean, std=std,
                         size_multiple=int(cfg.patch_size), default_size=size, output_kind="disparity",
-                        output_unit=None, fixed_size=size if cfg.is_hybrid else None, description=desc)
+                        output_unit=None, fixed_size=size if cfg.is_hybrid else None, description=desc,
+                        int8_float_patterns=("/model/head/",))

@@ -258,6 +258,6 @@ def build_tiny(variant: str | None = None, weights=None, seed: int = 0, width: i
                 f"{'weights from ' + str(weights) if weights else f'seeded random weights (seed {seed})'}")
     adapter = TinyAdapter(family="tiny", variant=variant, model=model, mean=IMAGENET_MEAN, std=IMAGENET_STD,
                           size_multiple=mult, default_size=size, output_kind="metric_depth", output_unit="m",
-                          description=desc)
+                          description=desc, int8_float_patterns=("/model/out/",))
     adapter.check_size(*size)
     return adapter

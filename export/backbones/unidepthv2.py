@@ -495,4 +495,6 @@ def build_unidepthv2(variant: str | None = None, weights: str | Path | None = No
             "intrinsics": {"shape": "B,3,3", "unit": "px",
                            "meaning": "predicted pinhole K at the network input size, pixel centres at +0.5"},
         },
-        source=source)
+        source=source,
+        int8_float_patterns=("/depth_layer/to_depth_lr/", "/depth_layer/to_depth_hr/",
+                             "/depth_layer/to_confidence_lr/", "/depth_layer/to_confidence_hr/"))
