@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
             if p.is_file() and status[n]["rc"] == 0:
                 doc = json.loads(p.read_text())
                 collected[rj] = doc
-                parts.append(f"\n## {rj}\n\n`{status[n]['command']}` ({status[n]['seconds']} s)\n\n" + _render(doc))
+                took = "" if a.collect_only else f" ({status[n]['seconds']} s)"
+                parts.append(f"\n## {rj}\n\n`{status[n]['command']}`{took}\n\n" + _render(doc))
             else:
                 parts.append(f"\n## {rj}\n\nFAILED or missing (exit {status[n]['rc']})\n")
     from calib.atomic import write_text_atomic
