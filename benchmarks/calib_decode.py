@@ -156,11 +156,9 @@ def main(argv: list[str] | None = None) -> int:
            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     jp = Path(args.json)
     jp.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmpf = tempfile.mkstemp(dir=jp.parent, prefix=f".{jp.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=2)
-        f.write("\n")
-    os.replace(tmpf, jp)
+    from calib.atomic import write_text_atomic
+
+    write_text_atomic(jp, json.dumps(out, indent=2) + "\n")
     print(f"wrote {jp}")
     if tmp is not None:
         tmp.cleanup()

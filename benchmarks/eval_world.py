@@ -260,11 +260,10 @@ def write_figure(path: Path, rows: list[dict], scale: int = 2) -> Path:
         tiles_rows.append(np.concatenate(tiles + errs, axis=1))
     img = np.concatenate(tiles_rows, axis=0)
     img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(fd)
-    cv2.imwrite(tmp, img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    os.replace(tmp, path)
+    from calib.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return path
 
 
@@ -276,11 +275,9 @@ def write_ply(path: Path, pts: np.ndarray, rgb: np.ndarray) -> Path:
     rec = np.zeros(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     rec["r"], rec["g"], rec["b"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".ply")
-    with os.fdopen(fd, "wb") as f:
-        f.write(head.encode("ascii"))
-        f.write(rec.tobytes())
-    os.replace(tmp, path)
+    from calib.atomic import write_bytes_atomic
+
+    write_bytes_atomic(path, head.encode("ascii") + rec.tobytes())
     return path
 
 

@@ -292,10 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     for n in notes:
         print(f"note: {n}")
     a.json.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmpf = tempfile.mkstemp(prefix=".runtime_bench.", suffix=".json", dir=a.json.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(res, f, indent=2)
-    os.replace(tmpf, a.json)
+    from calib.atomic import write_text_atomic
+
+    write_text_atomic(a.json, json.dumps(res, indent=2) + "\n")
     if not a.quiet:
         print(f"wrote {a.json}", file=sys.stderr)
     if tmp is not None:

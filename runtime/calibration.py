@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from calib.errors import DexError, ProbeError
-from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, IntrinsicsPolicy, Probe, edge_theta_focal,
+from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, IntrinsicsPolicy, Probe,
                          kb_theta_fold, load_probe, pad_extenders, save_probe)
 from runtime.errors import BundleError
 from runtime.manifest import Manifest, file_entry, read_manifest, verify_files, write_manifest_atomic

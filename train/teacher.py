@@ -23,7 +23,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -86,10 +85,10 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
     fov = np.concatenate([p[2] for p in parts])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-    os.close(fd)
-    np.savez(tmp, rgb=rgb, depth=dep, fov=fov, seed=np.int64(seed), size=np.array([w, h]))
-    os.replace(tmp, path)
+    from calib.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        np.savez(tmp, rgb=rgb, depth=dep, fov=fov, seed=np.int64(seed), size=np.array([w, h]))
     return path
 
 
@@ -200,10 +199,10 @@ def save_state_fp16(model, path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().to(torch.float16).contiguous() for k, v in model.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".safetensors")
-    os.close(fd)
-    save_file(sd, tmp, metadata={"what": "dex-edge demo teacher: tiny ViT trained on perspective renders"})
-    os.replace(tmp, path)
+    from calib.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        save_file(sd, str(tmp), metadata={"what": "dex-edge demo teacher: tiny ViT trained on perspective renders"})
     return path
 
 
