@@ -26,6 +26,9 @@ manifest and `decode` uses it. The bundle runs each image; the mean affinities a
 alternating-least-squares fit of the probe (W_D, W_L). The Extenders E come from the bundle if it stores
 them, else from --ckpt (.safetensors or .npz; .pt needs torch, which the runtime does not import).
 The probe is written into the bundle (probe.npz + manifest entry + hash, atomically) unless --no-write.
+Skill: with held-out samples (--heldout > 0) the probe records its held-out MAE per coefficient beside the MAE
+of always predicting the training mean k; it is "informative" when its k1 MAE is at most 0.8 x the baseline's.
+A Session refuses to auto-decode a camera from a probe that is not informative (calibrate() still decodes).
 """
 
 EPILOG_DECODE = """\
@@ -146,7 +149,7 @@ def _session(args: argparse.Namespace, auto_decode: bool = True):
 
 
 def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
-    from calib.probe import fit_probe, format_tables, probe_metrics, select_ridge
+    from calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, select_ridge
     from runtime.calibration import (builtin_images, collect_samples, list_images, read_extenders, utc_now,
                                      write_probe_to_bundle)
     from runtime.manifest import read_manifest
@@ -203,6 +206,10 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
     base = probe_metrics(np.repeat(samples.k[tr].mean(0, keepdims=True), len(te) or len(tr), axis=0),
                          samples.k[te] if len(te) else samples.k[tr])
     table = format_tables(splits, fmt=args.table_format)
+    # the held-out skill (probe vs the mean-k baseline) travels with the probe; unknown without held-out samples
+    skill = (probe_skill(res.probe, samples.affinities[te], samples.k[te], samples.k[tr].mean(0))
+             if len(te) else None)
+    probe = res.probe.with_skill(skill)
     fit_info = {
         "created_utc": utc_now(), "n_train": int(len(tr)), "n_heldout": int(len(te)), "ridge": ridge,
         "ridge_selection": None if sel is None else {"grid": sel.grid, "cv_mse": sel.cv_mse, "folds": sel.folds},
@@ -210,10 +217,11 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
         "images": img_desc, "size": list(samples.size), "extenders_source": ext.source,
         "metrics": {"train": m_tr.to_dict(), "heldout": None if m_te is None else m_te.to_dict(),
                     "mean_k_baseline": base.to_dict()},
+        "skill": None if skill is None else skill.to_dict(),
     }
     written = None
     if not args.no_write:
-        written = write_probe_to_bundle(args.bundle, res.probe,
+        written = write_probe_to_bundle(args.bundle, probe,
                                         {"intrinsics": samples.convention, "fit": fit_info})
     if args.save_wd:
         np.savez(args.save_wd, W_D=res.W_D, W_L=res.W_L, layers=np.asarray(ext.layers))
@@ -221,7 +229,7 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
         np.savez(args.save_samples, affinities=samples.affinities, k=samples.k, theta_star=samples.theta_star,
                  focal=samples.focal, image_index=samples.image_index, train=tr, heldout=te)
     return {"command": "fit", "bundle": str(args.bundle), "probe_file": written, "table": table,
-            "fit": fit_info, "W_L": res.W_L.tolist(), "layers": ext.layers,
+            "fit": fit_info, "skill": fit_info["skill"], "W_L": res.W_L.tolist(), "layers": ext.layers,
             "timings_s": {"collect": t_collect, "fit": t_fit},
             "infer_ms_median": float(np.nanmedian(samples.infer_ms)) if samples.infer_ms else None,
             "baseline_table": format_tables({"mean-k baseline": base}, fmt=args.table_format)}
@@ -284,6 +292,9 @@ def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
            "camera_file": args.write_camera}
     if args.per_frame and st.per_frame_k is not None:
         out["per_frame_k"] = st.per_frame_k.tolist()
+    out["skill"] = st.skill  # the probe's held-out record (None: unknown)
+    out["informative"] = st.informative
+    out["skill_reason"] = st.reason
     return out
 
 
@@ -311,7 +322,24 @@ def _print_fit(r: dict) -> None:
           + " ".join(f"{v:+.3f}" for v in r["W_L"]))
     print(f"samples: {f['n_train']} train + {f['n_heldout']} held-out, {f['images']}, size "
           f"{f['size'][0]}x{f['size'][1]}; Extenders from {f['extenders_source']}")
+    print(_skill_text(r.get("skill")))
     print(f"probe written: {r['bundle']}/{r['probe_file']}" if r["probe_file"] else "probe NOT written (--no-write)")
+
+
+def _skill_text(sk: dict | None) -> str:
+    """The skill block of ``fit`` / the skill line of ``decode`` (``sk`` = ProbeSkill.to_dict() or None)."""
+    if sk is None:
+        return ("skill: unknown (no held-out samples; --heldout 0). A Session will still auto-decode from this "
+                "probe, with its skill unknown.")
+    cells = "  ".join(f"{c} {sk['mae'][c]:.3e} vs {sk['baseline_mae'][c]:.3e}" for c in ("k1", "k2", "k3", "k4"))
+    verdict = "yes" if sk["informative"] else "no"
+    ratio = "n/a" if sk["k1_ratio"] is None else f"{sk['k1_ratio']:.3f}"
+    lines = [f"skill (held-out N={sk['n_heldout']}; MAE probe vs mean-k baseline): {cells}",
+             f"informative: {verdict} (k1 MAE ratio {ratio}; informative needs <= {sk['ratio']:g})"]
+    if not sk["informative"]:
+        lines.append("  -> a Session will NOT auto-decode a camera from this probe (range only; calibrate() still "
+                     "decodes)")
+    return "\n".join(lines)
 
 
 def _print_decode(r: dict) -> None:
@@ -322,6 +350,13 @@ def _print_decode(r: dict) -> None:
           f"cx {c['cx']:.3f}  cy {c['cy']:.3f}  (intrinsics: {r['intrinsics']['kind']})")
     print(f"fold theta* {r['theta_star_deg']:.1f} deg, image circle radius {r['image_circle_radius_px']:.1f} px; "
           f"{r['frames']} frame(s), decode {r['decode_ms']:.3f} ms, inference {r['infer_ms_median']:.1f} ms")
+    sk = r.get("skill")
+    if sk is None:
+        print("probe skill: unknown (no held-out record)")
+    else:
+        print(f"probe skill: held-out k1 MAE {sk['mae']['k1']:.3e} vs {sk['baseline_mae']['k1']:.3e} for the "
+              f"mean-k baseline (N={sk['n_heldout']}); informative: {'yes' if sk['informative'] else 'no'}"
+              + ("" if sk["informative"] else " -- this k is no better than guessing"))
     for i, kk in enumerate(r.get("per_frame_k") or []):
         print(f"  {r['images'][i]}: " + " ".join(f"{v:+.6f}" for v in kk))
     if r["camera_file"]:

@@ -25,6 +25,12 @@ Start-up decoding (Session): :class:`Calibrator` holds the probe and an :class:`
 ``maybe_decode(session, affinity, width, height)`` decodes k on the first frame when the Session has no camera,
 sets it with ``session.set_camera(camera, width, height, source="decoded")`` (the LUT is then built once per
 image size) and records a :class:`CalibrationState`; ``calibrate(session, frames)`` averages several frames.
+
+Skill gate: when the probe carries a :class:`~calib.probe.ProbeSkill` that is not informative (held-out k1 MAE
+above 0.8 × that of predicting the training mean k), the first-frame decode is refused: the Session stays
+range-only, exactly as without a probe, and ``Session.calibration`` has ``status="uninformative_probe"`` and the
+reason. An explicit ``calibrate(frames)`` still decodes, with ``informative=False`` and the reason in its state.
+A probe whose skill is unknown (None) decodes as before; its state says so (``informative=None``).
 """
 from __future__ import annotations
 
@@ -42,8 +48,8 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from calib.errors import DexError, ProbeError
-from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, IntrinsicsPolicy, Probe,
-                         kb_theta_fold, load_probe, pad_extenders, save_probe)
+from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, INFORMATIVE_RATIO, PROBE_KEYS, SKILL_KEYS,
+                         IntrinsicsPolicy, Probe, ProbeSkill, kb_theta_fold, load_probe, pad_extenders, save_probe)
 from runtime.errors import BundleError
 from runtime.manifest import Manifest, file_entry, read_manifest, verify_files, write_manifest_atomic
 
@@ -409,7 +415,7 @@ def write_probe_to_bundle(bundle_dir: str | os.PathLike, probe: Probe, entry: di
         raw["files"].pop(old, None)
     raw["files"][name] = file_entry(d / name)
     new_entry = {"file": name, "layers": [int(x) for x in probe.layers], "num_extenders": probe.num_extenders,
-                 "keys": ["alpha", "W_L", "layers"],
+                 "keys": list(PROBE_KEYS) + (list(SKILL_KEYS) if probe.skill is not None else []),
                  "decode": "k = sum_l W_L[l] * affinity[l] @ alpha[l]"}
     if m.probe and m.probe.get("extenders"):
         new_entry["extenders"] = m.probe["extenders"]
@@ -428,13 +434,47 @@ def write_probe_to_bundle(bundle_dir: str | os.PathLike, probe: Probe, entry: di
 # ------------------------------------------------------------------------------------------------------------
 # Start-up decoding for Session
 # ------------------------------------------------------------------------------------------------------------
+# CalibrationState.status values
+STATUS_DECODED = "decoded"                    # the camera was decoded from the probe
+STATUS_PENDING = "pending"                    # no camera yet: the first frame will decode it
+STATUS_UNINFORMATIVE = "uninformative_probe"  # auto-decode refused: the probe is no better than the mean k
+STATUS_NO_PROBE = "no_probe"                  # no camera and no probe: range only
+STATUS_NO_CAMERA = "no_camera"                # no camera, auto-decoding switched off
+# (a given camera has status = its source: "bundle" or "user")
+
+
+def skill_reason(skill: ProbeSkill | None) -> str:
+    """One sentence on what is known about a probe's held-out skill (for ``CalibrationState.reason``)."""
+    if skill is None:
+        return ("probe skill unknown: the probe carries no held-out record (re-fit it with `dex-calib fit "
+                "--heldout 0.2` to record one)")
+    verdict = "informative" if skill.informative else "NOT informative (no better than guessing)"
+    return f"probe {verdict}: {skill.summary()}"
+
+
+def uninformative_reason(skill: ProbeSkill, decoded: bool) -> str:
+    """Why a probe's k is not to be trusted; ``decoded``: calibrate() decoded anyway (else: auto-decode refused)."""
+    head = ("camera decoded because calibrate() was called, but the bundle's probe is no better than guessing"
+            if decoded else "camera not decoded: the bundle's probe is no better than guessing")
+    tail = ("; treat this k as a demonstration, not a calibration" if decoded else
+            "; the session stays range-only (give camera=..., or call calibrate(frames) to decode anyway)")
+    return (f"{head} (held-out k1 MAE {skill.mae[0]:.4g} vs {skill.baseline_mae[0]:.4g} for predicting the "
+            f"training mean k, ratio {skill.k1_ratio:.3g} > {INFORMATIVE_RATIO:g}; N={skill.n_heldout}){tail}")
+
+
 @dataclass
 class CalibrationState:
     """``Session.calibration``: where the camera came from and, when decoded, what was decoded.
 
     k (4,) KB distortion (None for non-KB cameras); source "decoded" | "bundle" | "user" | None (no camera);
     frames = frames used for decoding (0 otherwise); camera = the calib CameraModel; size = (w, h) it refers to;
-    intrinsics = the policy used (dict); decode_ms = time of the decode step (probe contraction + camera)."""
+    intrinsics = the policy used (dict); decode_ms = time of the decode step (probe contraction + camera);
+    per_frame_k (F,4) when several frames were decoded.
+
+    status: "decoded" | "pending" | "uninformative_probe" (auto-decode refused) | "no_probe" | "no_camera" |
+    "bundle" | "user"; reason: one sentence saying why (for decoded / refused states: the probe's held-out k1 MAE
+    against the mean-k baseline's); informative: the probe's verdict (True / False; None when its skill is
+    unknown or there is no probe); skill: :meth:`calib.probe.ProbeSkill.to_dict` or None."""
 
     k: np.ndarray | None
     source: str | None
@@ -445,18 +485,26 @@ class CalibrationState:
     decode_ms: float = 0.0
     per_frame_k: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
+    status: str | None = None
+    reason: str | None = None
+    informative: bool | None = None
+    skill: dict | None = None
 
     def to_dict(self) -> dict:
         cam = None if self.camera is None else self.camera.to_dict()
         return {"k": None if self.k is None else [float(x) for x in self.k], "source": self.source,
                 "frames": self.frames, "camera": cam, "size": None if self.size is None else list(self.size),
                 "intrinsics": self.intrinsics, "decode_ms": self.decode_ms,
-                "per_frame_k": None if self.per_frame_k is None else self.per_frame_k.tolist(), "notes": self.notes}
+                "per_frame_k": None if self.per_frame_k is None else self.per_frame_k.tolist(), "notes": self.notes,
+                "status": self.status, "reason": self.reason, "informative": self.informative, "skill": self.skill}
 
 
 def decode_camera(probe: Probe, affinity: np.ndarray, width: int, height: int,
                   policy: IntrinsicsPolicy) -> CalibrationState:
-    """Decode k from affinity (L,M) or (F,L,M) and build the KB camera for a ``width`` x ``height`` image."""
+    """Decode k from affinity (L,M) or (F,L,M) and build the KB camera for a ``width`` x ``height`` image.
+
+    The state's ``informative`` / ``skill`` / ``reason`` describe ``probe.skill`` (decoding itself never refuses;
+    the auto-decode gate is :class:`Calibrator`'s)."""
     t0 = time.perf_counter()
     a = np.asarray(affinity, dtype=np.float64)
     k = probe.decode(a)
@@ -466,9 +514,15 @@ def decode_camera(probe: Probe, affinity: np.ndarray, width: int, height: int,
     notes = []
     if not (math.isfinite(cam.fx) and cam.fx > 0):
         notes.append("decoded camera has a non-positive focal length")
+    skill = probe.skill
+    informative = None if skill is None else skill.informative
+    reason = uninformative_reason(skill, decoded=True) if informative is False else skill_reason(skill)
+    if informative is False:
+        notes.append(reason)
     return CalibrationState(k=k, source="decoded", frames=1 if a.ndim == 2 else int(a.shape[0]), camera=cam,
                             size=(int(width), int(height)), intrinsics=policy.to_dict(), decode_ms=ms,
-                            per_frame_k=per, notes=notes)
+                            per_frame_k=per, notes=notes, status=STATUS_DECODED, reason=reason,
+                            informative=informative, skill=None if skill is None else skill.to_dict())
 
 
 class Calibrator:
@@ -476,12 +530,17 @@ class Calibrator:
 
     ``probe``: the bundle's probe or None; ``policy``: intrinsics policy (default: the bundle's, see
     :meth:`IntrinsicsPolicy.from_manifest`). ``pending`` is true while a first-frame decode is due: the Session
-    has a probe and no camera, and neither decode nor calibrate has run."""
+    has a probe and no camera, and neither decode nor calibrate has run, and the probe is not known to be
+    uninformative (:attr:`refusal`; then the Session behaves as without a probe until ``calibrate`` is called)."""
 
     def __init__(self, probe: Probe | None, policy: IntrinsicsPolicy, auto: bool = True) -> None:
         self.probe = probe
         self.policy = policy
         self.auto = auto
+        skill = probe.skill if probe is not None else None
+        # why auto-decoding is refused (the probe's skill says it is no better than guessing), else None
+        self.refusal: str | None = (uninformative_reason(skill, decoded=False)
+                                    if skill is not None and not skill.informative else None)
         self._decoded: CalibrationState | None = None
         self._suspend = False
         self._lock = threading.Lock()
@@ -493,8 +552,13 @@ class Calibrator:
         return cls(probe, pol, auto=auto)
 
     def pending(self, session: Any) -> bool:
-        return (self.auto and not self._suspend and self.probe is not None and self._decoded is None
-                and session.camera is None)
+        """True while a first-frame decode is due (never for a probe whose skill is uninformative)."""
+        return (self.auto and not self._suspend and self.probe is not None and self.refusal is None
+                and self._decoded is None and session.camera is None)
+
+    def refused(self, session: Any) -> bool:
+        """True when the Session has no camera only because auto-decoding was refused (uninformative probe)."""
+        return self.auto and self.refusal is not None and session.camera is None
 
     def maybe_decode(self, session: Any, affinity: np.ndarray | None, width: int, height: int) -> float:
         """First-frame hook: decode and set the camera if :meth:`pending`; returns the ms spent (0 if nothing)."""
@@ -545,15 +609,26 @@ class Calibrator:
         if self._decoded is not None and session.camera is self._decoded.camera:
             return self._decoded
         cam = session.camera
+        skill = self.probe.skill if self.probe is not None else None
+        sk = dict(informative=None if skill is None else skill.informative,
+                  skill=None if skill is None else skill.to_dict())
         if cam is None:
-            note = ("no camera yet: decoding runs on the first frame" if self.pending(session) else
-                    "no camera and no probe in the bundle" if self.probe is None else "no camera")
-            return CalibrationState(k=None, source=None, notes=[note])
+            if self.probe is None:
+                status, note = STATUS_NO_PROBE, "no camera and no probe in the bundle: range only"
+            elif self.refused(session):
+                status, note = STATUS_UNINFORMATIVE, self.refusal
+            elif self.pending(session):
+                status, note = STATUS_PENDING, "no camera yet: decoding runs on the first frame; " + skill_reason(skill)
+            else:
+                status, note = STATUS_NO_CAMERA, "no camera"
+            return CalibrationState(k=None, source=None, notes=[note], status=status, reason=note, **sk)
         src = session.camera_source
         source = "bundle" if src == "bundle" else ("decoded" if src == "decoded" else "user")
         k = np.asarray(cam.k, dtype=np.float64) if getattr(cam, "model", "") == "kannala_brandt" else None
+        reason = f"camera from {src}" if source != "decoded" else skill_reason(skill)
         return CalibrationState(k=k, source=source, camera=cam, size=session.camera_size,
-                                notes=[] if src in ("bundle", "decoded", "user") else [f"camera from {src}"])
+                                notes=[] if src in ("bundle", "decoded", "user") else [f"camera from {src}"],
+                                status=source, reason=reason, **(sk if source == "decoded" else {}))
 
 
 def maybe_decode(session: Any, prediction_or_affinity: Any, width: int | None = None,

@@ -131,7 +131,9 @@ class Session:
     verify:     check size and sha256 of every file the session uses (default; fail closed, naming the file).
     intrinsics: a ``calib.probe.IntrinsicsPolicy`` for cameras decoded from the Extenders (default: the
                 bundle's). With a probe in the bundle and no camera, the first frame decodes k (``calibration``,
-                ``calibrate(frames)``; see :mod:`runtime.calibration`).
+                ``calibrate(frames)``; see :mod:`runtime.calibration`) -- unless the probe's recorded held-out
+                skill says it is no better than predicting the mean k: then the session stays range-only and
+                ``calibration.status`` is "uninformative_probe" (``calibrate(frames)`` still decodes).
 
     Loading: reads and validates ``manifest.json`` (schema version), picks the graph for variant × backend ×
     precision, verifies its files (+ ``lut.npz`` and the probe), loads it (ONNX Runtime: ORT_ENABLE_ALL,
@@ -284,12 +286,15 @@ class Session:
 
     def calibrate(self, frames: Sequence[np.ndarray], bgr: bool = False) -> Any:
         """Decode the camera from the mean Extender affinity of ``frames`` (one size) with the bundle's probe, use
-        it from now on, and return the ``runtime.calibration.CalibrationState``. Raises ProbeError without a probe."""
+        it from now on, and return the ``runtime.calibration.CalibrationState``. Raises ProbeError without a probe.
+        Decodes even with an uninformative probe (you asked); the state then has ``informative=False`` and the
+        reason."""
         return self._calibrator.calibrate(self, frames, bgr=bgr)
 
     @property
     def calibration(self) -> Any:
-        """Where the camera came from (``CalibrationState``: k, source decoded / bundle / user / None, frames)."""
+        """Where the camera came from (``CalibrationState``: k, source decoded / bundle / user / None, frames,
+        status / reason, e.g. status "uninformative_probe" when auto-decoding was refused)."""
         return self._calibrator.state(self)
 
     @property
@@ -372,6 +377,8 @@ class Session:
             self._calibrator.maybe_decode(self, np.asarray(aff_raw)[b], plan.src_w, plan.src_h)
             if self.camera_source == "decoded":
                 notes.append("camera decoded from the Extender affinities of this frame")
+        elif aff_raw is not None and self._calibrator.refused(self):  # uninformative probe: range only
+            notes.append(self._calibrator.refusal)
         lut = self._luts.get(plan.src_w, plan.src_h)
         if lut is not None:
             notes.append(f"camera: {lut.source} ({getattr(lut.camera, 'model', type(lut.camera).__name__)}), "

@@ -253,14 +253,31 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
     pred = probe.decode_each(s["affinities"][tr])
     assert np.mean((pred[:, 0] - s["k"][tr, 0]) ** 2) == pytest.approx(r["fit"]["metrics"]["train"]["mse"]["k1"])
 
-    # Session: no camera, a probe → the first frame decodes k and gets depth with the decoded camera
+    # the held-out skill is recorded in the probe: the factory graph's affinities (mean colour) do not see the
+    # distortion, so this probe is no better than the mean k, and a Session refuses to auto-decode from it
+    sk = r["skill"]
+    assert sk == r["fit"]["skill"] == m.probe["fit"]["skill"] and sk["n_heldout"] == r["fit"]["n_heldout"]
+    assert probe.skill is not None and probe.skill.n_heldout == sk["n_heldout"]
+    np.testing.assert_allclose(probe.skill.mae, [sk["mae"][c] for c in ("k1", "k2", "k3", "k4")])
+    assert sk["informative"] is False and sk["k1_ratio"] > 0.8
+    assert m.probe["keys"] == ["alpha", "W_L", "layers", "skill_mae", "skill_baseline_mae", "skill_n"]
     S = _session_cls()
+    refused = S(fitted, backend="onnxruntime")
+    p0 = refused.run(builtin_images(1, seed=11, size=(W, H))[0])
+    assert refused.camera is None and p0.depth_m is None and p0.range_m is not None
+    assert refused.calibration.status == "uninformative_probe"
+    # the rest exercises the decode mechanism: the same probe with its skill unknown decodes as before
+    write_probe_to_bundle(fitted, probe.with_skill(None), {"intrinsics": m.probe["intrinsics"]})
+    assert bundle_probe(fitted).skill is None
+
+    # Session: no camera, a probe → the first frame decodes k and gets depth with the decoded camera
     sess = S(fitted, backend="onnxruntime")
     assert sess.camera is None and sess.calibration.source is None
     img = builtin_images(1, seed=11, size=(W, H))[0]
     p = sess.run(img)
     cal = sess.calibration
     assert cal.source == "decoded" and cal.frames == 1 and sess.camera_source == "decoded"
+    assert cal.status == "decoded" and cal.informative is None and "skill unknown" in cal.reason
     np.testing.assert_allclose(cal.k, probe.decode(p.affinity), rtol=1e-6, atol=1e-9)
     cam = sess.camera
     assert cam.model == "kannala_brandt" and (cam.cx, cam.cy) == ((W - 1) / 2, (H - 1) / 2)
@@ -415,8 +432,15 @@ def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     base = probe_metrics(np.repeat(smp.k[tr].mean(0, keepdims=True), len(te), 0), smp.k[te])
     assert held.mse[0] < 0.4 * base.mse[0]  # k1 is read off the image
     assert held.mape[0] < base.mape[0]
+    # its held-out skill says so, and travels with the probe: a Session auto-decodes from it
+    from calib.probe import probe_skill
+
+    skill = probe_skill(res.probe, smp.affinities[te], smp.k[te], smp.k[tr].mean(0))
+    np.testing.assert_allclose(skill.mae, held.mae)
+    np.testing.assert_allclose(skill.baseline_mae, base.mae)
+    assert skill.informative and skill.k1_ratio < 0.8
     # round trip through the bundle: decode on the first frame of a Session
-    write_probe_to_bundle(d, res.probe, {"intrinsics": smp.convention})
+    write_probe_to_bundle(d, res.probe.with_skill(skill), {"intrinsics": smp.convention})
     from calib.cameras import Pinhole
     from calib.warp import FisheyeWarp
 
@@ -426,5 +450,5 @@ def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     img_f, _ = FisheyeWarp(Pinhole(f, f, 79.5, 59.5), (160, 120), fish, (W, H)).to_fisheye(_angle_image())
     s = _session_cls()(d, backend="onnxruntime")
     s.run(img_f)
-    assert s.calibration.source == "decoded"
+    assert s.calibration.source == "decoded" and s.calibration.informative is True
     assert abs(s.calibration.k[0] - k_true[0]) < 0.25
