@@ -1196,10 +1196,17 @@ def render(scene: Scene, camera: Any, width: int, height: int, pose: Pose | None
         pose=pose, camera=camera, width=width, height=height, scene_seed=scene.seed)
 
 
+#: the pose prior of the demo world (issue 10): a head- or robot-mounted camera, 1.2–1.7 m up, nearly level.
+#: A narrow prior keeps monocular metric depth learnable for a small model trained from scratch (the camera
+#: height and the horizon are its strongest cues); pass it as ``random_pose(scene, rng, **DEMO_POSE)``.
+DEMO_POSE: dict[str, Any] = {"height_m": (1.2, 1.7), "max_pitch_deg": (-20.0, 10.0), "max_roll_deg": 4.0}
+
+
 def random_pose(scene: Scene, rng: np.random.Generator, max_pitch_deg: tuple[float, float] = (-35.0, 20.0),
-                max_roll_deg: float = 12.0, min_clearance_m: float = 0.25, min_view_m: float = 0.6) -> Pose:
+                max_roll_deg: float = 12.0, min_clearance_m: float = 0.25, min_view_m: float = 0.6,
+                height_m: tuple[float, float] = (0.6, 1.9)) -> Pose:
     """A random camera pose inside ``scene``: at least ``min_clearance_m`` from walls and objects, at
-    0.6–1.9 m height, yaw towards an object (70 %) or anywhere, pitch in ``max_pitch_deg``, roll within
+    ``height_m`` height (capped by the ceiling clearance), yaw towards an object (70 %) or anywhere, pitch in ``max_pitch_deg``, roll within
     ±``max_roll_deg``, and at least ``min_view_m`` of free space along the optical axis and a few nearby
     directions (so the view is not filled by one surface). Deterministic in ``rng``."""
     W, D, H = scene.size
@@ -1211,7 +1218,7 @@ def random_pose(scene: Scene, rng: np.random.Generator, max_pitch_deg: tuple[flo
     for attempt in range(200):
         p = np.array([rng.uniform(min_clearance_m, W - min_clearance_m),
                       rng.uniform(min_clearance_m, D - min_clearance_m),
-                      rng.uniform(0.6, min(1.9, H - min_clearance_m))])
+                      rng.uniform(height_m[0], max(height_m[0], min(height_m[1], H - min_clearance_m)))])
         if centres and rng.random() < 0.7:
             c = centres[int(rng.integers(len(centres)))]
             yaw = math.atan2(c[1] - p[1], c[0] - p[0]) + rng.normal(0, 0.35)
