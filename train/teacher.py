@@ -42,7 +42,7 @@ def pinhole_for_fov(width: int, height: int, fov_deg: float):
 
 
 def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    seed, start, stop, width, height, fov_lo, fov_hi = args
+    seed, start, stop, width, height, fov_lo, fov_hi, pose_kw = args
     from calib.render import Scene, random_pose, render, scene_seed
 
     n = stop - start
@@ -53,7 +53,7 @@ def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rng = np.random.default_rng(scene_seed(seed + 7, i))
         f = float(rng.uniform(fov_lo, fov_hi)) if fov_hi > fov_lo else float(fov_lo)
         scene = Scene.random(scene_seed(seed, i))
-        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)))
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **pose_kw)
         r = render(scene, pinhole_for_fov(width, height, f), width, height, pose)
         ok = r.valid & np.isfinite(r.depth_z) & (r.depth_z > 0)
         rgb[j] = r.rgb
@@ -63,18 +63,20 @@ def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[int, int] = (168, 112),
-                   fov_range: tuple[float, float] = (60.0, 90.0), workers: int = 2, quiet: bool = False) -> Path:
+                   fov_range: tuple[float, float] = (60.0, 90.0), workers: int = 2, quiet: bool = False,
+                   pose: dict | None = None) -> Path:
     """Render ``n`` perspective views (``size`` = (W, H)) to the ``.npz`` cache ``path`` (atomic write).
 
     View ``i``: scene ``Scene.random(scene_seed(seed, i))``, its ``random_pose``, horizontal FOV uniform in
-    ``fov_range``. Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
+    ``fov_range``; ``pose``: keyword arguments of :func:`calib.render.random_pose` (its prior, e.g.
+    :data:`calib.render.DEMO_POSE`; default: its defaults). Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
     from concurrent.futures import ProcessPoolExecutor
 
     from tqdm import tqdm
 
     w, h = int(size[0]), int(size[1])
     step = 25
-    jobs = [(int(seed), s, min(s + step, n), w, h, float(fov_range[0]), float(fov_range[1]))
+    jobs = [(int(seed), s, min(s + step, n), w, h, float(fov_range[0]), float(fov_range[1]), dict(pose or {}))
             for s in range(0, n, step)]
     parts = []
     with ProcessPoolExecutor(max_workers=max(1, workers)) as ex:
@@ -209,10 +211,11 @@ def save_state_fp16(model, path: str | os.PathLike) -> Path:
 def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out: str | os.PathLike,
                   steps: int = 3000, batch: int = 16, lr: float = 1e-3, seed: int = 0, time_budget_s: float | None = None,
                   eval_every: int = 500, threads: int | None = 1, size: tuple[int, int] | None = None,
-                  init: str | os.PathLike | None = None, quiet: bool = False) -> TeacherResult:
+                  init: str | os.PathLike | None = None, jitter: float = 0.0, quiet: bool = False) -> TeacherResult:
     """Train the default ``tiny`` ViT on the cached renders; write ``out`` (fp16 safetensors).
 
-    Adam (lr with 5 % warm-up and cosine decay), random horizontal flips. Stops at ``steps`` or when
+    Adam (lr with 5 % warm-up and cosine decay), random horizontal flips, and with ``jitter`` > 0 a photometric
+    jitter per image (a gain in ``1 ± jitter`` per channel times one in ``1 ± jitter`` overall). Stops at ``steps`` or when
     ``time_budget_s`` is spent (the schedule then keeps its length: the lr simply was not annealed fully).
     ``threads`` = 1 by default: on a shared, oversubscribed CPU one intra-op thread is several times faster than
     two spinning ones. ``size`` (W, H) resizes the cached views (see :func:`load_dataset`). ``init``: start from
@@ -247,6 +250,10 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
         gt = tr["depth"][idx].astype(np.float32)
         if rng.random() < 0.5:
             rgb, gt = rgb[:, :, ::-1], gt[:, :, ::-1]
+        if jitter > 0:
+            gain = rng.uniform(1 - jitter, 1 + jitter, (batch, 1, 1, 3)) * rng.uniform(1 - jitter, 1 + jitter,
+                                                                                           (batch, 1, 1, 1))
+            rgb = np.clip(rgb.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         x = _normalise(np.ascontiguousarray(rgb), adapter)
         g = torch.from_numpy(np.ascontiguousarray(gt)).unsqueeze(1)
         pred = adapter.forward(x)[adapter.output_name]
