@@ -71,6 +71,27 @@ def test_samples_are_pure_functions_of_seed_epoch_index_and_k_in_paper_ranges():
     assert ks.std(axis=0).min() > 0.1                                  # spread over the ranges
 
 
+def test_fill_shrinks_the_fisheye_circle_keeps_k_and_is_checked():
+    from train.data import check_fill, draw_fill
+
+    full = PerspectiveDataset("builtin:8", (64, 48), seed=5)
+    zoomed = PerspectiveDataset("builtin:8", (64, 48), seed=5, fill=(0.5, 0.5))
+    ranged = PerspectiveDataset("builtin:8", (64, 48), seed=5, fill=(0.5, 1.0))
+    a, b = full[(2, 0)], zoomed[(2, 0)]
+    assert torch.equal(a["k"], b["k"]) and torch.equal(a["image"], b["image"])      # same k, same image
+    # the perspective content fills the inscribed circle (radius 24 px) or half of it: area ratio ~ 1/4
+    va, vb = float(a["valid_f"].sum()), float(b["valid_f"].sum())
+    assert 0.15 < vb / va < 0.35, (va, vb)
+    us = [draw_fill(5, e, i, (0.5, 1.0)) for e in range(3) for i in range(30)]
+    assert min(us) >= 0.5 and max(us) <= 1.0 and np.std(us) > 0.1
+    assert draw_fill(5, 1, 3, (0.5, 1.0)) == draw_fill(5, 1, 3, (0.5, 1.0))          # pure function
+    assert draw_fill(5, 1, 3, (0.7, 0.7)) == 0.7
+    assert torch.equal(ranged[(4, 1)]["k"], full[(4, 1)]["k"])
+    for bad in [(0.0, 1.0), (0.8, 0.5), (0.5, 1.2), (1.0,), "x"]:
+        with pytest.raises(TrainDataError, match="--fill"):
+            check_fill(bad)
+
+
 def test_grids_reproduce_calib_warp_and_invert():
     """grid_sample on our grids == calib's cv2 remap (T), and T⁻¹∘T ≈ identity on valid pixels."""
     ds = PerspectiveDataset("builtin:4", (84, 70), seed=1)
@@ -257,6 +278,8 @@ def test_resume_refuses_a_different_run(tmp_path):
     Trainer(_cfg(tmp_path, steps=1)).run()
     with pytest.raises(TrainError, match="lr was 0.001"):
         Trainer(_cfg(tmp_path, steps=2, lr=1e-2, resume=True))
+    with pytest.raises(TrainError, match="fill was"):
+        Trainer(_cfg(tmp_path, steps=2, fill=(0.5, 1.0), resume=True))
     with pytest.raises(TrainError, match="no training state"):
         Trainer(_cfg(tmp_path / "other", steps=2, resume=True))
 

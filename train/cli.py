@@ -40,6 +40,16 @@ def _size(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected HxW such as 112x112, got {s!r}") from None
 
 
+def _fill(s: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI such as 0.5,1, got {s!r}") from None
+    if not 0.0 < lo <= hi <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected 0 < LO <= HI <= 1, got {s!r}")
+    return lo, hi
+
+
 def _layers(s: str) -> list[int]:
     try:
         out: list[int] = []
@@ -74,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--camera", help="calibration file of the images (pinhole; read with calib.io.read_camera)")
     g.add_argument("--fov-deg", type=float, default=60.0, help="assumed horizontal field of view of the images "
                                                                "when no --camera is given (default 60)")
+    g.add_argument("--fill", type=_fill, default=(1.0, 1.0), metavar="LO,HI",
+                   help="fraction of the fisheye image's inscribed circle that the perspective field of view fills, "
+                        "drawn per sample in [LO, HI] (default 1,1: it fills the circle; e.g. 0.5,1 adds the "
+                        "zoomed-out look of real wide-angle fisheyes)")
     g.add_argument("--size", type=_size, help="training size HxW (default: the backbone's default size)")
     g.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     g = p.add_argument_group("optimisation")
@@ -118,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(backbone=args.backbone, variant=args.variant, weights=args.weights, images=args.images,
                       out=args.out, layers=args.layers, num_extenders=args.num_extenders, rank=args.rank,
                       steps=args.steps, epochs=args.epochs, batch=args.batch, micro_batch=args.micro_batch,
-                      lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size,
+                      lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size, fill=args.fill,
                       objective=args.objective, ckpt_every=args.ckpt_every, resume=args.resume,
                       workers=args.workers, device=args.device, quiet=args.quiet)
     try:

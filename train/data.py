@@ -10,7 +10,9 @@ and the two sampling grids between them, ready for :func:`torch.nn.functional.gr
 with their validity masks. The maps come from :class:`calib.warp.FisheyeWarp` (one per camera pair, cached here
 as torch tensors); the distortion coefficients come from :func:`calib.warp.sample_kb` in the paper's ranges, and
 the fisheye focal from :func:`calib.warp.kb_camera_for_perspective`: the perspective field of view (up to the
-KB fold) fills the fisheye image's inscribed circle. Fisheye and perspective images have the same size.
+KB fold) fills the fisheye image's inscribed circle, or with ``fill = (lo, hi)`` a circle of ``u · r`` with ``u``
+drawn per sample in [lo, hi] (a shorter focal: the zoomed-out look of real wide-angle fisheyes, whose centre is
+magnified less than the perspective image's). Fisheye and perspective images have the same size.
 Everything a sample contains is a pure function of ``(seed, epoch, index)``, which is what makes ``--resume``
 bit-exact and keeps every DDP rank consistent.
 
@@ -24,7 +26,7 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -119,6 +121,29 @@ def draw_k(seed: int, epoch: int, index: int) -> tuple[np.ndarray, float]:
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index), 0x6B62])
     s = sample_kb(rng, 1)
     return np.asarray(s.k, np.float64)[0], float(s.theta_star[0])
+
+
+def check_fill(fill: Any) -> tuple[float, float]:
+    """``--fill LO,HI`` as a checked (lo, hi) with 0 < lo <= hi <= 1, or TrainDataError naming the argument."""
+    try:
+        lo, hi = (float(fill[0]), float(fill[1]))
+        ok = len(fill) == 2
+    except (TypeError, ValueError, IndexError):
+        ok = False
+    if not ok or not (0.0 < lo <= hi <= 1.0):
+        raise TrainDataError(f"--fill {fill!r}: expected LO,HI with 0 < LO <= HI <= 1 (the fraction of the fisheye "
+                             "image's inscribed circle that the perspective field of view fills)")
+    return lo, hi
+
+
+def draw_fill(seed: int, epoch: int, index: int, fill: tuple[float, float]) -> float:
+    """The fill fraction ``u`` of sample ``index`` of ``epoch``: uniform in ``fill`` (its own random stream, so
+    the k of every sample is the same whatever ``fill`` is; exactly ``lo`` when lo == hi)."""
+    lo, hi = fill
+    if hi <= lo:
+        return float(lo)
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index), 0x46494C])
+    return float(rng.uniform(lo, hi))
 
 
 def k_ranges() -> list[list[float]]:
@@ -278,8 +303,10 @@ class PerspectiveDataset(torch.utils.data.Dataset):
 
     def __init__(self, source: str | os.PathLike, size: tuple[int, int] = (112, 112), *,
                  camera: str | os.PathLike | None = None, fov_deg: float = 60.0, seed: int = 0,
-                 fixed_epoch: int | None = None, cache_bytes: int = 256 << 20) -> None:
+                 fixed_epoch: int | None = None, cache_bytes: int = 256 << 20,
+                 fill: tuple[float, float] = (1.0, 1.0)) -> None:
         self.size = (int(size[0]), int(size[1]))
+        self.fill = check_fill(fill)
         if min(self.size) < 8:
             raise TrainDataError(f"--size {size}: expected at least 8x8 pixels")
         self.seed = int(seed)
@@ -364,7 +391,8 @@ class PerspectiveDataset(torch.utils.data.Dataset):
         from calib.warp import kb_camera_for_perspective
 
         k, _ = draw_k(self.seed, epoch, index)
-        fish = kb_camera_for_perspective(cam, self.size, k, self.size)
+        u = draw_fill(self.seed, epoch, index, self.fill)
+        fish = kb_camera_for_perspective(cam, self.size, k, self.size, margin=u)
         g = self.cache.get(cam, self.size, fish, self.size)
         return {
             "image": torch.from_numpy(img).permute(2, 0, 1).float().contiguous(),

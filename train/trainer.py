@@ -72,6 +72,7 @@ class TrainConfig:
     memory_fraction: float = 0.6
     quiet: bool = False
     init_zero_E: bool = False
+    fill: tuple[float, float] = (1.0, 1.0)        # fraction of the fisheye inscribed circle the FOV fills
 
 
 @dataclass
@@ -182,7 +183,7 @@ def load_state(path: str | os.PathLike) -> dict:
 
 # fields that must match between the run that wrote a state and the run resuming it
 _RESUME_KEYS = ("backbone", "variant", "weights", "images", "layers", "num_extenders", "rank", "batch", "lr",
-                "seed", "fov_deg", "camera", "size", "objective")
+                "seed", "fov_deg", "camera", "size", "objective", "fill")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -311,7 +312,8 @@ class Trainer:
                              f"({self.dist.world_size})")
         self.local_batch = c.batch // self.dist.world_size
         h, w = self.size_hw
-        self.dataset = PerspectiveDataset(c.images, (w, h), camera=c.camera, fov_deg=c.fov_deg, seed=c.seed)
+        self.dataset = PerspectiveDataset(c.images, (w, h), camera=c.camera, fov_deg=c.fov_deg, seed=c.seed,
+                                          fill=tuple(c.fill))
         n = len(self.dataset)
         per_epoch_steps = max(1, math.ceil(n / c.batch))
         if c.steps is not None:
@@ -337,7 +339,8 @@ class Trainer:
         return {"backbone": c.backbone, "variant": self.adapter.variant, "weights": c.weights, "images": c.images,
                 "layers": list(self.stack.layers), "num_extenders": c.num_extenders, "rank": c.rank,
                 "batch": c.batch, "lr": float(c.lr), "seed": c.seed, "fov_deg": float(c.fov_deg),
-                "camera": c.camera, "size": list(self.size_hw), "objective": c.objective}
+                "camera": c.camera, "size": list(self.size_hw), "objective": c.objective,
+                "fill": [float(x) for x in c.fill]}
 
     def _resume(self) -> None:
         sp = state_path(self.config.out)
@@ -369,7 +372,8 @@ class Trainer:
     def training_meta(self, final_loss: float | None) -> dict:
         c = self.config
         return {
-            "objective": c.objective, "k_ranges": k_ranges(), "steps": int(self.step),
+            "objective": c.objective, "k_ranges": k_ranges(), "fill": [float(x) for x in c.fill],
+            "steps": int(self.step),
             "final_loss": None if final_loss is None else float(final_loss),
             "loss_history_tail": [float(x) for x in self.loss_history[-20:]],
             "batch": c.batch, "micro_batch": self.micro_batch, "lr": float(c.lr), "optimizer": "adam",
