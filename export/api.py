@@ -16,7 +16,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -181,8 +181,25 @@ def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None,
         from calib.probe import Probe
 
         arr = ck.probe.to_npz_arrays(ck.stack)
-        probe = Probe(alpha=arr["alpha"], W_L=arr["W_L"], layers=arr["layers"])
+        probe = Probe(alpha=arr["alpha"], W_L=arr["W_L"], layers=arr["layers"],
+                      skill=_skill_from_meta(meta, opts.ckpt))
     return adapter, ck.stack, meta, probe
+
+
+def _skill_from_meta(meta: dict, ckpt: Any):
+    """The probe's held-out skill recorded in the checkpoint metadata (``training.probe.skill``, as written by
+    ``ProbeSkill.to_dict``), or None when the checkpoint does not record one."""
+    from calib.probe import COEFFS, ProbeSkill
+
+    rec = ((meta.get("training") or {}).get("probe") or {}).get("skill")
+    if not rec:
+        return None
+    try:
+        return ProbeSkill(mae=[float(rec["mae"][c]) for c in COEFFS],
+                          baseline_mae=[float(rec["baseline_mae"][c]) for c in COEFFS], n_heldout=int(rec["n_heldout"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ExportError(f"{ckpt}: metadata field training.probe.skill is malformed ({e}); expected mae and "
+                          "baseline_mae per k1..k4 and n_heldout, as written by calib.probe.ProbeSkill.to_dict") from None
 
 
 def _runner(fmt: str, path: Path, inference_precision: str | None, threads: int | None):
@@ -472,12 +489,13 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                 ext_file = "extenders.safetensors"
             probe_entry = None
             if probe is not None:
-                from calib.probe import save_probe
+                from calib.probe import SKILL_KEYS, save_probe
 
                 probe.check_matches(stack.layers, stack.num_extenders, where="--ckpt probe")
                 save_probe(tmp / "probe.npz", probe)
                 probe_entry = {"file": "probe.npz", "layers": [int(x) for x in probe.layers],
-                               "num_extenders": int(stack.num_extenders), "keys": ["alpha", "W_L", "layers"],
+                               "num_extenders": int(stack.num_extenders), "keys": ["alpha", "W_L", "layers"] + (list(SKILL_KEYS) if probe.skill is not None else []),
+                               "skill": probe.skill.to_dict() if probe.skill is not None else None,
                                "decode": "k = sum_l W_L[l] * affinity[l] @ alpha[l]",
                                "source": "demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}"}
             manifest = _manifest(opts, adapter, stack, ck_meta, (h, w), folded, graphs_manifest, outputs_meaning,
