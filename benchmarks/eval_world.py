@@ -30,8 +30,10 @@ Every model also runs through an exported bundle (ONNX Runtime and OpenVINO, fp3
 
 Calibration decoding (paper Table 6): held-out rooms rendered natively through KB cameras with k drawn by
 ``calib.warp.sample_kb`` (seed 777) and the probe's intrinsics convention (edge-θ rule, 45°), decoded by the
-shipped probe from the affinities (torch and bundle); MSE, MAE, MAPE per coefficient. Also the decode on the
-ScanNet++ camera's renders.
+shipped probe from the affinities (torch and bundle); MSE, MAE, MAPE per coefficient, beside two references on
+the same k: predicting the mean k, and an oracle that sees the exact projection curve (:func:`decode_bounds`; it
+bounds what any decoder can reach, since an image shows k only through that curve). Also the decode on the
+ScanNet++ camera's renders. Held-out views use the demo world's pose prior (:data:`calib.render.DEMO_POSE`).
 
 Writes ``benchmarks/results/eval_world.json`` and ``.md``, figures ``benchmarks/results/world/*.png`` and point
 clouds ``benchmarks/results/world/ply/*.ply``.
@@ -56,6 +58,7 @@ WORLD = RESULTS / "world"
 SIZE = (126, 84)        # (W, H)
 EVAL_SCENE_SEED = 700_000
 DECODE_SCENE_SEED = 710_000
+WARP_SCENE_SEED = 720_000
 TAUS = (0.10, 0.25)
 
 
@@ -84,13 +87,13 @@ def kitti360_mei():
 # ----------------------------------------------------------------------------------------------- rendering
 def render_set(camera, n: int, seed: int, cameras_per_view=None):
     """n held-out views (scene ``Scene.random(scene_seed(seed, i))``) through ``camera`` (or cameras_per_view[i])."""
-    from calib.render import Scene, random_pose, render, scene_seed
+    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
 
     out = []
     for i in range(n):
         cam = cameras_per_view[i] if cameras_per_view is not None else camera
         scene = Scene.random(scene_seed(seed, i))
-        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)))
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
         r = render(scene, cam, SIZE[0], SIZE[1], pose)
         out.append({"rgb": r.rgb, "range": r.range, "valid": r.valid & np.isfinite(r.range)})
     return out
@@ -327,11 +330,91 @@ def score(views, preds, lut) -> dict:
     return res
 
 
+def _projection_curves(k: np.ndarray, size: tuple[int, int], theta_edge_deg: float, fold_margin: float,
+                       radii: np.ndarray) -> np.ndarray:
+    """For each k (N,4) under the probe's intrinsics convention, the ray angle θ (N, R) seen at image radii
+    ``radii`` (R,) in units of the short half-side (the edge rule puts θ_edge at 1); past the fold: θ*."""
+    from calib.cameras import kb_theta_star
+
+    k = np.asarray(k, np.float64)
+    ts = np.asarray(kb_theta_star(k), np.float64).reshape(-1)
+    th_edge = np.minimum(math.radians(theta_edge_deg), fold_margin * ts)
+    t = ts[:, None] * np.linspace(0.0, 1.0, 600)[None]                              # (N, 600) up to the fold
+    t2 = t * t
+    td = t * (1 + k[:, :1] * t2 + k[:, 1:2] * t2 ** 2 + k[:, 2:3] * t2 ** 3 + k[:, 3:4] * t2 ** 4)
+    te2 = th_edge[:, None] ** 2
+    tde = th_edge[:, None] * (1 + k[:, :1] * te2 + k[:, 1:2] * te2 ** 2 + k[:, 2:3] * te2 ** 3
+                              + k[:, 3:4] * te2 ** 4)
+    rn = td / tde                                                                   # monotone up to the fold
+    return np.stack([np.interp(radii, rn[i], t[i], right=ts[i]) for i in range(len(k))])
+
+
+def decode_bounds(k_eval: np.ndarray, n_ref: int = 20000, seed: int = 1, neighbours: int = 20,
+                  theta_edge_deg: float = 45.0, fold_margin: float = 0.95) -> dict:
+    """What any decoder could reach on ``k_eval`` (N,4): the mean-k guess, and an *oracle* that sees the exact
+    projection curve (θ at 24 image radii, out to the image corner) and returns the mean k of its
+    ``neighbours`` nearest curves among ``n_ref`` draws of ``sample_kb``. Images show the projection only through
+    that curve, so the oracle bounds the probe: k2..k4 (and part of k1) are not identifiable from it."""
+    from calib.probe import probe_metrics
+    from calib.warp import sample_kb
+
+    ref = sample_kb(seed, n_ref).k
+    radii = np.linspace(0.05, math.hypot(SIZE[0], SIZE[1]) / min(SIZE), 24)
+    c_ref = _projection_curves(ref, SIZE, theta_edge_deg, fold_margin, radii)
+    c_ev = _projection_curves(k_eval, SIZE, theta_edge_deg, fold_margin, radii)
+    k_or = np.empty_like(np.asarray(k_eval, np.float64))
+    for i0 in range(0, len(c_ev), 256):
+        d = ((c_ev[i0:i0 + 256, None, :] - c_ref[None]) ** 2).sum(-1)
+        nn = np.argpartition(d, neighbours, axis=1)[:, :neighbours]
+        k_or[i0:i0 + 256] = ref[nn].mean(1)
+    mean_k = np.repeat(ref.mean(0, keepdims=True), len(k_eval), 0)
+    return {"oracle_curve": asdict(probe_metrics(k_or, k_eval)), "mean_k": asdict(probe_metrics(mean_k, k_eval)),
+            "oracle": f"k-NN ({neighbours}) on the exact projection curve among {n_ref} sample_kb draws"}
+
+
+def warped_set_scores(tm: "TorchModels", n: int, seed: int = WARP_SCENE_SEED, fov_deg: float = 90.0) -> dict:
+    """dex-train's own distribution with ground truth: ``n`` held-out perspective renders (HFOV ``fov_deg``)
+    warped to KB fisheyes with k from ``sample_kb(seed)`` and the full-fill focal rule; the ground-truth range is
+    warped with them (nearest). Scores the teacher on the perspective originals (its range from z), and E = 0 /
+    DEX on the warps, against the warped ground truth (RMSE, mean |log| error), averaged over views."""
+    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from calib.warp import FisheyeWarp, kb_camera_for_perspective, range_from_z, sample_kb
+    from train.teacher import pinhole_for_fov
+
+    ks = sample_kb(seed, n).k
+    rows: dict[str, list] = {"teacher_perspective": [], "base_as_range": [], "dex": []}
+
+    def err(p, g, v):
+        v = v & (g > 0) & np.isfinite(p) & (p > 0)
+        return [float(np.sqrt(np.mean((p[v] - g[v]) ** 2))), float(np.mean(np.abs(np.log(p[v] / g[v]))))]
+
+    for i in range(n):
+        scene = Scene.random(scene_seed(seed, i))
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
+        pin = pinhole_for_fov(SIZE[0], SIZE[1], fov_deg)
+        r = render(scene, pin, SIZE[0], SIZE[1], pose)
+        ok = r.valid & np.isfinite(r.depth_z) & (r.depth_z > 0)
+        Rg = range_from_z(np.where(ok, r.depth_z, 0.0), pin)
+        w = FisheyeWarp(pin, SIZE, kb_camera_for_perspective(pin, SIZE, ks[i], SIZE), SIZE)
+        img_f, vf = w.to_fisheye(r.rgb)
+        img_f = np.clip(img_f, 0, 255).astype(np.uint8)
+        Rf, _ = w.to_fisheye(Rg, interpolation="nearest")
+        okf, _ = w.to_fisheye(ok.astype(np.float32), interpolation="nearest")
+        vmask = vf.astype(bool) & (okf > 0.5)
+        zt = tm.run(r.rgb, "base")["depth"][0].astype(np.float64)
+        rows["teacher_perspective"].append(err(range_from_z(zt, pin), Rg, ok))
+        rows["base_as_range"].append(err(tm.run(img_f, "base")["depth"][0].astype(np.float64), Rf, vmask))
+        rows["dex"].append(err(tm.run(img_f, "dex")["range"][0].astype(np.float64), Rf, vmask))
+    return {k: {"rmse": float(np.mean([x[0] for x in v])), "mean_abs_log": float(np.mean([x[1] for x in v]))}
+            for k, v in rows.items()} | {"n": n, "k_seed": seed, "fov_deg": fov_deg}
+
+
 def decode_table(probe, affs: np.ndarray, k_true: np.ndarray) -> dict:
     from calib.probe import probe_metrics
 
     k_pred = probe.decode_each(affs)
-    return asdict(probe_metrics(k_pred, k_true)) | {"k_pred_mean": k_pred.mean(0).tolist()}
+    return asdict(probe_metrics(k_pred, k_true)) | {"k_pred_mean": k_pred.mean(0).tolist(),
+                                                    "k_true_mean": np.asarray(k_true).mean(0).tolist()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -339,6 +422,8 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--views", type=int, default=24, help="held-out views per camera (default 24)")
     p.add_argument("--decode-views", type=int, default=60, help="KB renders with sampled k for decoding (default 60)")
+    p.add_argument("--warp-views", type=int, default=80, help="perspective renders warped to KB for the "
+                                                             "training-distribution check (default 80)")
     p.add_argument("--no-bundles", action="store_true", help="skip the ONNX/OpenVINO bundle runs")
     p.add_argument("--work", default=None, help="folder for the exported bundle (default: a temp dir)")
     p.add_argument("--json", action="store_true")
@@ -408,6 +493,7 @@ def main(argv: list[str] | None = None) -> int:
             affs = np.stack([tm.run(v["rgb"], "dex")["affinity"] for v in views])
             k_true = np.tile(np.array([cam.k1, cam.k2, cam.k3, cam.k4]), (len(views), 1))
             doc["results"][cname]["decode_torch"] = decode_table(probe, affs, k_true)
+            doc["results"][cname]["decode_bounds"] = decode_bounds(k_true[:1])
         # figure rows + point clouds of the first view
         v0, p0 = views[0], preds[0]
         fig_rows.append({"label": cname, "rgb": v0["rgb"], "gt": v0["range"], "valid": v0["valid"], "preds": p0})
@@ -433,7 +519,9 @@ def main(argv: list[str] | None = None) -> int:
         dviews = render_set(None, a.decode_views, DECODE_SCENE_SEED, cameras_per_view=cams_k)
         affs = np.stack([tm.run(v["rgb"], "dex")["affinity"] for v in dviews])
         doc["decode"] = {"torch": decode_table(probe, affs, kb.k), "k_seed": 777, "n": a.decode_views,
-                         "intrinsics": "runtime.calibration.fisheye_camera_for (edge-θ 45°, centred)"}
+                         "intrinsics": "runtime.calibration.fisheye_camera_for (edge-θ 45°, centred)",
+                         "bounds": decode_bounds(kb.k), "probe_skill": None if probe.skill is None
+                         else probe.skill.to_dict()}
         for bname, bm in bundles.items():
             ba = np.stack([bm.run(v["rgb"], "dex", c)["affinity"] for v, c in zip(dviews, cams_k)])
             doc["decode"][bname] = decode_table(bundle_pr, ba, kb.k)
@@ -453,6 +541,9 @@ def main(argv: list[str] | None = None) -> int:
             "torch": {m: _mean([p[m] for p in per]) for m in per[0]}}
         doc["timings_s"]["kb_sampled"] = time.perf_counter() - t0
         doc["decode_table_md"] = format_tables({"torch": probe_metrics(probe.decode_each(affs), kb.k)}, fmt="markdown")
+    t0 = time.perf_counter()
+    doc["warped"] = warped_set_scores(tm, a.warp_views)
+    doc["timings_s"]["warped"] = time.perf_counter() - t0
     doc["timings_s"]["total"] = time.perf_counter() - t_all
     md = markdown_report(doc)
     from calib.atomic import write_text_atomic
@@ -494,16 +585,46 @@ def markdown_report(doc: dict) -> str:
                   f"{d[f'f1@{t[0]:.2f}']:.3f} vs undistortion {u[f'f1@{t[0]:.2f}']:.3f}", ""]
         if "decode_torch" in r:
             dt = r["decode_torch"]
-            lines += [f"decoded k on these renders (torch, mean): {np.round(dt['k_pred_mean'], 4).tolist()}", ""]
+            line = (f"decoded k on these renders (torch, mean): {np.round(dt['k_pred_mean'], 4).tolist()}, true k "
+                    f"{np.round(dt['k_true_mean'], 4).tolist()}: k1 MAPE {_as_list(dt.get('mape'))[0]:.1f} %")
+            if "decode_bounds" in r:
+                line += (f" (an oracle that sees the exact projection curve: "
+                         f"{_as_list(r['decode_bounds']['oracle_curve']['mape'])[0]:.1f} %)")
+            lines += [line, ""]
     if "decode" in doc:
         lines += ["## Calibration decoding (native KB renders, k from sample_kb)", ""]
         lines += [doc.get("decode_table_md", ""), ""]
+        bd = doc["decode"].get("bounds")
+        if bd:
+            lines += ["What any decoder could reach on the same k (MAPE % / MAE per coefficient):", "",
+                      "| decoder | k1 | k2 | k3 | k4 |", "|---|---:|---:|---:|---:|"]
+            rows = [("probe (shipped)", doc["decode"]["torch"]), ("predict the mean k", bd["mean_k"]),
+                    ("oracle: exact projection curve", bd["oracle_curve"])]
+            for name, m in rows:
+                lines.append(f"| {name} | " + " | ".join(f"{p:.1f} / {e:.3f}" for p, e in
+                                                        zip(_as_list(m["mape"]), _as_list(m["mae"]))) + " |")
+            lines += ["", f"Oracle: {bd['oracle']}. The image shows k only through that curve, so k2..k4 and part "
+                      "of k1 are not identifiable from any image at this field of view.", ""]
+        sk = doc["decode"].get("probe_skill")
+        if sk:
+            lines += [f"Probe skill recorded at fit time (held-out synthetic warps): k1 MAE {sk['mae']['k1']:.4f} vs "
+                      f"{sk['baseline_mae']['k1']:.4f} for the mean k (ratio {sk['k1_ratio']:.2f}; informative: "
+                      f"{'yes' if sk['informative'] else 'no'})", ""]
         for runner in ("torch", "onnxruntime", "openvino"):
             if runner in doc["decode"]:
                 m = doc["decode"][runner]
                 lines.append(f"- {runner}: MAPE " + ", ".join(f"k{i + 1} {v:.2f} %" if v is not None else "n/a"
                                                            for i, v in enumerate(_as_list(m.get('mape')))))
         lines.append("")
+    if "warped" in doc:
+        w = doc["warped"]
+        lines += [f"## dex-train's distribution: {w['n']} held-out perspective renders (HFOV {w['fov_deg']:.0f}°) "
+                  "warped to KB (paper k ranges, full fill), against the warped ground truth", "",
+                  "| model | RMSE (m) | mean abs log error |", "|---|---|---|"]
+        for name, label in (("teacher_perspective", "teacher on the perspective originals (reference)"),
+                            ("base_as_range", "E = 0 on the warps, read as range"), ("dex", "DEX on the warps")):
+            lines.append(f"| {label} | {w[name]['rmse']:.3f} | {w[name]['mean_abs_log']:.3f} |")
+        lines += ["", f"DEX vs E = 0: {100 * (1 - w['dex']['rmse'] / w['base_as_range']['rmse']):+.1f} % lower RMSE", ""]
     lines += [f"Figure: `{doc.get('figure', '')}` (columns: {', '.join(doc.get('figure_columns', []))})", ""]
     return "\n".join(lines)
 

@@ -4,17 +4,21 @@
 
 Stages (each reuses what an earlier run left in ``--work``):
 
-1. ``render``    perspective renders of procedural rooms (:mod:`calib.render`) to an ``.npz`` cache;
+1. ``render``    perspective renders of procedural rooms (:mod:`calib.render`, pose prior
+                 :data:`calib.render.DEMO_POSE`, horizontal FOV 80–100°) at the demo size to an ``.npz`` cache;
 2. ``teacher``   the ``tiny`` ViT trained supervised on them (:mod:`train.teacher`)
                  -> ``export/assets/demo_teacher.safetensors``;
 3. ``images``    PNG folders of further perspective renders (other scenes): Extender training images
                  (pinhole, horizontal FOV ``--ext-fov``) and probe-fitting images (half-FOV 45° on the short side,
                  the probe's intrinsics convention);
-4. ``extenders`` ``dex-train`` (paper setting: perspective images only, M = 12, d = 20, all 6 blocks) on the
-                 shipped teacher -> ``export/assets/demo_extenders.safetensors``;
+4. ``extenders`` ``dex-train`` (paper setting: perspective images only, the paper's k ranges, M = 12, d = 20,
+                 all 6 blocks; ``--fill`` draws how much of the fisheye circle the perspective FOV fills) on the
+                 shipped teacher -> ``export/assets/demo_extenders.safetensors``, then its loss with and without
+                 the Extenders on 64 held-out renders;
 5. ``probe``     a DEX bundle of the demo exported with ``dex-export``'s API, the calibration probe fitted with
                  ``runtime.calibration.collect_samples`` + ``calib.probe.fit_probe`` on synthetic KB warps of
-                 the probe images, stored beside the Extenders (``probe.W_D`` / ``probe.W_L``) and as
+                 the probe images (80 % fit, 20 % held out: its skill against predicting the mean k), stored beside
+                 the Extenders (``probe.W_D`` / ``probe.W_L``, skill in the metadata) and as
                  ``export/assets/demo_probe.npz`` (the bundle's ``probe.npz`` format).
 
 Timings and metrics go to ``benchmarks/results/make_demo.json``.
@@ -39,20 +43,21 @@ PROBE_NPZ = ASSETS / "demo_probe.npz"
 
 #: the demo's working size (W, H): 9 x 6 patches of 14 px, the 3:2 aspect of ScanNet++'s DSLR images
 DEMO_SIZE = (126, 84)
-RENDER_SIZE = (168, 112)          # teacher renders (resized to DEMO_SIZE for training)
-SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE = 0, 999_331, 500_000, 600_000
+RENDER_SIZE = DEMO_SIZE           # every render is made at the working size (the evaluation renders are too)
+TEACHER_FOV = (80.0, 100.0)       # horizontal FOV of the teacher's renders; the Extender images sit at 90°
+SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000, 600_000, 650_000
 
 
 def _png_chunk(args: tuple) -> int:
     import cv2
 
-    from calib.render import Scene, random_pose, render, scene_seed
+    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
     from train.teacher import pinhole_for_fov
 
     folder, seed, start, stop, w, h, fov_kind, fov = args
     for i in range(start, stop):
         scene = Scene.random(scene_seed(seed, i))
-        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)))
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
         if fov_kind == "h":
             cam = pinhole_for_fov(w, h, fov)
         else:                                  # half-FOV `fov` on the shorter side
@@ -86,18 +91,24 @@ def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[
     return folder
 
 
+def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
+    w, h = RENDER_SIZE
+    return (work / f"teacher_train_{a.n_train}_{w}x{h}.npz", work / f"teacher_val_{a.n_val}_{w}x{h}.npz")
+
+
 def stage_render(work: Path, a) -> dict:
+    from calib.render import DEMO_POSE
     from train.teacher import render_dataset
 
-    trp = work / f"teacher_train_{a.n_train}.npz"
-    vap = work / f"teacher_val_{a.n_val}.npz"
+    trp, vap = _teacher_paths(work, a)
     if not vap.exists():
-        render_dataset(vap, a.n_val, seed=SEED_VAL, size=RENDER_SIZE, fov_range=(60, 90), workers=a.workers,
-                       quiet=a.quiet)
+        render_dataset(vap, a.n_val, seed=SEED_VAL, size=RENDER_SIZE, fov_range=TEACHER_FOV, workers=a.workers,
+                       quiet=a.quiet, pose=DEMO_POSE)
     if not trp.exists():
-        render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=RENDER_SIZE, fov_range=(60, 90),
-                       workers=a.workers, quiet=a.quiet)
-    return {"train": str(trp), "val": str(vap)}
+        render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=RENDER_SIZE, fov_range=TEACHER_FOV,
+                       workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
+    return {"train": str(trp), "val": str(vap), "train_views": a.n_train, "val_views": a.n_val,
+            "size_wh": list(RENDER_SIZE), "fov_deg": list(TEACHER_FOV), "pose": DEMO_POSE, "workers": a.workers}
 
 
 def stage_teacher(work: Path, a) -> dict:
@@ -105,15 +116,12 @@ def stage_teacher(work: Path, a) -> dict:
 
     from train.teacher import train_teacher
 
-    # two phases, as the shipped weights were made: 550 steps (lr 7e-4, seed 0), then 1300 more from those
-    # weights with a fresh Adam and schedule (lr 1e-3, seed 1); batch 8, 126x84, one intra-op thread
-    tr, va = work / f"teacher_train_{a.n_train}.npz", work / f"teacher_val_{a.n_val}.npz"
-    phase1 = work / "teacher_phase1.safetensors"
-    r1 = train_teacher(tr, va, phase1, steps=a.teacher_steps, batch=8, lr=7e-4, seed=0,
-                       time_budget_s=a.teacher_budget_s, eval_every=100, size=DEMO_SIZE, quiet=a.quiet)
-    r2 = train_teacher(tr, va, TEACHER, steps=a.teacher_steps2, batch=8, lr=1e-3, seed=1,
-                       time_budget_s=a.teacher_budget_s, eval_every=100, size=DEMO_SIZE, init=phase1, quiet=a.quiet)
-    return {"phases": [asdict(r1), asdict(r2)], "val": r2.val, "train_s": r1.train_s + r2.train_s}
+    # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, two intra-op threads
+    tr, va = _teacher_paths(work, a)
+    r = train_teacher(tr, va, TEACHER, steps=a.teacher_steps, batch=16, lr=a.teacher_lr, seed=0,
+                      time_budget_s=a.teacher_budget_s, eval_every=250, size=DEMO_SIZE, threads=a.threads,
+                      jitter=0.15, quiet=a.quiet)
+    return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s}
 
 
 def stage_images(work: Path, a) -> dict:
@@ -126,12 +134,42 @@ def stage_images(work: Path, a) -> dict:
 def stage_extenders(work: Path, a) -> dict:
     from train.trainer import TrainConfig, train
 
-    cfg = TrainConfig(backbone="tiny", weights=str(TEACHER), images=str(work / "ext_images"), out=str(EXTENDERS),
+    # dex-train writes its checkpoint (and the .state file --resume reads) in the work folder; the finished
+    # checkpoint is then copied into the assets atomically
+    trained = work / EXTENDERS.name
+    cfg = TrainConfig(backbone="tiny", weights=str(TEACHER), images=str(work / "ext_images"), out=str(trained),
                       layers=list(range(6)), num_extenders=12, rank=20, steps=a.ext_steps, batch=a.ext_batch,
-                      lr=1e-3, seed=0, fov_deg=a.ext_fov, size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25,
-                      resume=bool(a.resume_ext), device="cpu", quiet=a.quiet)
+                      lr=a.ext_lr, seed=0, fov_deg=a.ext_fov, fill=tuple(a.ext_fill),
+                      size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=bool(a.resume_ext), device="cpu",
+                      quiet=a.quiet)
     r = train(cfg)
-    return json.loads(r.to_json())
+    from calib.atomic import write_bytes_atomic
+
+    write_bytes_atomic(EXTENDERS, trained.read_bytes())
+    out = json.loads(r.to_json())
+    out["heldout_consistency"] = heldout_consistency(work, a)
+    return out
+
+
+def heldout_consistency(work: Path, a, n: int = 64) -> dict:
+    """dex-train's loss on ``n`` perspective renders of scenes no stage used, with and without the Extenders
+    (one fixed KB warp per image): what the self-supervised objective itself says the Extenders gained."""
+    import torch
+
+    from export.backbones import create_backbone
+    from export.checkpoint import load_extenders
+    from train.data import PerspectiveDataset
+    from train.trainer import evaluate
+
+    folder = render_png_folder(work / "heldout_ext", n, SEED_HELDOUT, DEMO_SIZE, "h", a.ext_fov, a.workers, True)
+    ck = load_extenders(EXTENDERS)
+    ad = create_backbone("tiny", weights=str(TEACHER))
+    ds = PerspectiveDataset(str(folder), size=DEMO_SIZE, fov_deg=a.ext_fov, seed=4242, fill=tuple(a.ext_fill),
+                            fixed_epoch=0)
+    with torch.no_grad():
+        l0 = evaluate(ad, ck.stack, ds, with_extenders=False)
+        l1 = evaluate(ad, ck.stack, ds, with_extenders=True)
+    return {"images": len(ds), "loss_no_extenders": l0, "loss_extenders": l1, "reduction_pct": 100 * (1 - l1 / l0)}
 
 
 def export_demo_bundle(out: Path, quiet: bool = True, formats=("onnx",), with_base: bool = False):
@@ -146,7 +184,7 @@ def stage_probe(work: Path, a) -> dict:
     import torch
     from tqdm import tqdm
 
-    from calib.probe import fit_probe, format_tables, probe_metrics, save_probe
+    from calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, save_probe
     from export.checkpoint import load_extenders, save_extenders
     from runtime import Session
     from runtime.calibration import collect_samples, list_images, read_extenders
@@ -165,20 +203,23 @@ def stage_probe(work: Path, a) -> dict:
     k_ho = np.stack([res.probe.decode(x) for x in samples.affinities[n_tr:]])
     m_tr = probe_metrics(k_tr, samples.k[:n_tr])
     m_ho = probe_metrics(k_ho, samples.k[n_tr:])
+    skill = probe_skill(res.probe, samples.affinities[n_tr:], samples.k[n_tr:], samples.k[:n_tr].mean(0))
     if not a.quiet:
         print(format_tables({"train": m_tr, "held-out": m_ho}))
+        print(skill.summary())
     ck = load_extenders(EXTENDERS)
     meta = ck.meta
     meta.training = dict(meta.training or {})
     meta.training["probe"] = {"samples": n, "train": n_tr, "seed": a.probe_seed, "ridge": a.ridge,
-                              "convention": samples.convention}
+                              "convention": samples.convention, "skill": skill.to_dict()}
     W_D = torch.from_numpy(np.asarray(res.W_D[: ext.dims[0]], np.float32))
     W_L = torch.from_numpy(np.asarray(res.W_L, np.float32))
     save_extenders(EXTENDERS, ck.stack, meta, probe={"W_D": W_D, "W_L": W_L})
-    save_probe(PROBE_NPZ, res.probe)
+    save_probe(PROBE_NPZ, res.probe.with_skill(skill))
     from dataclasses import asdict
 
     return {"samples": n, "train": n_tr, "train_metrics": asdict(m_tr), "heldout_metrics": asdict(m_ho),
+            "skill": skill.to_dict(),
             "convention": samples.convention, "iterations": res.iterations}
 
 
@@ -192,15 +233,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stages", default="render,teacher,images,extenders,probe")
     p.add_argument("--work", default="/tmp/dex_demo", help="working folder for renders and bundles")
     p.add_argument("--workers", type=int, default=2, help="render processes")
-    p.add_argument("--n-train", type=int, default=4000)
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads for the training stages")
+    p.add_argument("--n-train", type=int, default=20000)
     p.add_argument("--n-val", type=int, default=200)
-    p.add_argument("--teacher-steps", type=int, default=550)
-    p.add_argument("--teacher-steps2", type=int, default=1300, help="steps of the second teacher phase")
-    p.add_argument("--teacher-budget-s", type=float, default=1260.0, help="time cap per teacher phase")
-    p.add_argument("--n-ext", type=int, default=3000, help="Extender training images")
+    p.add_argument("--teacher-steps", type=int, default=4500)
+    p.add_argument("--teacher-lr", type=float, default=8e-4)
+    p.add_argument("--teacher-budget-s", type=float, default=1500.0, help="time cap of the teacher stage")
+    p.add_argument("--n-ext", type=int, default=6000, help="Extender training images")
     p.add_argument("--ext-fov", type=float, default=90.0, help="horizontal FOV of the Extender images")
-    p.add_argument("--ext-steps", type=int, default=700, help="dex-train steps (the shipped run was stopped by "
-                                                              "its time cap; see make_demo.json)")
+    p.add_argument("--ext-steps", type=int, default=1200, help="dex-train steps")
+    p.add_argument("--ext-lr", type=float, default=1.5e-3, help="dex-train learning rate")
+    p.add_argument("--ext-fill", type=lambda v: tuple(float(x) for x in v.split(",")), default=(0.5, 1.0),
+                   help="dex-train --fill: fraction of the fisheye circle the perspective FOV fills (default 0.5,1)")
     p.add_argument("--ext-batch", type=int, default=16)
     p.add_argument("--resume-ext", action="store_true")
     p.add_argument("--n-probe-images", type=int, default=120)
@@ -214,10 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.threads)
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     res_path = ROOT / "benchmarks" / "results" / "make_demo.json"

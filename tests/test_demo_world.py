@@ -18,22 +18,22 @@ from export.demo import DEMO_SIZE, EXTENDERS_PATH, PROBE_PATH, TEACHER_PATH, dem
 pytestmark = pytest.mark.skipif(not (TEACHER_PATH.is_file() and EXTENDERS_PATH.is_file()),
                                 reason="trained demo assets are not in this tree (export/assets)")
 
-# Measured on the 6 held-out perspective renders below (shipped teacher): δ1 0.487, AbsRel 0.287 (the seeded
-# random backbone: δ1 0.316, AbsRel 0.761). Renders are deterministic; the bounds leave a margin for BLAS/platform.
-TEACHER_D1_BOUND = 0.40
-TEACHER_ABSREL_BOUND = 0.40
+# Measured on the 6 held-out perspective renders below (shipped teacher): δ1 0.726, AbsRel 0.178 (the seeded
+# random backbone: δ1 0.346, AbsRel 0.681). Renders are deterministic; the bounds leave a margin for BLAS/platform.
+TEACHER_D1_BOUND = 0.65
+TEACHER_ABSREL_BOUND = 0.25
 
 
 def _persp_views(n: int, seed: int = 424_242):
-    from calib.render import Scene, random_pose, render, scene_seed
+    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
     from train.teacher import pinhole_for_fov
 
     w, h = DEMO_SIZE[1], DEMO_SIZE[0]
     out = []
     for i in range(n):
         scene = Scene.random(scene_seed(seed, i))
-        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1, i)))
-        r = render(scene, pinhole_for_fov(w, h, 75.0), w, h, pose)
+        pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1, i)), **DEMO_POSE)
+        r = render(scene, pinhole_for_fov(w, h, 90.0), w, h, pose)
         out.append(r)
     return out
 
@@ -118,7 +118,7 @@ def test_missing_assets_fall_back_with_a_note(tmp_path, monkeypatch):
 
 def test_dex_beats_base_on_the_scannetpp_like_kb_camera():
     """eval_world's headline on 3 held-out views: base z -> R through the LUT is far worse than DEX's R
-    (measured over 24 views: RMSE 2.42 m vs 1.14 m)."""
+    (measured on these 3 views: RMSE 2.02 m vs 0.54 m; over 24 views 1.97 m vs 0.71 m)."""
     from benchmarks.eval_world import EVAL_SCENE_SEED, SIZE, TorchModels, range_metrics, render_set, scannetpp_kb
     from calib.lut import build_lut, range_from_depth
 
@@ -133,7 +133,27 @@ def test_dex_beats_base_on_the_scannetpp_like_kb_camera():
         base.append(range_metrics(rb, v["range"], v["valid"], np.isfinite(rb))["rmse"])
         dex.append(range_metrics(rd, v["range"], v["valid"], np.isfinite(rd))["rmse"])
         assert tm.run(v["rgb"], "dex")["affinity"].shape == (6, 12)
-    assert np.mean(dex) < 0.8 * np.mean(base), (dex, base)
+    assert np.mean(dex) < 0.5 * np.mean(base), (dex, base)
+
+
+def test_trained_extenders_beat_e0_under_strong_kb_distortion():
+    """What the Extenders themselves add: on native KB renders with k from the paper's ranges (eval_world's
+    kb_sampled set, first 8 views), DEX's R against the same network with E = 0 read as R. Measured: mean RMSE
+    1.292 m vs 1.549 m (-16.6 %; over 60 views -10.2 %), DEX better on 7 of the 8 views."""
+    from benchmarks.eval_world import DECODE_SCENE_SEED, SIZE, TorchModels, range_metrics, render_set
+    from calib.warp import sample_kb
+    from runtime.calibration import fisheye_camera_for
+
+    tm = TorchModels()
+    cams = [fisheye_camera_for(k, *SIZE) for k in sample_kb(777, 8).k]
+    e0, dex = [], []
+    for v in render_set(None, 8, DECODE_SCENE_SEED, cameras_per_view=cams):
+        r0 = tm.run(v["rgb"], "base")["depth"][0].astype(np.float64)
+        rd = tm.run(v["rgb"], "dex")["range"][0].astype(np.float64)
+        e0.append(range_metrics(r0, v["range"], v["valid"], np.isfinite(r0))["rmse"])
+        dex.append(range_metrics(rd, v["range"], v["valid"], np.isfinite(rd))["rmse"])
+    assert np.mean(dex) < 0.92 * np.mean(e0), (dex, e0)
+    assert sum(d < z for d, z in zip(dex, e0)) >= 6, (dex, e0)
 
 
 def test_demo_bundle_carries_the_shipped_probe(tmp_path):
@@ -150,7 +170,19 @@ def test_demo_bundle_carries_the_shipped_probe(tmp_path):
     assert m.input_size == DEMO_SIZE
     p = bundle_probe(out)
     np.testing.assert_allclose(p.alpha, demo_probe().alpha, rtol=1e-12)
+    # the shipped probe records its held-out skill (make_demo: 80 of 400 synthetic warps held out) and the
+    # bundle keeps it; the Session follows it (auto-decode only from an informative probe)
+    assert p.skill is not None and p.skill.n_heldout == 80
+    assert m.probe["skill"]["informative"] == p.skill.informative
+    assert set(m.probe["keys"]) >= {"alpha", "W_L", "layers", "skill_mae", "skill_baseline_mae", "skill_n"}
     s = Session(out, backend="onnxruntime", threads=1)
     img = np.random.default_rng(0).integers(0, 255, (84, 126, 3), dtype=np.uint8)
-    k = p.decode(s.run(img).affinity)
+    pred = s.run(img)
+    k = p.decode(pred.affinity)
     assert k.shape == (4,) and np.isfinite(k).all()
+    st = s.calibration
+    if p.skill.informative:
+        assert st.status == "decoded" and s.camera is not None
+    else:
+        assert st.status == "uninformative_probe" and s.camera is None and pred.depth_m is None
+        assert "k1 MAE" in st.reason and any("k1 MAE" in n for n in pred.notes)
