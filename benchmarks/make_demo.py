@@ -139,7 +139,7 @@ def stage_extenders(work: Path, a) -> dict:
     trained = work / EXTENDERS.name
     cfg = TrainConfig(backbone="tiny", weights=str(TEACHER), images=str(work / "ext_images"), out=str(trained),
                       layers=list(range(6)), num_extenders=12, rank=20, steps=a.ext_steps, batch=a.ext_batch,
-                      lr=a.ext_lr, seed=0, fov_deg=a.ext_fov, fill=tuple(a.ext_fill),
+                      lr=a.ext_lr, seed=0, fov_deg=a.ext_fov, fill=tuple(a.ext_fill), k_ranges=a.ext_k_ranges,
                       size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=bool(a.resume_ext), device="cpu",
                       quiet=a.quiet)
     r = train(cfg)
@@ -165,6 +165,7 @@ def heldout_consistency(work: Path, a, n: int = 64) -> dict:
     ck = load_extenders(EXTENDERS)
     ad = create_backbone("tiny", weights=str(TEACHER))
     ds = PerspectiveDataset(str(folder), size=DEMO_SIZE, fov_deg=a.ext_fov, seed=4242, fill=tuple(a.ext_fill),
+                            k_ranges=a.ext_k_ranges,
                             fixed_epoch=0)
     with torch.no_grad():
         l0 = evaluate(ad, ck.stack, ds, with_extenders=False)
@@ -245,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ext-lr", type=float, default=1.5e-3, help="dex-train learning rate")
     p.add_argument("--ext-fill", type=lambda v: tuple(float(x) for x in v.split(",")), default=(0.5, 1.0),
                    help="dex-train --fill: fraction of the fisheye circle the perspective FOV fills (default 0.5,1)")
+    p.add_argument("--ext-k-ranges", type=lambda v: [[float(x) for x in part.split(":")] for part in v.split(",")],
+                   default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
     p.add_argument("--ext-batch", type=int, default=16)
     p.add_argument("--resume-ext", action="store_true")
     p.add_argument("--n-probe-images", type=int, default=120)

@@ -92,6 +92,25 @@ def test_fill_shrinks_the_fisheye_circle_keeps_k_and_is_checked():
             check_fill(bad)
 
 
+def test_k_ranges_are_used_recorded_and_checked(tmp_path):
+    from train.data import check_k_ranges, k_ranges
+
+    mild = [[-0.2, 0.0], [-0.1, 0.0], [-0.05, 0.0], [-0.02, 0.0]]
+    ds = PerspectiveDataset("builtin:8", (56, 56), seed=5, k_ranges=mild)
+    ks = np.stack([ds[(i, e)]["k"].numpy() for e in range(3) for i in range(8)]).astype(np.float64)
+    lo, hi = np.array(mild).T
+    assert np.all(ks >= lo - 1e-7) and np.all(ks <= hi + 1e-7) and ks[:, 0].std() > 0.03
+    assert k_ranges() == [[-1.3, -0.005], [-1.3, -0.005], [-1.3, -0.005], [-0.5, 0.0]]      # the paper's
+    for bad in [[[0, 1]] * 3, [[1, 0]] * 4, "x", [[0, float("nan")]] * 4]:
+        with pytest.raises(TrainDataError, match="--k-ranges"):
+            check_k_ranges(bad)
+    Trainer(_cfg(tmp_path, steps=1, k_ranges=mild)).run()
+    ck = load_extenders(tmp_path / "ext.pt")
+    assert ck.meta.training["k_ranges"] == mild
+    with pytest.raises(TrainError, match="k_ranges was"):
+        Trainer(_cfg(tmp_path, steps=2, resume=True))                 # the paper's ranges now: refused
+
+
 def test_grids_reproduce_calib_warp_and_invert():
     """grid_sample on our grids == calib's cv2 remap (T), and T⁻¹∘T ≈ identity on valid pixels."""
     ds = PerspectiveDataset("builtin:4", (84, 70), seed=1)

@@ -50,6 +50,16 @@ def _fill(s: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _k_ranges(s: str) -> list[list[float]]:
+    try:
+        out = [[float(x) for x in part.split(":")] for part in s.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected four LO:HI pairs such as -0.2:0,-0.1:0,-0.05:0,-0.02:0, got {s!r}") from None
+    if len(out) != 4 or any(len(r) != 2 or r[0] > r[1] for r in out):
+        raise argparse.ArgumentTypeError(f"expected four LO:HI pairs (k1..k4) with LO <= HI, got {s!r}")
+    return out
+
+
 def _layers(s: str) -> list[int]:
     try:
         out: list[int] = []
@@ -88,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of the fisheye image's inscribed circle that the perspective field of view fills, "
                         "drawn per sample in [LO, HI] (default 1,1: it fills the circle; e.g. 0.5,1 adds the "
                         "zoomed-out look of real wide-angle fisheyes)")
+    g.add_argument("--k-ranges", type=_k_ranges, default=None, metavar="LO:HI,LO:HI,LO:HI,LO:HI",
+                   help="uniform sampling ranges of k1..k4 for the synthetic fisheye warps (default: the paper's, "
+                        "-1.3:-0.005,-1.3:-0.005,-1.3:-0.005,-0.5:0); narrow them to your lens family")
     g.add_argument("--size", type=_size, help="training size HxW (default: the backbone's default size)")
     g.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     g = p.add_argument_group("optimisation")
@@ -132,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(backbone=args.backbone, variant=args.variant, weights=args.weights, images=args.images,
                       out=args.out, layers=args.layers, num_extenders=args.num_extenders, rank=args.rank,
                       steps=args.steps, epochs=args.epochs, batch=args.batch, micro_batch=args.micro_batch,
-                      lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size, fill=args.fill,
+                      lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size, fill=args.fill, k_ranges=args.k_ranges,
                       objective=args.objective, ckpt_every=args.ckpt_every, resume=args.resume,
                       workers=args.workers, device=args.device, quiet=args.quiet)
     try:

@@ -111,15 +111,17 @@ def pinhole_from_fov(width: int, height: int, fov_deg: float):
     return Pinhole(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
 
 
-def draw_k(seed: int, epoch: int, index: int) -> tuple[np.ndarray, float]:
+def draw_k(seed: int, epoch: int, index: int,
+           ranges: tuple[tuple[float, float], ...] | None = None) -> tuple[np.ndarray, float]:
     """Distortion coefficients k (4,) and the fold θ* for sample ``index`` of ``epoch``.
 
-    Deterministic in (seed, epoch, index); drawn by :func:`calib.warp.sample_kb` in the paper's ranges.
+    Deterministic in (seed, epoch, index); drawn by :func:`calib.warp.sample_kb` in ``ranges`` (default: the
+    paper's, :data:`calib.warp.PAPER_KB_RANGES`).
     """
-    from calib.warp import sample_kb
+    from calib.warp import PAPER_KB_RANGES, sample_kb
 
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index), 0x6B62])
-    s = sample_kb(rng, 1)
+    s = sample_kb(rng, 1, ranges if ranges is not None else PAPER_KB_RANGES)
     return np.asarray(s.k, np.float64)[0], float(s.theta_star[0])
 
 
@@ -146,11 +148,24 @@ def draw_fill(seed: int, epoch: int, index: int, fill: tuple[float, float]) -> f
     return float(rng.uniform(lo, hi))
 
 
-def k_ranges() -> list[list[float]]:
-    """The k sampling ranges in use, [[lo, hi]] for k1..k4 (:data:`calib.warp.PAPER_KB_RANGES`)."""
+def k_ranges(ranges: Any = None) -> list[list[float]]:
+    """The k sampling ranges, [[lo, hi]] for k1..k4 (default :data:`calib.warp.PAPER_KB_RANGES`), checked."""
     from calib.warp import PAPER_KB_RANGES
 
-    return [[float(a), float(b)] for a, b in PAPER_KB_RANGES]
+    return [[float(a), float(b)] for a, b in check_k_ranges(ranges if ranges is not None else PAPER_KB_RANGES)]
+
+
+def check_k_ranges(ranges: Any) -> tuple[tuple[float, float], ...]:
+    """``--k-ranges`` as four checked (lo, hi) pairs with lo <= hi, or TrainDataError naming the argument."""
+    try:
+        out = tuple((float(r[0]), float(r[1])) for r in ranges)
+        ok = len(out) == 4 and all(len(r) == 2 for r in ranges)
+    except (TypeError, ValueError, IndexError):
+        ok = False
+    if not ok or not all(math.isfinite(a) and math.isfinite(b) and a <= b for a, b in out):
+        raise TrainDataError(f"--k-ranges {ranges!r}: expected four LO:HI pairs (k1..k4) with LO <= HI, e.g. "
+                             "-1.3:-0.005,-1.3:-0.005,-1.3:-0.005,-0.5:0 (the paper's)")
+    return out
 
 
 def _pixel_to_grid(map_px: np.ndarray, valid: np.ndarray, src_w: int, src_h: int) -> np.ndarray:
@@ -304,9 +319,10 @@ class PerspectiveDataset(torch.utils.data.Dataset):
     def __init__(self, source: str | os.PathLike, size: tuple[int, int] = (112, 112), *,
                  camera: str | os.PathLike | None = None, fov_deg: float = 60.0, seed: int = 0,
                  fixed_epoch: int | None = None, cache_bytes: int = 256 << 20,
-                 fill: tuple[float, float] = (1.0, 1.0)) -> None:
+                 fill: tuple[float, float] = (1.0, 1.0), k_ranges: Any = None) -> None:
         self.size = (int(size[0]), int(size[1]))
         self.fill = check_fill(fill)
+        self.k_ranges = None if k_ranges is None else check_k_ranges(k_ranges)
         if min(self.size) < 8:
             raise TrainDataError(f"--size {size}: expected at least 8x8 pixels")
         self.seed = int(seed)
@@ -390,7 +406,7 @@ class PerspectiveDataset(torch.utils.data.Dataset):
         img, cam, norms = self.image(index)
         from calib.warp import kb_camera_for_perspective
 
-        k, _ = draw_k(self.seed, epoch, index)
+        k, _ = draw_k(self.seed, epoch, index, self.k_ranges)
         u = draw_fill(self.seed, epoch, index, self.fill)
         fish = kb_camera_for_perspective(cam, self.size, k, self.size, margin=u)
         g = self.cache.get(cam, self.size, fish, self.size)

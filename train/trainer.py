@@ -73,6 +73,7 @@ class TrainConfig:
     quiet: bool = False
     init_zero_E: bool = False
     fill: tuple[float, float] = (1.0, 1.0)        # fraction of the fisheye inscribed circle the FOV fills
+    k_ranges: list | None = None                  # [[lo, hi]] x 4 for k1..k4; None: the paper's
 
 
 @dataclass
@@ -183,7 +184,7 @@ def load_state(path: str | os.PathLike) -> dict:
 
 # fields that must match between the run that wrote a state and the run resuming it
 _RESUME_KEYS = ("backbone", "variant", "weights", "images", "layers", "num_extenders", "rank", "batch", "lr",
-                "seed", "fov_deg", "camera", "size", "objective", "fill")
+                "seed", "fov_deg", "camera", "size", "objective", "fill", "k_ranges")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -313,7 +314,7 @@ class Trainer:
         self.local_batch = c.batch // self.dist.world_size
         h, w = self.size_hw
         self.dataset = PerspectiveDataset(c.images, (w, h), camera=c.camera, fov_deg=c.fov_deg, seed=c.seed,
-                                          fill=tuple(c.fill))
+                                          fill=tuple(c.fill), k_ranges=c.k_ranges)
         n = len(self.dataset)
         per_epoch_steps = max(1, math.ceil(n / c.batch))
         if c.steps is not None:
@@ -340,7 +341,7 @@ class Trainer:
                 "layers": list(self.stack.layers), "num_extenders": c.num_extenders, "rank": c.rank,
                 "batch": c.batch, "lr": float(c.lr), "seed": c.seed, "fov_deg": float(c.fov_deg),
                 "camera": c.camera, "size": list(self.size_hw), "objective": c.objective,
-                "fill": [float(x) for x in c.fill]}
+                "fill": [float(x) for x in c.fill], "k_ranges": k_ranges(c.k_ranges)}
 
     def _resume(self) -> None:
         sp = state_path(self.config.out)
@@ -372,7 +373,7 @@ class Trainer:
     def training_meta(self, final_loss: float | None) -> dict:
         c = self.config
         return {
-            "objective": c.objective, "k_ranges": k_ranges(), "fill": [float(x) for x in c.fill],
+            "objective": c.objective, "k_ranges": k_ranges(c.k_ranges), "fill": [float(x) for x in c.fill],
             "steps": int(self.step),
             "final_loss": None if final_loss is None else float(final_loss),
             "loss_history_tail": [float(x) for x in self.loss_history[-20:]],
@@ -519,7 +520,8 @@ class Trainer:
             final_loss=final, mean_loss_last=(sum(tail) / len(tail)) if tail else None, images_per_s=rate,
             batch=c.batch, micro_batch=int(self.micro_batch or self.local_batch), world_size=self.dist.world_size,
             device=str(self.device), seconds=time.perf_counter() - t0, layers=list(self.stack.layers),
-            num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=c.objective, k_ranges=k_ranges(),
+            num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=c.objective,
+            k_ranges=k_ranges(c.k_ranges),
             notes=list(self.notes))
 
     def close(self) -> None:
