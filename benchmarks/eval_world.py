@@ -330,8 +330,7 @@ def score(views, preds, lut) -> dict:
     return res
 
 
-def _projection_curves(k: np.ndarray, size: tuple[int, int], theta_edge_deg: float, fold_margin: float,
-                       radii: np.ndarray) -> np.ndarray:
+def _projection_curves(k: np.ndarray, theta_edge_deg: float, fold_margin: float, radii: np.ndarray) -> np.ndarray:
     """For each k (N,4) under the probe's intrinsics convention, the ray angle θ (N, R) seen at image radii
     ``radii`` (R,) in units of the short half-side (the edge rule puts θ_edge at 1); past the fold: θ*."""
     from calib.cameras import kb_theta_star
@@ -360,8 +359,8 @@ def decode_bounds(k_eval: np.ndarray, n_ref: int = 20000, seed: int = 1, neighbo
 
     ref = sample_kb(seed, n_ref).k
     radii = np.linspace(0.05, math.hypot(SIZE[0], SIZE[1]) / min(SIZE), 24)
-    c_ref = _projection_curves(ref, SIZE, theta_edge_deg, fold_margin, radii)
-    c_ev = _projection_curves(k_eval, SIZE, theta_edge_deg, fold_margin, radii)
+    c_ref = _projection_curves(ref, theta_edge_deg, fold_margin, radii)
+    c_ev = _projection_curves(k_eval, theta_edge_deg, fold_margin, radii)
     k_or = np.empty_like(np.asarray(k_eval, np.float64))
     for i0 in range(0, len(c_ev), 256):
         d = ((c_ev[i0:i0 + 256, None, :] - c_ref[None]) ** 2).sum(-1)

@@ -244,10 +244,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ext-fov", type=float, default=90.0, help="horizontal FOV of the Extender images")
     p.add_argument("--ext-steps", type=int, default=1200, help="dex-train steps")
     p.add_argument("--ext-lr", type=float, default=1.5e-3, help="dex-train learning rate")
-    p.add_argument("--ext-fill", type=lambda v: tuple(float(x) for x in v.split(",")), default=(0.5, 1.0),
+    from train.cli import parse_fill, parse_k_ranges
+
+    p.add_argument("--ext-fill", type=parse_fill, default=(0.5, 1.0),
                    help="dex-train --fill: fraction of the fisheye circle the perspective FOV fills (default 0.5,1)")
-    p.add_argument("--ext-k-ranges", type=lambda v: [[float(x) for x in part.split(":")] for part in v.split(",")],
-                   default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
+    p.add_argument("--ext-k-ranges", type=parse_k_ranges, default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
     p.add_argument("--ext-batch", type=int, default=16)
     p.add_argument("--resume-ext", action="store_true")
     p.add_argument("--n-probe-images", type=int, default=120)

@@ -143,6 +143,17 @@ class ProbeSkill:
                 f"(ratio {self.k1_ratio:.3g}, informative needs <= {ratio:g}; N={self.n_heldout}): "
                 f"informative: {'yes' if self.is_informative(ratio) else 'no'}")
 
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "skill") -> "ProbeSkill":
+        """The inverse of :meth:`to_dict` (its ``mae``, ``baseline_mae`` per k1..k4 and ``n_heldout``);
+        ProbeError naming ``where`` when a field is missing or malformed."""
+        try:
+            return cls(mae=[float(d["mae"][c]) for c in COEFFS],
+                       baseline_mae=[float(d["baseline_mae"][c]) for c in COEFFS], n_heldout=int(d["n_heldout"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ProbeError(f"{where}: malformed skill record ({type(e).__name__}: {e}); expected 'mae' and "
+                             "'baseline_mae' per k1..k4 and 'n_heldout', as ProbeSkill.to_dict writes") from None
+
     def to_dict(self, ratio: float = INFORMATIVE_RATIO) -> dict:
         """JSON-safe: MAE and baseline MAE per coefficient, n_heldout, k1_ratio, ratio used, informative."""
         return {"mae": {c: float(v) for c, v in zip(COEFFS, self.mae)},
@@ -237,6 +248,13 @@ class Probe:
     def with_skill(self, skill: ProbeSkill | None) -> "Probe":
         """The same probe with ``skill`` attached (or removed with None)."""
         return Probe(self.alpha, self.W_L, self.layers, skill=skill)
+
+    def manifest_entry(self, file: str = "probe.npz") -> dict:
+        """The bundle manifest's ``probe`` object for this probe stored as ``file`` (what every writer records)."""
+        return {"file": file, "layers": [int(x) for x in self.layers], "num_extenders": self.num_extenders,
+                "keys": list(PROBE_KEYS) + (list(SKILL_KEYS) if self.skill is not None else []),
+                "skill": None if self.skill is None else self.skill.to_dict(),
+                "decode": "k = sum_l W_L[l] * affinity[l] @ alpha[l]"}
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write ``probe.npz`` (keys alpha, W_L, layers, version, + the skill keys when known) atomically."""

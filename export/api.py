@@ -189,17 +189,10 @@ def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None,
 def _skill_from_meta(meta: dict, ckpt: Any):
     """The probe's held-out skill recorded in the checkpoint metadata (``training.probe.skill``, as written by
     ``ProbeSkill.to_dict``), or None when the checkpoint does not record one."""
-    from calib.probe import COEFFS, ProbeSkill
+    from calib.probe import ProbeSkill
 
     rec = ((meta.get("training") or {}).get("probe") or {}).get("skill")
-    if not rec:
-        return None
-    try:
-        return ProbeSkill(mae=[float(rec["mae"][c]) for c in COEFFS],
-                          baseline_mae=[float(rec["baseline_mae"][c]) for c in COEFFS], n_heldout=int(rec["n_heldout"]))
-    except (KeyError, TypeError, ValueError) as e:
-        raise ExportError(f"{ckpt}: metadata field training.probe.skill is malformed ({e}); expected mae and "
-                          "baseline_mae per k1..k4 and n_heldout, as written by calib.probe.ProbeSkill.to_dict") from None
+    return ProbeSkill.from_dict(rec, where=f"{ckpt}: metadata field training.probe.skill") if rec else None
 
 
 def _runner(fmt: str, path: Path, inference_precision: str | None, threads: int | None):
@@ -489,15 +482,12 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                 ext_file = "extenders.safetensors"
             probe_entry = None
             if probe is not None:
-                from calib.probe import SKILL_KEYS, save_probe
+                from calib.probe import save_probe
 
                 probe.check_matches(stack.layers, stack.num_extenders, where="--ckpt probe")
                 save_probe(tmp / "probe.npz", probe)
-                probe_entry = {"file": "probe.npz", "layers": [int(x) for x in probe.layers],
-                               "num_extenders": int(stack.num_extenders), "keys": ["alpha", "W_L", "layers"] + (list(SKILL_KEYS) if probe.skill is not None else []),
-                               "skill": probe.skill.to_dict() if probe.skill is not None else None,
-                               "decode": "k = sum_l W_L[l] * affinity[l] @ alpha[l]",
-                               "source": "demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}"}
+                probe_entry = dict(probe.manifest_entry("probe.npz"),
+                                   source="demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}")
             manifest = _manifest(opts, adapter, stack, ck_meta, (h, w), folded, graphs_manifest, outputs_meaning,
                                  cam_dict, lut_name, tmp, ext_file, probe_entry)
             from runtime.manifest import write_manifest_atomic

@@ -214,7 +214,7 @@ def _refuse_pickle(path: Path, err: Exception) -> CheckpointError:
     hint = (f"it references {m.group(1)}, which is not a tensor or plain container" if m
             else (str(err).strip().splitlines() or ["not a weights-only pickle"])[0][:200])
     return CheckpointError(
-        f"{path}: refused to load: this pickle needs full unpickling (torch.load with weights_only=False), which can run arbitrary code "
+        f"{path}: refused to load: this pickle needs full unpickling (weights_only=False), which can run arbitrary code "
         f"({hint}). dex-edge only reads weights-only checkpoints: a dict of tensors, or the "
         "{'format_version', 'meta', 'state_dict'} dict that save_extenders writes. If you trust the file, "
         "re-save its tensors on a trusted machine (e.g. with export.checkpoint.save_extenders or as .safetensors).")

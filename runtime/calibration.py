@@ -48,7 +48,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from calib.errors import DexError, ProbeError
-from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, INFORMATIVE_RATIO, PROBE_KEYS, SKILL_KEYS,
+from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, INFORMATIVE_RATIO,
                          IntrinsicsPolicy, Probe, ProbeSkill, kb_theta_fold, load_probe, pad_extenders, save_probe)
 from runtime.errors import BundleError
 from runtime.manifest import Manifest, file_entry, read_manifest, verify_files, write_manifest_atomic
@@ -414,9 +414,7 @@ def write_probe_to_bundle(bundle_dir: str | os.PathLike, probe: Probe, entry: di
     if old:
         raw["files"].pop(old, None)
     raw["files"][name] = file_entry(d / name)
-    new_entry = {"file": name, "layers": [int(x) for x in probe.layers], "num_extenders": probe.num_extenders,
-                 "keys": list(PROBE_KEYS) + (list(SKILL_KEYS) if probe.skill is not None else []),
-                 "decode": "k = sum_l W_L[l] * affinity[l] @ alpha[l]"}
+    new_entry = probe.manifest_entry(name)
     if m.probe and m.probe.get("extenders"):
         new_entry["extenders"] = m.probe["extenders"]
     new_entry.update(entry or {})

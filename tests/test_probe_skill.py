@@ -144,9 +144,26 @@ def _bundle_with(tmp_path, name: str, skill: ProbeSkill | None):
     return d
 
 
+def test_skill_dict_round_trip_and_manifest_entry():
+    sk = _skill(0.05, 0.2, n=12)
+    back = ProbeSkill.from_dict(json.loads(json.dumps(sk.to_dict())))
+    np.testing.assert_array_equal(back.mae, sk.mae)
+    np.testing.assert_array_equal(back.baseline_mae, sk.baseline_mae)
+    assert back.n_heldout == 12 and back.informative
+    for bad in ({}, {"mae": {"k1": 1}}, dict(sk.to_dict(), n_heldout="x"), None):
+        with pytest.raises(ProbeError, match="ckpt.pt: malformed skill record"):
+            ProbeSkill.from_dict(bad, where="ckpt.pt")
+    e = _k1_probe(sk).manifest_entry("probe-b.npz")
+    assert e["file"] == "probe-b.npz" and e["layers"] == [0, 1, 2] and e["num_extenders"] == M
+    assert e["keys"] == ["alpha", "W_L", "layers", *SKILL_KEYS] and e["skill"] == sk.to_dict()
+    e0 = _k1_probe().manifest_entry()
+    assert e0["keys"] == ["alpha", "W_L", "layers"] and e0["skill"] is None
+
+
 def test_uninformative_probe_is_not_auto_decoded(tmp_path, plain):
     d = _bundle_with(tmp_path, "bad", _skill(0.19, 0.2, n=6))   # ratio 0.95 > 0.8
     assert bundle_probe(d).skill is not None and not bundle_probe(d).skill.informative
+    assert read_manifest(d).probe["skill"]["informative"] is False       # write_probe_to_bundle records it
     s = Session(d, backend="onnxruntime")
     ref = Session(plain, backend="onnxruntime")                 # the same graph, no probe
     assert s.calibration.status == "uninformative_probe"

@@ -1,6 +1,7 @@
 """dex-train: data (fisheye warps on the fly), the DEX objective, the training loop, checkpoints and resume."""
 from __future__ import annotations
 
+import argparse
 import json
 import math
 
@@ -104,6 +105,13 @@ def test_k_ranges_are_used_recorded_and_checked(tmp_path):
     for bad in [[[0, 1]] * 3, [[1, 0]] * 4, "x", [[0, float("nan")]] * 4]:
         with pytest.raises(TrainDataError, match="--k-ranges"):
             check_k_ranges(bad)
+    from train.cli import parse_fill, parse_k_ranges
+
+    assert parse_k_ranges("-0.2:0,-0.1:0,-0.05:0,-0.02:0") == mild and parse_fill("0.5,1") == (0.5, 1.0)
+    for f, text in ((parse_k_ranges, "0:1"), (parse_k_ranges, "1:0,0:1,0:1,0:1"), (parse_fill, "0,1"),
+                    (parse_fill, "a,b")):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected"):
+            f(text)
     Trainer(_cfg(tmp_path, steps=1, k_ranges=mild)).run()
     ck = load_extenders(tmp_path / "ext.pt")
     assert ck.meta.training["k_ranges"] == mild

@@ -40,24 +40,25 @@ def _size(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected HxW such as 112x112, got {s!r}") from None
 
 
-def _fill(s: str) -> tuple[float, float]:
+def parse_fill(s: str) -> tuple[float, float]:
+    """``--fill LO,HI`` text -> (lo, hi), validated by :func:`train.data.check_fill` (argparse type)."""
+    from train.data import TrainDataError, check_fill
+
     try:
-        lo, hi = (float(v) for v in s.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LO,HI such as 0.5,1, got {s!r}") from None
-    if not 0.0 < lo <= hi <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected 0 < LO <= HI <= 1, got {s!r}")
-    return lo, hi
+        return check_fill(tuple(float(v) for v in s.split(",")))
+    except (ValueError, TrainDataError) as e:
+        raise argparse.ArgumentTypeError(f"expected LO,HI with 0 < LO <= HI <= 1 such as 0.5,1, got {s!r} ({e})") from None
 
 
-def _k_ranges(s: str) -> list[list[float]]:
+def parse_k_ranges(s: str) -> list[list[float]]:
+    """``--k-ranges LO:HI,...`` text -> [[lo, hi]] x 4, validated by :func:`train.data.check_k_ranges`."""
+    from train.data import TrainDataError, check_k_ranges
+
     try:
-        out = [[float(x) for x in part.split(":")] for part in s.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected four LO:HI pairs such as -0.2:0,-0.1:0,-0.05:0,-0.02:0, got {s!r}") from None
-    if len(out) != 4 or any(len(r) != 2 or r[0] > r[1] for r in out):
-        raise argparse.ArgumentTypeError(f"expected four LO:HI pairs (k1..k4) with LO <= HI, got {s!r}")
-    return out
+        return [list(r) for r in check_k_ranges([[float(x) for x in part.split(":")] for part in s.split(",")])]
+    except (ValueError, TrainDataError):
+        raise argparse.ArgumentTypeError(f"expected four LO:HI pairs (k1..k4) with LO <= HI such as "
+                                         f"-0.2:0,-0.1:0,-0.05:0,-0.02:0, got {s!r}") from None
 
 
 def _layers(s: str) -> list[int]:
@@ -94,11 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--camera", help="calibration file of the images (pinhole; read with calib.io.read_camera)")
     g.add_argument("--fov-deg", type=float, default=60.0, help="assumed horizontal field of view of the images "
                                                                "when no --camera is given (default 60)")
-    g.add_argument("--fill", type=_fill, default=(1.0, 1.0), metavar="LO,HI",
+    g.add_argument("--fill", type=parse_fill, default=(1.0, 1.0), metavar="LO,HI",
                    help="fraction of the fisheye image's inscribed circle that the perspective field of view fills, "
                         "drawn per sample in [LO, HI] (default 1,1: it fills the circle; e.g. 0.5,1 adds the "
                         "zoomed-out look of real wide-angle fisheyes)")
-    g.add_argument("--k-ranges", type=_k_ranges, default=None, metavar="LO:HI,LO:HI,LO:HI,LO:HI",
+    g.add_argument("--k-ranges", type=parse_k_ranges, default=None, metavar="LO:HI,LO:HI,LO:HI,LO:HI",
                    help="uniform sampling ranges of k1..k4 for the synthetic fisheye warps (default: the paper's, "
                         "-1.3:-0.005,-1.3:-0.005,-1.3:-0.005,-0.5:0); narrow them to your lens family")
     g.add_argument("--size", type=_size, help="training size HxW (default: the backbone's default size)")
