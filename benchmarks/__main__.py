@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                 parts.append(f"\n## {rj}\n\n`{status[n]['command']}`{took}\n\n" + _render(doc))
             else:
                 parts.append(f"\n## {rj}\n\nFAILED or missing (exit {status[n]['rc']})\n")
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(RESULTS / "summary.md", "".join(parts))
     write_text_atomic(RESULTS / "summary.json", json.dumps({"machine": machine(), "status": status,

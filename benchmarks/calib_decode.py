@@ -33,8 +33,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from calib.probe import IntrinsicsPolicy, Probe  # noqa: E402
-from runtime.calibration import Calibrator, decode_camera  # noqa: E402
+from dex_edge.calib.probe import IntrinsicsPolicy, Probe  # noqa: E402
+from dex_edge.runtime.calibration import Calibrator, decode_camera  # noqa: E402
 
 GOAL_MS = 5.0
 SHAPES = [(3, 4), (6, 12), (12, 12), (24, 12), (24, 24)]
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
                          **_stats(lambda: decode_camera(p, a, w, h, pol), max(200, args.reps // 4))})
 
     # Session hook on a real Session
-    from runtime.session import Session
+    from dex_edge.runtime.session import Session
 
     tmp = None
     bundle = args.bundle
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     jp = Path(args.json)
     jp.parent.mkdir(parents=True, exist_ok=True)
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(jp, json.dumps(out, indent=2) + "\n")
     print(f"wrote {jp}")

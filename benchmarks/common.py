@@ -17,7 +17,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict[str, Any]:
-    from runtime.profiling import cpu_info
+    from dex_edge.runtime.profiling import cpu_info
 
     c = cpu_info()
     return {"cpu": c.model, "logical_cores": c.logical_cores, "flags": list(c.flags), "python": platform.python_version(),
@@ -25,7 +25,7 @@ def machine() -> dict[str, Any]:
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    from runtime.profiling import format_table
+    from dex_edge.runtime.profiling import format_table
 
     return format_table(rows, headers)
 
@@ -38,7 +38,7 @@ def markdown(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 def write_result(name: str, headers: Sequence[str], rows: Sequence[Sequence[Any]], extra: dict | None = None,
                  out: str | Path | None = None, quiet: bool = False) -> Path:
     """Print the table and write ``results/<name>.json`` (atomically)."""
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     doc = {"name": name, "machine": machine(), "command": " ".join([Path(sys.executable).name] + sys.argv),
            "table": {"headers": list(headers), "rows": [list(r) for r in rows]}}
@@ -71,8 +71,8 @@ def small_depthanything_like(path: Path, size: str = "small") -> Path:
 def random_extenders(adapter, path: Path, M: int = 12, d: int = 20, seed: int = 0) -> Path:
     import torch
 
-    from export.checkpoint import ExtenderMeta, save_extenders
-    from export.extender import ExtenderStack
+    from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
+    from dex_edge.export.extender import ExtenderStack
 
     stack = ExtenderStack.for_adapter(adapter, M=M, d=d, seed=seed)
     with torch.no_grad():
@@ -86,8 +86,8 @@ def unidepthv2_random_weights(path: Path, variant: str = "vits14") -> Path:
     """UniDepthV2 weights filled by the fixture rule, saved as model.safetensors in ``path``."""
     from safetensors.torch import save_file
 
-    from export.backbones.unidepthv2 import fill_fixture_weights
-    from export.backbones.unidepthv2_net import UniDepthV2Net
+    from dex_edge.export.backbones.unidepthv2 import fill_fixture_weights
+    from dex_edge.export.backbones.unidepthv2_net import UniDepthV2Net
 
     net = fill_fixture_weights(UniDepthV2Net(variant))
     path.mkdir(parents=True, exist_ok=True)

@@ -65,7 +65,7 @@ TAUS = (0.10, 0.25)
 # ----------------------------------------------------------------------------------------------- cameras
 def scannetpp_kb():
     """ScanNet++ DSLR KB calibration (reference/camera-formats.md) resized 1752×1168 -> 126×84."""
-    from calib.cameras import KannalaBrandt
+    from dex_edge.calib.cameras import KannalaBrandt
 
     cam = KannalaBrandt(fx=789.9080967683176, fy=791.5566599926353, cx=879.203786509326, cy=584.7893145555763,
                         k1=-0.029473047856246333, k2=-0.005769803970428537, k3=-0.002148236771485755,
@@ -75,7 +75,7 @@ def scannetpp_kb():
 
 def kitti360_mei():
     """KITTI-360 image_02 MEI calibration, central 1400×934 band, resized to 126×84."""
-    from calib.cameras import MEI
+    from dex_edge.calib.cameras import MEI
 
     cam = MEI(xi=2.2134047507854890, k1=1.6798235660113681e-2, k2=1.6548773243373522,
               p1=4.2223943394772046e-4, p2=4.2462134260997584e-4, gamma1=1336.3220825849971,
@@ -87,7 +87,7 @@ def kitti360_mei():
 # ----------------------------------------------------------------------------------------------- rendering
 def render_set(camera, n: int, seed: int, cameras_per_view=None):
     """n held-out views (scene ``Scene.random(scene_seed(seed, i))``) through ``camera`` (or cameras_per_view[i])."""
-    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
 
     out = []
     for i in range(n):
@@ -104,14 +104,14 @@ class TorchModels:
     """The demo in torch: base (z) and DEX (R, affinity) on (H, W, 3) uint8 images at 126×84."""
 
     def __init__(self) -> None:
-        from export.demo import DEMO_SIZE, demo_model
+        from dex_edge.export.demo import DEMO_SIZE, demo_model
 
         self.adapter, self.stack, self.meta = demo_model(size=DEMO_SIZE)
 
     def run(self, rgb: np.ndarray, variant: str) -> dict[str, np.ndarray]:
         import torch
 
-        from export.graph import run_reference
+        from dex_edge.export.graph import run_reference
 
         x = torch.from_numpy(np.ascontiguousarray(rgb).transpose(2, 0, 1)[None].astype(np.float32))
         out = run_reference(self.adapter, self.stack if variant == "dex" else None, variant, [x])[0]
@@ -122,7 +122,7 @@ class BundleModels:
     """The same models through an exported bundle and ``runtime.Session``."""
 
     def __init__(self, bundle: Path, backend: str) -> None:
-        from runtime import Session
+        from dex_edge.runtime import Session
 
         self.backend = backend
         self.s = {v: Session(bundle, backend=backend, threads=1, variant=v) for v in ("dex", "base")}
@@ -145,8 +145,8 @@ class Undistorter:
     def __init__(self, camera) -> None:
         import cv2
 
-        from calib.cameras import KannalaBrandt, Pinhole
-        from calib.warp import FisheyeWarp
+        from dex_edge.calib.cameras import KannalaBrandt, Pinhole
+        from dex_edge.calib.warp import FisheyeWarp
 
         w, h = SIZE
         self.camera = camera
@@ -263,7 +263,7 @@ def write_figure(path: Path, rows: list[dict], scale: int = 2) -> Path:
         tiles_rows.append(np.concatenate(tiles + errs, axis=1))
     img = np.concatenate(tiles_rows, axis=0)
     img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-    from calib.atomic import atomic_path
+    from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         cv2.imwrite(str(tmp), img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
@@ -278,7 +278,7 @@ def write_ply(path: Path, pts: np.ndarray, rgb: np.ndarray) -> Path:
     rec = np.zeros(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     rec["r"], rec["g"], rec["b"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    from calib.atomic import write_bytes_atomic
+    from dex_edge.calib.atomic import write_bytes_atomic
 
     write_bytes_atomic(path, head.encode("ascii") + rec.tobytes())
     return path
@@ -287,7 +287,7 @@ def write_ply(path: Path, pts: np.ndarray, rgb: np.ndarray) -> Path:
 # ----------------------------------------------------------------------------------------------- evaluation
 def predict_all(runner, views, camera, und: Undistorter, lut, torch_side: bool) -> list[dict]:
     """Per view: {"base": (R, valid), "dex": (R, valid), "undistort": (R, valid)} from one model runner."""
-    from calib.lut import range_from_depth
+    from dex_edge.calib.lut import range_from_depth
 
     out = []
     for v in views:
@@ -298,7 +298,7 @@ def predict_all(runner, views, camera, und: Undistorter, lut, torch_side: bool) 
             Rr = z.astype(np.float64)
             Rd = runner.run(rgb, "dex")["range"][0].astype(np.float64)
             zp = runner.run(und.undistort(rgb), "base")["depth"][0]
-            from calib.lut import build_lut
+            from dex_edge.calib.lut import build_lut
 
             Rp = range_from_depth(zp.astype(np.float32), build_lut(und.pinhole, *SIZE))
         else:
@@ -333,7 +333,7 @@ def score(views, preds, lut) -> dict:
 def _projection_curves(k: np.ndarray, theta_edge_deg: float, fold_margin: float, radii: np.ndarray) -> np.ndarray:
     """For each k (N,4) under the probe's intrinsics convention, the ray angle θ (N, R) seen at image radii
     ``radii`` (R,) in units of the short half-side (the edge rule puts θ_edge at 1); past the fold: θ*."""
-    from calib.cameras import kb_theta_star
+    from dex_edge.calib.cameras import kb_theta_star
 
     k = np.asarray(k, np.float64)
     ts = np.asarray(kb_theta_star(k), np.float64).reshape(-1)
@@ -354,8 +354,8 @@ def decode_bounds(k_eval: np.ndarray, n_ref: int = 20000, seed: int = 1, neighbo
     projection curve (θ at 24 image radii, out to the image corner) and returns the mean k of its
     ``neighbours`` nearest curves among ``n_ref`` draws of ``sample_kb``. Images show the projection only through
     that curve, so the oracle bounds the probe: k2..k4 (and part of k1) are not identifiable from it."""
-    from calib.probe import probe_metrics
-    from calib.warp import sample_kb
+    from dex_edge.calib.probe import probe_metrics
+    from dex_edge.calib.warp import sample_kb
 
     ref = sample_kb(seed, n_ref).k
     radii = np.linspace(0.05, math.hypot(SIZE[0], SIZE[1]) / min(SIZE), 24)
@@ -376,9 +376,9 @@ def warped_set_scores(tm: "TorchModels", n: int, seed: int = WARP_SCENE_SEED, fo
     warped to KB fisheyes with k from ``sample_kb(seed)`` and the full-fill focal rule; the ground-truth range is
     warped with them (nearest). Scores the teacher on the perspective originals (its range from z), and E = 0 /
     DEX on the warps, against the warped ground truth (RMSE, mean |log| error), averaged over views."""
-    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
-    from calib.warp import FisheyeWarp, kb_camera_for_perspective, range_from_z, sample_kb
-    from train.teacher import pinhole_for_fov
+    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.calib.warp import FisheyeWarp, kb_camera_for_perspective, range_from_z, sample_kb
+    from dex_edge.train.teacher import pinhole_for_fov
 
     ks = sample_kb(seed, n).k
     rows: dict[str, list] = {"teacher_perspective": [], "base_as_range": [], "dex": []}
@@ -409,7 +409,7 @@ def warped_set_scores(tm: "TorchModels", n: int, seed: int = WARP_SCENE_SEED, fo
 
 
 def decode_table(probe, affs: np.ndarray, k_true: np.ndarray) -> dict:
-    from calib.probe import probe_metrics
+    from dex_edge.calib.probe import probe_metrics
 
     k_pred = probe.decode_each(affs)
     return asdict(probe_metrics(k_pred, k_true)) | {"k_pred_mean": k_pred.mean(0).tolist(),
@@ -432,9 +432,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from calib.lut import build_lut
-    from calib.probe import format_tables, probe_metrics
-    from export.demo import demo_assets_present, demo_probe
+    from dex_edge.calib.lut import build_lut
+    from dex_edge.calib.probe import format_tables, probe_metrics
+    from dex_edge.export.demo import demo_assets_present, demo_probe
 
     log = (lambda *x: None) if a.quiet else (lambda *x: print(*x, file=sys.stderr, flush=True))
     if not demo_assets_present():
@@ -456,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         bdir = work / "bundle"
         export_demo_bundle(bdir, quiet=True, formats=("onnx", "openvino"), with_base=True)
         if probe is not None:   # dex-export writes the demo's probe into the bundle; the bundle decodes use it
-            from runtime.calibration import bundle_probe, write_probe_to_bundle
+            from dex_edge.runtime.calibration import bundle_probe, write_probe_to_bundle
 
             bundle_pr = bundle_probe(bdir)
             if bundle_pr is None:
@@ -509,8 +509,8 @@ def main(argv: list[str] | None = None) -> int:
                              "|err| undistortion"]
     # calibration decoding (Table 6): native KB renders with sampled k
     if probe is not None:
-        from calib.warp import sample_kb
-        from runtime.calibration import fisheye_camera_for
+        from dex_edge.calib.warp import sample_kb
+        from dex_edge.runtime.calibration import fisheye_camera_for
 
         t0 = time.perf_counter()
         kb = sample_kb(777, a.decode_views)
@@ -545,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
     doc["timings_s"]["warped"] = time.perf_counter() - t0
     doc["timings_s"]["total"] = time.perf_counter() - t_all
     md = markdown_report(doc)
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(RESULTS / "eval_world.json", json.dumps(doc, indent=2, default=str))
     write_text_atomic(RESULTS / "eval_world.md", md)

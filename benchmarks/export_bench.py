@@ -27,8 +27,8 @@ MODELS = {
 
 def _child(spec: dict) -> None:
     """Build weights + Extenders, export, print one JSON line with timings and the peak RSS."""
-    from export.api import ExportOptions, export_bundle
-    from export.backbones import create_backbone
+    from dex_edge.export.api import ExportOptions, export_bundle
+    from dex_edge.export.backbones import create_backbone
 
     work = Path(spec["work"])
     family, variant = MODELS[spec["model"]]

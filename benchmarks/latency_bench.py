@@ -31,14 +31,14 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from export.api import ExportOptions, export_bundle
-    from export.backbones import create_backbone
-    from export.checkpoint import load_extenders
-    from export.graph import reference_form
-    from export.parity import compare_arrays, gate_images, to_nchw_float
-    from runtime.backends import load_backend
-    from runtime.manifest import read_manifest
-    from runtime.profiling import latency_stats
+    from dex_edge.export.api import ExportOptions, export_bundle
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.export.checkpoint import load_extenders
+    from dex_edge.export.graph import reference_form
+    from dex_edge.export.parity import compare_arrays, gate_images, to_nchw_float
+    from dex_edge.runtime.backends import load_backend
+    from dex_edge.runtime.manifest import read_manifest
+    from dex_edge.runtime.profiling import latency_stats
 
     if a.threads:
         torch.set_num_threads(a.threads)

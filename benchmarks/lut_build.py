@@ -24,8 +24,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from calib.cameras import MEI, KannalaBrandt  # noqa: E402
-from calib.lut import build_lut  # noqa: E402
+from dex_edge.calib.cameras import MEI, KannalaBrandt  # noqa: E402
+from dex_edge.calib.lut import build_lut  # noqa: E402
 
 SCANNETPP = dict(fx=789.9080967683176, fy=791.5566599926353, cx=879.203786509326, cy=584.7893145555763,
                  k1=-0.029473047856246333, k2=-0.005769803970428537, k3=-0.002148236771485755,
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"(load average {load[0]:.2f} on {os.cpu_count()} cores)")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(out, json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")

@@ -51,8 +51,8 @@ SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000
 def _png_chunk(args: tuple) -> int:
     import cv2
 
-    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
-    from train.teacher import pinhole_for_fov
+    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.train.teacher import pinhole_for_fov
 
     folder, seed, start, stop, w, h, fov_kind, fov = args
     for i in range(start, stop):
@@ -61,7 +61,7 @@ def _png_chunk(args: tuple) -> int:
         if fov_kind == "h":
             cam = pinhole_for_fov(w, h, fov)
         else:                                  # half-FOV `fov` on the shorter side
-            from calib.cameras import Pinhole
+            from dex_edge.calib.cameras import Pinhole
 
             f = 0.5 * min(w, h) / math.tan(math.radians(fov))
             cam = Pinhole(f, f, (w - 1) / 2.0, (h - 1) / 2.0)
@@ -97,8 +97,8 @@ def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
 
 
 def stage_render(work: Path, a) -> dict:
-    from calib.render import DEMO_POSE
-    from train.teacher import render_dataset
+    from dex_edge.calib.render import DEMO_POSE
+    from dex_edge.train.teacher import render_dataset
 
     trp, vap = _teacher_paths(work, a)
     if not vap.exists():
@@ -114,7 +114,7 @@ def stage_render(work: Path, a) -> dict:
 def stage_teacher(work: Path, a) -> dict:
     from dataclasses import asdict
 
-    from train.teacher import train_teacher
+    from dex_edge.train.teacher import train_teacher
 
     # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, two intra-op threads
     tr, va = _teacher_paths(work, a)
@@ -132,7 +132,7 @@ def stage_images(work: Path, a) -> dict:
 
 
 def stage_extenders(work: Path, a) -> dict:
-    from train.trainer import TrainConfig, train
+    from dex_edge.train.trainer import TrainConfig, train
 
     # dex-train writes its checkpoint (and the .state file --resume reads) in the work folder; the finished
     # checkpoint is then copied into the assets atomically
@@ -143,7 +143,7 @@ def stage_extenders(work: Path, a) -> dict:
                       size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=bool(a.resume_ext), device="cpu",
                       quiet=a.quiet)
     r = train(cfg)
-    from calib.atomic import write_bytes_atomic
+    from dex_edge.calib.atomic import write_bytes_atomic
 
     write_bytes_atomic(EXTENDERS, trained.read_bytes())
     out = json.loads(r.to_json())
@@ -156,10 +156,10 @@ def heldout_consistency(work: Path, a, n: int = 64) -> dict:
     (one fixed KB warp per image): what the self-supervised objective itself says the Extenders gained."""
     import torch
 
-    from export.backbones import create_backbone
-    from export.checkpoint import load_extenders
-    from train.data import PerspectiveDataset
-    from train.trainer import evaluate
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.export.checkpoint import load_extenders
+    from dex_edge.train.data import PerspectiveDataset
+    from dex_edge.train.trainer import evaluate
 
     folder = render_png_folder(work / "heldout_ext", n, SEED_HELDOUT, DEMO_SIZE, "h", a.ext_fov, a.workers, True)
     ck = load_extenders(EXTENDERS)
@@ -174,7 +174,7 @@ def heldout_consistency(work: Path, a, n: int = 64) -> dict:
 
 
 def export_demo_bundle(out: Path, quiet: bool = True, formats=("onnx",), with_base: bool = False):
-    from export.api import ExportOptions, export_bundle
+    from dex_edge.export.api import ExportOptions, export_bundle
 
     return export_bundle(ExportOptions(out=out, formats=tuple(formats), precisions=("fp32",), force=True,
                                        quiet=quiet, with_base=with_base, size=(DEMO_SIZE[1], DEMO_SIZE[0])))
@@ -185,10 +185,10 @@ def stage_probe(work: Path, a) -> dict:
     import torch
     from tqdm import tqdm
 
-    from calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, save_probe
-    from export.checkpoint import load_extenders, save_extenders
-    from runtime import Session
-    from runtime.calibration import collect_samples, list_images, read_extenders
+    from dex_edge.calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, save_probe
+    from dex_edge.export.checkpoint import load_extenders, save_extenders
+    from dex_edge.runtime import Session
+    from dex_edge.runtime.calibration import collect_samples, list_images, read_extenders
 
     bundle = work / "bundle_probe"
     export_demo_bundle(bundle, quiet=True)
@@ -244,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ext-fov", type=float, default=90.0, help="horizontal FOV of the Extender images")
     p.add_argument("--ext-steps", type=int, default=1200, help="dex-train steps")
     p.add_argument("--ext-lr", type=float, default=1.5e-3, help="dex-train learning rate")
-    from train.cli import parse_fill, parse_k_ranges
+    from dex_edge.train.cli import parse_fill, parse_k_ranges
 
     p.add_argument("--ext-fill", type=parse_fill, default=(0.5, 1.0),
                    help="dex-train --fill: fraction of the fisheye circle the perspective FOV fills (default 0.5,1)")
@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --stages: unknown stage {name!r} (choose from {', '.join(STAGES)})", file=sys.stderr)
             return 2
         t0 = time.perf_counter()
-        from calib.errors import DexError
+        from dex_edge.calib.errors import DexError
 
         try:
             out = STAGES[name](work, a)
@@ -286,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         doc["stages"][name] = {"wall_s": round(dt, 1), "result": out}
         if not a.quiet:
             print(f"[make_demo] {name}: {dt:.1f} s", file=sys.stderr)
-        from calib.atomic import write_text_atomic
+        from dex_edge.calib.atomic import write_text_atomic
 
         write_text_atomic(res_path, json.dumps(doc, indent=2, default=str))
     rows = [(k, v["wall_s"]) for k, v in doc["stages"].items()]

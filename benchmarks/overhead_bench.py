@@ -20,9 +20,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", default="fp32,bf16")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
-    from export.api import ExportOptions, export_bundle
-    from export.backbones import create_backbone
-    from runtime.overhead import profile_bundle
+    from dex_edge.export.api import ExportOptions, export_bundle
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.runtime.overhead import profile_bundle
 
     with tempfile.TemporaryDirectory() as td:
         td = Path(td)

@@ -27,8 +27,8 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from calib.cameras import MEI, KannalaBrandt, Pinhole  # noqa: E402
-from calib.render import render_views, warm_texture_bank  # noqa: E402
+from dex_edge.calib.cameras import MEI, KannalaBrandt, Pinhole  # noqa: E402
+from dex_edge.calib.render import render_views, warm_texture_bank  # noqa: E402
 
 GOAL_VIEWS_PER_S = 20.0
 
@@ -60,7 +60,7 @@ def write_samples(folder: Path, cams: dict[str, Any], size: int, seed: int) -> l
     """One scene and pose through every camera: RGB and a range map (0-8 m -> white-black) as PNGs."""
     import cv2
 
-    from calib.render import Scene, random_pose, render
+    from dex_edge.calib.render import Scene, random_pose, render
 
     folder.mkdir(parents=True, exist_ok=True)
     scene = Scene.random(seed)
@@ -81,7 +81,7 @@ def write_samples(folder: Path, cams: dict[str, Any], size: int, seed: int) -> l
 
 
 def _write_json_atomic(path: Path, obj: dict) -> None:
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 

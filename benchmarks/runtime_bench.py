@@ -35,15 +35,15 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from runtime.profiling import cpu_info, current_rss_mb, format_table, latency_stats, peak_rss_mb  # noqa: E402
+from dex_edge.runtime.profiling import cpu_info, current_rss_mb, format_table, latency_stats, peak_rss_mb  # noqa: E402
 
 GOALS = {"startup_s": 2.0, "overhead_pct": 3.0, "rss_growth_pct": 2.0}
 
 _STARTUP = r"""
 import json, sys, time
 t0 = time.perf_counter()
-import runtime
-from runtime import Session
+import dex_edge.runtime as runtime
+from dex_edge.runtime import Session
 t1 = time.perf_counter()
 s = Session(sys.argv[1], backend=sys.argv[2], threads=(int(sys.argv[3]) or None))
 t2 = time.perf_counter()
@@ -67,7 +67,7 @@ def _image(w: int, h: int) -> np.ndarray:
 
 
 def _default_camera(w: int, h: int):
-    from calib.cameras import KannalaBrandt
+    from dex_edge.calib.cameras import KannalaBrandt
 
     f = 0.3 * w
     return KannalaBrandt(f, f, (w - 1) / 2.0, (h - 1) / 2.0, -0.02, 0.003, -0.0005, 0.0)
@@ -94,7 +94,7 @@ def bench_startup(bundle: Path, backend: str, threads: int | None, reps: int) ->
 
 def bench_overhead(bundle: Path, backend: str, threads: int | None, image: np.ndarray, runs: int,
                    camera: Any) -> dict[str, Any]:
-    from runtime import Session
+    from dex_edge.runtime import Session
 
     s = Session(bundle, backend=backend, threads=threads)
     if camera is not None and s.camera is None:
@@ -150,7 +150,7 @@ def bench_rss_subprocess(bundle: Path, backend: str, threads: int | None, size: 
 
 def bench_rss(bundle: Path, backend: str, threads: int | None, image: np.ndarray, runs: int, camera: Any,
               quiet: bool) -> dict[str, Any]:
-    from runtime import Session
+    from dex_edge.runtime import Session
 
     s = Session(bundle, backend=backend, threads=threads)
     if camera is not None and s.camera is None:
@@ -292,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in notes:
         print(f"note: {n}")
     a.json.parent.mkdir(parents=True, exist_ok=True)
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(a.json, json.dumps(res, indent=2) + "\n")
     if not a.quiet:

@@ -67,7 +67,7 @@ def da_v2_small_dir(tmp: Path) -> Path:
 
 def measure(name: str, backbone: str, size: tuple[int, int], batch: int, steps: int, tmp: Path,
             weights: str | None = None, variant: str | None = None) -> dict:
-    from train.trainer import TrainConfig, Trainer
+    from dex_edge.train.trainer import TrainConfig, Trainer
 
     cfg = TrainConfig(backbone=backbone, variant=variant, weights=weights, images="builtin:64",
                       out=str(tmp / f"{name}.pt"), steps=steps + 1, batch=batch, micro_batch=batch, size=size,

@@ -70,7 +70,7 @@ def _stats(ms: list[float]) -> dict:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from export.backbones.unidepthv2 import build_unidepthv2, fill_fixture_weights
+    from dex_edge.export.backbones.unidepthv2 import build_unidepthv2, fill_fixture_weights
 
     def progress(it):
         return it if a.quiet else tqdm(it, leave=False)

@@ -27,7 +27,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from calib.errors import CameraModelError
+from dex_edge.calib.errors import CameraModelError
 
 __all__ = [
     "CameraModel",

@@ -18,19 +18,19 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from calib.errors import CalibrationFileError, DexError
+from dex_edge.calib.errors import CalibrationFileError, DexError
 
 
 def _read(path: str, name: str | None) -> tuple[Any, int, int, str]:
     """(camera, width, height, format) via calib.io.read_camera, or our camera.json read directly."""
     try:
-        from calib.io import read_camera  # noqa: PLC0415
+        from dex_edge.calib.io import read_camera  # noqa: PLC0415
     except ImportError:  # pragma: no cover - calib.io is part of the package; this is the bootstrap path
         read_camera = None
     if read_camera is not None:
         cf = read_camera(path, name=name)
         return cf.camera, int(cf.width), int(cf.height), str(getattr(cf, "format", "") or "")
-    from calib.cameras import camera_from_dict  # noqa: PLC0415
+    from dex_edge.calib.cameras import camera_from_dict  # noqa: PLC0415
 
     p = Path(path)
     try:
@@ -104,7 +104,7 @@ def _print_summary(s: dict[str, Any], source: str, out: str | None) -> None:
 
 
 def _cmd_lut(args: argparse.Namespace) -> int:
-    from calib.lut import build_lut  # noqa: PLC0415
+    from dex_edge.calib.lut import build_lut  # noqa: PLC0415
 
     camera, w, h, _fmt = _read(args.camera_file, args.name)
     t0 = time.perf_counter()

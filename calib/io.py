@@ -67,7 +67,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import yaml
 
-from calib.cameras import (
+from dex_edge.calib.cameras import (
     MEI,
     CameraModel,
     DoubleSphere,
@@ -76,7 +76,7 @@ from calib.cameras import (
     WoodScapePoly,
     camera_from_dict,
 )
-from calib.errors import CalibrationFileError, CameraModelError
+from dex_edge.calib.errors import CalibrationFileError, CameraModelError
 
 __all__ = [
     "CAMERA_JSON_VERSION",
@@ -862,7 +862,7 @@ def write_camera_json(path: PathLike, camera: CameraModel, width: int, height: i
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise CalibrationFileError(f"{p}: directory {parent} does not exist")
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     try:
         write_text_atomic(p, text)

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from calib.cameras import CameraModel, camera_from_dict
-from calib.errors import CameraModelError, LutError
+from dex_edge.calib.cameras import CameraModel, camera_from_dict
+from dex_edge.calib.errors import CameraModelError, LutError
 
 __all__ = [
     "Lut",
@@ -104,7 +104,7 @@ class Lut:
             "data_sha256": np.array(_data_sha256(arrays["cos_theta"], arrays["rays"], arrays["valid"])),
             "lut_format_version": np.array(LUT_FORMAT_VERSION, dtype=np.int64),
         }
-        from calib.atomic import atomic_path
+        from dex_edge.calib.atomic import atomic_path
 
         with atomic_path(p, suffix=".tmp") as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **arrays, **meta)

@@ -51,7 +51,7 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 
-from calib.errors import ProbeError
+from dex_edge.calib.errors import ProbeError
 
 PROBE_VERSION = 1
 PROBE_KEYS = ("alpha", "W_L", "layers")
@@ -292,7 +292,7 @@ def save_probe(path: str | os.PathLike, probe: Probe) -> Path:
     Keys: ``alpha`` (L,M,4), ``W_L`` (L,), ``layers`` (L,), ``version`` (); with a known skill also
     ``skill_mae`` (4,), ``skill_baseline_mae`` (4,) float64 and ``skill_n`` () int64. Plain arrays only (no pickle)."""
     p = Path(path)
-    from calib.atomic import atomic_path
+    from dex_edge.calib.atomic import atomic_path
 
     arrays: dict[str, np.ndarray] = {"alpha": probe.alpha, "W_L": probe.W_L, "layers": probe.layers,
                                      "version": np.array(PROBE_VERSION, dtype=np.int64)}
@@ -873,7 +873,7 @@ class IntrinsicsPolicy:
 
     def camera_for(self, k: Sequence[float], width: int, height: int):
         """A ``calib.cameras.KannalaBrandt`` for decoded ``k`` (4,) and an image of ``width`` x ``height``."""
-        from calib.cameras import KannalaBrandt
+        from dex_edge.calib.cameras import KannalaBrandt
 
         fx, fy, cx, cy = self.intrinsics_for(k, width, height)
         k1, k2, k3, k4 = (float(x) for x in k)

@@ -33,7 +33,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from calib.errors import DexError
+from dex_edge.calib.errors import DexError
 
 __all__ = [
     "RenderError", "Pose", "Texture", "Scene", "Render", "render", "render_rays", "random_pose",

@@ -22,8 +22,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from calib.cameras import CameraModel, KannalaBrandt, Pinhole, kb_theta_star
-from calib.errors import CameraModelError
+from dex_edge.calib.cameras import CameraModel, KannalaBrandt, Pinhole, kb_theta_star
+from dex_edge.calib.errors import CameraModelError
 
 __all__ = [
     "FisheyeWarp",

@@ -21,11 +21,11 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from export import formats as F
-from export.backbones.base import BackboneAdapter
-from export.errors import ExportError, ParityGateError
-from export.graph import export_form, graph_spec, run_reference
-from export.parity import ParityResult, evaluate, gate_images, to_nchw_float
+from dex_edge.export import formats as F
+from dex_edge.export.backbones.base import BackboneAdapter
+from dex_edge.export.errors import ExportError, ParityGateError
+from dex_edge.export.graph import export_form, graph_spec, run_reference
+from dex_edge.export.parity import ParityResult, evaluate, gate_images, to_nchw_float
 
 PACKAGE_VERSION = "0.1.0"
 
@@ -158,10 +158,10 @@ def toolchain_versions() -> dict[str, str]:
 
 def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None, dict, object | None]:
     """(adapter, ExtenderStack or None, checkpoint meta, calib.probe.Probe or None) from the options."""
-    from export.backbones import create_backbone
+    from dex_edge.export.backbones import create_backbone
 
     if opts.backbone is None:
-        from export import demo
+        from dex_edge.export import demo
 
         if opts.ckpt is not None:
             raise ExportError("--ckpt needs --backbone (the demo model brings its own Extenders)")
@@ -171,14 +171,14 @@ def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None,
     adapter = create_backbone(opts.backbone, variant=opts.variant, weights=opts.weights)
     if opts.ckpt is None:
         return adapter, None, {}, None
-    from export.checkpoint import check_compatible, load_extenders
+    from dex_edge.export.checkpoint import check_compatible, load_extenders
 
     ck = load_extenders(opts.ckpt)
     check_compatible(ck, adapter)
     meta = ck.meta.to_dict()
     probe = None
     if ck.probe is not None:  # a checkpoint that carries probe.W_D / probe.W_L: the bundle gets α = E W_D and W_L
-        from calib.probe import Probe
+        from dex_edge.calib.probe import Probe
 
         arr = ck.probe.to_npz_arrays(ck.stack)
         probe = Probe(alpha=arr["alpha"], W_L=arr["W_L"], layers=arr["layers"],
@@ -189,14 +189,14 @@ def _resolve_model(opts: ExportOptions) -> tuple[BackboneAdapter, object | None,
 def _skill_from_meta(meta: dict, ckpt: Any):
     """The probe's held-out skill recorded in the checkpoint metadata (``training.probe.skill``, as written by
     ``ProbeSkill.to_dict``), or None when the checkpoint does not record one."""
-    from calib.probe import ProbeSkill
+    from dex_edge.calib.probe import ProbeSkill
 
     rec = ((meta.get("training") or {}).get("probe") or {}).get("skill")
     return ProbeSkill.from_dict(rec, where=f"{ckpt}: metadata field training.probe.skill") if rec else None
 
 
 def _runner(fmt: str, path: Path, inference_precision: str | None, threads: int | None):
-    from runtime.backends import load_backend
+    from dex_edge.runtime.backends import load_backend
 
     return load_backend("onnxruntime" if fmt == "onnx" else "openvino", str(path), threads=threads,
                         inference_precision=inference_precision)
@@ -262,7 +262,7 @@ def _plan(opts: ExportOptions) -> list[tuple[str, str]]:
 
 def _calibration_inputs(opts: ExportOptions, h: int, w: int) -> list[np.ndarray]:
     """INT8 calibration set: fisheye warps of --calib-images (or built-in images) at the export size."""
-    from export.parity import fisheye_warp_images, natural_images
+    from dex_edge.export.parity import fisheye_warp_images, natural_images
 
     imgs: list[np.ndarray] = []
     if opts.calib_images:
@@ -313,7 +313,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
 
     camera_info = None
     if opts.camera:
-        from calib.io import read_camera
+        from dex_edge.calib.io import read_camera
 
         try:
             cf = read_camera(opts.camera)
@@ -467,7 +467,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
             lut_name = None
             cam_dict = None
             if camera_info is not None:
-                from calib.lut import build_lut
+                from dex_edge.calib.lut import build_lut
 
                 lut = build_lut(camera_info.camera, camera_info.width, camera_info.height)
                 lut.save(tmp / "lut.npz")
@@ -475,14 +475,14 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                 cam_dict = dict(camera_info.camera.to_dict(), width=camera_info.width, height=camera_info.height)
             ext_file = None
             if stack is not None:  # the Extenders themselves, for dex-calib fit (a torch-free reader exists)
-                from export.checkpoint import ExtenderMeta, save_extenders
+                from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
 
                 save_extenders(tmp / "extenders.safetensors", stack,
                                ExtenderMeta.for_adapter(adapter, stack, training=(ck_meta or {}).get("training")))
                 ext_file = "extenders.safetensors"
             probe_entry = None
             if probe is not None:
-                from calib.probe import save_probe
+                from dex_edge.calib.probe import save_probe
 
                 probe.check_matches(stack.layers, stack.num_extenders, where="--ckpt probe")
                 save_probe(tmp / "probe.npz", probe)
@@ -490,7 +490,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                                    source="demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}")
             manifest = _manifest(opts, adapter, stack, ck_meta, (h, w), folded, graphs_manifest, outputs_meaning,
                                  cam_dict, lut_name, tmp, ext_file, probe_entry)
-            from runtime.manifest import write_manifest_atomic
+            from dex_edge.runtime.manifest import write_manifest_atomic
 
             write_manifest_atomic(tmp, manifest)
             if out.exists():
@@ -537,7 +537,7 @@ def _outputs_meaning(adapter: BackboneAdapter, stack, variant: str, h: int, w: i
 def _manifest(opts: ExportOptions, adapter: BackboneAdapter, stack, ck_meta: dict, size: tuple[int, int],
               folded: bool, graphs: list[dict], outputs: dict, camera: dict | None, lut: str | None,
               bundle_dir: Path, ext_file: str | None = None, probe: dict | None = None) -> dict:
-    from runtime.manifest import SCHEMA_VERSION, file_entry
+    from dex_edge.runtime.manifest import SCHEMA_VERSION, file_entry
 
     h, w = size
     files = {}

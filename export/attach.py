@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 from torch import nn
 
-from export.errors import ExportError
-from export.extender import ExtenderStack
+from dex_edge.export.errors import ExportError
+from dex_edge.export.extender import ExtenderStack
 
 _ATTR = "_dex_attach_handle"
 

@@ -34,8 +34,8 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from export.errors import CheckpointError
-from export.extender import DistortionExtender, ExtenderStack
+from dex_edge.export.errors import CheckpointError
+from dex_edge.export.extender import DistortionExtender, ExtenderStack
 
 FORMAT_VERSION = 1
 _SAFETENSORS_KEY = "dex_extenders"
@@ -166,7 +166,7 @@ def _tensors(stack: ExtenderStack, probe: ExtenderProbe | None) -> dict[str, tor
 
 def _atomic_write(path: Path, write) -> None:
     """``write(tmp_path)`` then rename onto ``path`` (calib.atomic: one mechanism for every writer)."""
-    from calib.atomic import atomic_path
+    from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         write(str(tmp))

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from calib.errors import DexError
+from dex_edge.calib.errors import DexError
 
 EPILOG = """\
 examples:
@@ -71,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from export.api import ExportOptions, export_bundle
-    from export.errors import ParityGateError
+    from dex_edge.export.api import ExportOptions, export_bundle
+    from dex_edge.export.errors import ParityGateError
 
     opts = ExportOptions(out=Path(args.out), backbone=args.backbone, variant=args.variant, weights=args.weights,
                          ckpt=args.ckpt, size=args.size, camera=args.camera, formats=args.formats,

@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from export.attach import attach, attached_stack, detach
-from export.extender import ExtenderStack
+from dex_edge.export.attach import attach, attached_stack, detach
+from dex_edge.export.extender import ExtenderStack
 
 
 @dataclass

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import torch
 
-from export.backbones import create_backbone
-from export.backbones.base import BackboneAdapter
-from export.extender import ExtenderStack
+from dex_edge.export.backbones import create_backbone
+from dex_edge.export.backbones.base import BackboneAdapter
+from dex_edge.export.extender import ExtenderStack
 
 DEMO_SEED = 0
 ASSETS = Path(__file__).resolve().parent / "assets"
@@ -82,7 +82,7 @@ def demo_model(seed: int = DEMO_SEED, trained: bool = True, size: tuple[int, int
         adapter = create_backbone("tiny", seed=seed, size=size)
     training: dict
     if have_ext and have_teacher:
-        from export.checkpoint import check_compatible, load_extenders
+        from dex_edge.export.checkpoint import check_compatible, load_extenders
 
         ck = load_extenders(EXTENDERS_PATH)
         check_compatible(ck, adapter)
@@ -112,7 +112,7 @@ def demo_probe():
     ``dex-export`` writes it into the demo bundle as ``probe.npz``."""
     if not PROBE_PATH.is_file():
         return None
-    from calib.probe import load_probe
+    from dex_edge.calib.probe import load_probe
 
     return load_probe(PROBE_PATH)
 

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export.errors import CheckpointError, ExportError
+from dex_edge.export.errors import CheckpointError, ExportError
 
 Layout = Literal["tokens", "nchw"]
 _LAYOUTS = ("tokens", "nchw")

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from export.errors import ExportError
+from dex_edge.export.errors import ExportError
 
 TWO_GB = 2 * 1024 ** 3
 FORMAT_PRECISIONS = {"onnx": ("fp32", "fp16", "int8"), "openvino": ("fp32", "fp16", "bf16", "int8")}

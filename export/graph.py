@@ -18,7 +18,7 @@ from typing import Iterator
 import torch
 from torch import nn
 
-from export.backbones.base import BackboneAdapter
+from dex_edge.export.backbones.base import BackboneAdapter
 
 
 @dataclass(frozen=True)
@@ -134,7 +134,7 @@ def with_extenders(adapter: BackboneAdapter, stack: nn.Module | None) -> Iterato
     if stack is None:
         yield
         return
-    from export.attach import attach
+    from dex_edge.export.attach import attach
 
     handle = attach(adapter, stack)
     try:

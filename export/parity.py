@@ -97,8 +97,8 @@ def natural_images(n: int, seed: int = 0) -> list[np.ndarray]:
 
 def fisheye_warp_images(images: list[np.ndarray], height: int, width: int, seed: int = 0) -> list[np.ndarray]:
     """Warp perspective images to synthetic KB fisheye images of (height, width) with k from the sampler."""
-    from calib.cameras import Pinhole
-    from calib.warp import FisheyeWarp, kb_camera_for_perspective, sample_kb
+    from dex_edge.calib.cameras import Pinhole
+    from dex_edge.calib.warp import FisheyeWarp, kb_camera_for_perspective, sample_kb
 
     rng = np.random.default_rng(seed)
     ks = sample_kb(rng, len(images)).k

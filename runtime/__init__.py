@@ -10,11 +10,11 @@ from typing import TYPE_CHECKING, Any
 __all__ = ["Session", "Prediction", "ProfileReport", "LatencyStats"]
 
 if TYPE_CHECKING:  # pragma: no cover
-    from runtime.profiling import LatencyStats, ProfileReport
-    from runtime.session import Prediction, Session
+    from dex_edge.runtime.profiling import LatencyStats, ProfileReport
+    from dex_edge.runtime.session import Prediction, Session
 
-_WHERE = {"Session": "runtime.session", "Prediction": "runtime.session", "ProfileReport": "runtime.profiling",
-          "LatencyStats": "runtime.profiling"}
+_WHERE = {"Session": "dex_edge.runtime.session", "Prediction": "dex_edge.runtime.session", "ProfileReport": "dex_edge.runtime.profiling",
+          "LatencyStats": "dex_edge.runtime.profiling"}
 
 
 def __getattr__(name: str) -> Any:

@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from runtime.errors import BackendUnavailableError, BundleError
+from dex_edge.runtime.errors import BackendUnavailableError, BundleError
 
 BACKENDS = ("onnxruntime", "openvino")
 #: pip requirement that brings each backend (both are dependencies of dex-edge; a slim device install may drop one)

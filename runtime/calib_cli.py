@@ -15,7 +15,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from calib.errors import DexError
+from dex_edge.calib.errors import DexError
 
 EPILOG_FIT = """\
 How fitting works: every sample is a perspective image warped to a synthetic Kannala-Brandt fisheye image
@@ -139,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ------------------------------------------------------------------------------------------------------------
 def _session(args: argparse.Namespace, auto_decode: bool = True):
-    from runtime.session import Session
+    from dex_edge.runtime.session import Session
 
     s = Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads)
     cal = getattr(s, "_calibrator", None)
@@ -149,10 +149,10 @@ def _session(args: argparse.Namespace, auto_decode: bool = True):
 
 
 def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
-    from calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, select_ridge
-    from runtime.calibration import (builtin_images, collect_samples, list_images, read_extenders, utc_now,
+    from dex_edge.calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, select_ridge
+    from dex_edge.runtime.calibration import (builtin_images, collect_samples, list_images, read_extenders, utc_now,
                                      write_probe_to_bundle)
-    from runtime.manifest import read_manifest
+    from dex_edge.runtime.manifest import read_manifest
 
     say = (lambda *a: None) if (args.quiet or args.json) else (lambda *a: print(*a, file=sys.stderr))
     m = read_manifest(args.bundle)
@@ -236,7 +236,7 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _policy(args: argparse.Namespace, manifest_raw: dict):
-    from calib.probe import DEFAULT_THETA_EDGE_DEG, IntrinsicsPolicy
+    from dex_edge.calib.probe import DEFAULT_THETA_EDGE_DEG, IntrinsicsPolicy
 
     given = {n: getattr(args, n) for n in ("fx", "fy", "cx", "cy")}
     kind = args.intrinsics or ("user" if any(v is not None for v in given.values()) else "bundle")
@@ -256,7 +256,7 @@ def _policy(args: argparse.Namespace, manifest_raw: dict):
 
 
 def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
-    from runtime.calibration import bundle_probe, decode_camera, read_image_rgb
+    from dex_edge.runtime.calibration import bundle_probe, decode_camera, read_image_rgb
 
     s = _session(args, auto_decode=False)
     probe = bundle_probe(args.bundle, s.manifest)
@@ -280,7 +280,7 @@ def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
     st = decode_camera(probe, np.stack(affs), w, h, policy)
     cam = st.camera
     if args.write_camera:
-        from calib.io import write_camera_json
+        from dex_edge.calib.io import write_camera_json
 
         write_camera_json(args.write_camera, cam, w, h)
     ts = float(cam.theta_star)
@@ -299,7 +299,7 @@ def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_import(args: argparse.Namespace) -> dict[str, Any]:
-    from runtime.calibration import probe_from_checkpoint, utc_now, write_probe_to_bundle
+    from dex_edge.runtime.calibration import probe_from_checkpoint, utc_now, write_probe_to_bundle
 
     probe = probe_from_checkpoint(args.bundle, args.ckpt)
     conv = {"rule": "edge_theta", "theta_edge_deg": float(args.theta_edge), "fold_margin": 0.95,

@@ -47,11 +47,11 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from calib.errors import DexError, ProbeError
-from calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, INFORMATIVE_RATIO,
+from dex_edge.calib.errors import DexError, ProbeError
+from dex_edge.calib.probe import (DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, INFORMATIVE_RATIO,
                          IntrinsicsPolicy, Probe, ProbeSkill, kb_theta_fold, load_probe, pad_extenders, save_probe)
-from runtime.errors import BundleError
-from runtime.manifest import Manifest, file_entry, read_manifest, verify_files, write_manifest_atomic
+from dex_edge.runtime.errors import BundleError
+from dex_edge.runtime.manifest import Manifest, file_entry, read_manifest, verify_files, write_manifest_atomic
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -261,7 +261,7 @@ def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
     """H×W×3 uint8 RGB (OpenCV reader; grey images are replicated, alpha dropped)."""
     import cv2
 
-    from runtime.errors import InputImageError
+    from dex_edge.runtime.errors import InputImageError
 
     p = Path(path)
     img = cv2.imread(os.fspath(p), cv2.IMREAD_COLOR)
@@ -274,8 +274,8 @@ def builtin_images(n: int, seed: int = 0, size: tuple[int, int] = (320, 240),
                    theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG) -> list[np.ndarray]:
     """``n`` perspective renders (w×h uint8 RGB) of procedural rooms (calib.render), seeded; the pinhole has the
     half field of view ``theta_edge_deg`` on its shorter side (the fitting convention)."""
-    from calib.cameras import Pinhole
-    from calib.render import render_views
+    from dex_edge.calib.cameras import Pinhole
+    from dex_edge.calib.render import render_views
 
     w, h = size
     f = 0.5 * min(w, h) / math.tan(math.radians(theta_edge_deg))
@@ -333,8 +333,8 @@ def collect_samples(session: Any, images: Sequence[np.ndarray | str | os.PathLik
     Sample i uses image ``i % len(images)`` (arrays or paths), k_i from ``calib.warp.sample_kb(seed, n)``, the
     perspective camera with half-FOV ``theta_edge_deg`` on the image's shorter side, and the fisheye camera of
     :func:`fisheye_camera_for` at ``size`` (w, h; default: the bundle's export size)."""
-    from calib.cameras import Pinhole
-    from calib.warp import FisheyeWarp, sample_kb
+    from dex_edge.calib.cameras import Pinhole
+    from dex_edge.calib.warp import FisheyeWarp, sample_kb
 
     if n < 1:
         raise DexError(f"samples: expected a positive number, got {n}")

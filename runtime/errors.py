@@ -1,7 +1,7 @@
 """Exceptions of the runtime. All derive from :class:`calib.errors.DexError`."""
 from __future__ import annotations
 
-from calib.errors import DexError
+from dex_edge.calib.errors import DexError
 
 
 class BundleError(DexError, ValueError):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import BundleError
+from dex_edge.runtime.errors import BundleError
 
 
 @dataclass

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from runtime.errors import BundleError
+from dex_edge.runtime.errors import BundleError
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -260,6 +260,6 @@ def file_entry(path: str | os.PathLike) -> dict:
 def write_manifest_atomic(bundle_dir: str | os.PathLike, raw: dict) -> None:
     """Validate ``raw`` and write it as ``bundle_dir/manifest.json`` through a temp file + rename."""
     validate_manifest(raw)
-    from calib.atomic import write_text_atomic
+    from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(Path(bundle_dir) / MANIFEST_NAME, json.dumps(raw, indent=2) + "\n")

@@ -18,9 +18,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from runtime.errors import BundleError
-from runtime.manifest import Manifest, read_manifest, verify_files
-from runtime.profiling import (CpuInfo, LatencyStats, RatioCI, cpu_info, current_rss_mb, latency_stats,
+from dex_edge.runtime.errors import BundleError
+from dex_edge.runtime.manifest import Manifest, read_manifest, verify_files
+from dex_edge.runtime.profiling import (CpuInfo, LatencyStats, RatioCI, cpu_info, current_rss_mb, latency_stats,
                                paired_ratio, peak_rss_mb)
 
 
@@ -176,7 +176,7 @@ class OverheadReport:
     PAPER_HEAD = ["backend", "Base memory", "DEX memory", "Inference", "DEX/base (95% CI)"]
 
     def __str__(self) -> str:
-        from runtime.profiling import format_table
+        from dex_edge.runtime.profiling import format_table
 
         h, w = self.input_size
         lines = [f"dex-profile: {self.bundle}  ({self.backbone.get('family')}/{self.backbone.get('variant')}, "
@@ -222,7 +222,7 @@ class OverheadReport:
         ax.set_title(f"base vs DEX, {self.backbone.get('family')} {self.input_size[0]}x{self.input_size[1]}")
         ax.grid(axis="y", alpha=0.3)
         fig.tight_layout()
-        from calib.atomic import atomic_path
+        from dex_edge.calib.atomic import atomic_path
 
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110, format="png")
@@ -253,7 +253,7 @@ def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precis
                    runs: int = 50, warmup: int = 5, threads: int | None = None, image: str | None = None,
                    matmul_peak: bool = True, progress: Callable[[str], None] | None = None) -> OverheadReport:
     """Time base vs DEX graphs of ``bundle`` for each backend × precision (see the module docstring)."""
-    from runtime.backends import backend_installed, load_backend
+    from dex_edge.runtime.backends import backend_installed, load_backend
 
     bundle = Path(bundle)
     m = read_manifest(bundle)
@@ -290,7 +290,7 @@ def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precis
             if g is None:
                 flops_cache[variant] = None
             else:
-                from runtime.flops import count_flops
+                from dex_edge.runtime.flops import count_flops
 
                 flops_cache[variant] = count_flops(bundle / g["file"]).gflops
         return flops_cache[variant]

@@ -20,8 +20,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from runtime.errors import CameraMismatchError
-from runtime.preprocess import ResizePlan, interpolation_for
+from dex_edge.runtime.errors import CameraMismatchError
+from dex_edge.runtime.preprocess import ResizePlan, interpolation_for
 
 
 def resize_map(m: np.ndarray, plan: ResizePlan) -> np.ndarray:
@@ -135,13 +135,13 @@ class CameraLuts:
             return lut
 
     def _build(self, wh: tuple[int, int]) -> PreparedLut:
-        from calib.lut import build_lut
+        from dex_edge.calib.lut import build_lut
 
         w, h = wh
         cam, native, src = self.camera, self.native_wh, self.source or "camera"
         if native is None or native == wh:
             if native == wh and self.lut_path is not None:
-                from calib.lut import load_lut
+                from dex_edge.calib.lut import load_lut
 
                 lut = load_lut(self.lut_path, camera=cam, size=wh)  # LutError if it is not this camera's
                 return prepare_lut(lut, src, f"from the bundle's {self.lut_path.name}")

@@ -15,7 +15,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from runtime.errors import InputImageError
+from dex_edge.runtime.errors import InputImageError
 
 _MAX_CACHED_SIZES = 4  # per thread
 

@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 
-from calib.errors import DexError
+from dex_edge.calib.errors import DexError
 
 EPILOG = """\
 examples:
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from runtime.overhead import profile_bundle
+    from dex_edge.runtime.overhead import profile_bundle
 
     log = (lambda s: None) if args.quiet else (lambda s: print(f"[dex-profile] {s}", file=sys.stderr, flush=True))
     try:
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.plot:
             rep.plot(args.plot)
         if args.json and args.json != "-":
-            from calib.atomic import write_text_atomic
+            from dex_edge.calib.atomic import write_text_atomic
 
             write_text_atomic(args.json, json.dumps(rep.to_dict(), indent=2))
     except DexError as e:

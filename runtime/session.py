@@ -1,6 +1,6 @@
 """``runtime.Session``: load a bundle, check it, run it on CPU images, return range / depth / points.
 
-    from runtime import Session
+    from dex_edge.runtime import Session
     s = Session("bundles/x", backend="auto", precision="fp32", threads=None, camera=None)
     p = s.run(image)            # H×W×3 uint8 RGB; bgr=True for OpenCV frames; float images need input_range=
     p.range_m, p.depth_m, p.points_m, p.valid, p.affinity, p.timings_ms, p.notes
@@ -19,13 +19,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from calib.errors import CameraModelError, DexError
-from runtime.backends import BACKENDS, backend_installed, load_backend
-from runtime.errors import BackendUnavailableError, BundleError
-from runtime.manifest import PRECISIONS, VARIANTS, Manifest, read_manifest, verify_files
-from runtime.postprocess import CameraLuts, intrinsics_to_image, points_from_range, range_from_z, resize_map
-from runtime.preprocess import Preprocessor, ResizePlan, check_image
-from runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
+from dex_edge.calib.errors import CameraModelError, DexError
+from dex_edge.runtime.backends import BACKENDS, backend_installed, load_backend
+from dex_edge.runtime.errors import BackendUnavailableError, BundleError
+from dex_edge.runtime.manifest import PRECISIONS, VARIANTS, Manifest, read_manifest, verify_files
+from dex_edge.runtime.postprocess import CameraLuts, intrinsics_to_image, points_from_range, range_from_z, resize_map
+from dex_edge.runtime.preprocess import Preprocessor, ResizePlan, check_image
+from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
                                process_cpu_seconds)
 
 _FORMAT_OF = {"onnxruntime": "onnx", "openvino": "openvino"}
@@ -95,7 +95,7 @@ def _as_camera(camera: Any, width: int | None = None, height: int | None = None
                ) -> tuple[Any, tuple[int, int] | None, str]:
     """Normalise a camera argument → (CameraModel, native (w, h) or None, source description)."""
     if isinstance(camera, (str, os.PathLike)):
-        from calib.io import read_camera
+        from dex_edge.calib.io import read_camera
 
         cf = read_camera(camera)
         return cf.camera, (int(cf.width), int(cf.height)), f"file {os.fspath(camera)}"
@@ -206,7 +206,7 @@ class Session:
         else:
             self._set_bundle_camera()
 
-        from runtime.calibration import Calibrator
+        from dex_edge.runtime.calibration import Calibrator
 
         self._calibrator = Calibrator.for_session(self, policy=intrinsics)
 
@@ -234,7 +234,7 @@ class Session:
             raise BundleError(f"{self.bundle_dir}: no {variant} graph at precision {precision} for an installed "
                               f"backend ({', '.join(installed)}); the bundle has (variant/format/precision): {have}")
         if not backend_installed(backend):
-            from runtime.backends import _unavailable
+            from dex_edge.runtime.backends import _unavailable
 
             raise _unavailable(backend)
         g = m.find_graph(variant, _FORMAT_OF[backend], precision)
@@ -258,7 +258,7 @@ class Session:
         if cam is None:
             self._luts.set(None, None, None)
             return
-        from calib.cameras import camera_from_dict
+        from dex_edge.calib.cameras import camera_from_dict
 
         try:
             model = camera_from_dict({k: v for k, v in cam.items() if k not in ("width", "height")})

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from runtime.manifest import SCHEMA_VERSION, file_entry, write_manifest_atomic
+from dex_edge.runtime.manifest import SCHEMA_VERSION, file_entry, write_manifest_atomic
 
 R_LO, R_HI, A_GAIN, B_GAIN = 0.5, 12.0, 6.0, 1.5
 Z_LO, Z_HI = 0.3, 8.0
@@ -199,7 +199,7 @@ def make_bundle(out_dir: str | os.PathLike, size: tuple[int, int] = (48, 64), L:
         cam_raw = dict(camera.to_dict())
         cam_raw["width"], cam_raw["height"] = int(camera_size[0]), int(camera_size[1])
         if write_lut:
-            from calib.lut import build_lut
+            from dex_edge.calib.lut import build_lut
 
             lut_name = "lut.npz"
             build_lut(camera, int(camera_size[0]), int(camera_size[1])).save(d / lut_name)

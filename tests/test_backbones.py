@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from export.attach import attach
-from export.backbones import BACKBONES, create_backbone, list_backbones
-from export.checkpoint import ExtenderMeta, load_extenders, save_extenders
-from export.errors import BackboneError, CheckpointError
-from export.extender import ExtenderStack
+from dex_edge.export.attach import attach
+from dex_edge.export.backbones import BACKBONES, create_backbone, list_backbones
+from dex_edge.export.checkpoint import ExtenderMeta, load_extenders, save_extenders
+from dex_edge.export.errors import BackboneError, CheckpointError
+from dex_edge.export.extender import ExtenderStack
 
 # --- registry ---------------------------------------------------------------------------------------------------
 
@@ -35,8 +35,8 @@ def test_registry_names_and_unknown_backbone():
 
 
 def test_a_family_that_fails_to_import_does_not_break_the_others(monkeypatch):
-    from export.backbones import lazy
-    monkeypatch.setitem(BACKBONES, "broken", lazy("export.backbones.does_not_exist", "build"))
+    from dex_edge.export.backbones import lazy
+    monkeypatch.setitem(BACKBONES, "broken", lazy("dex_edge.export.backbones.does_not_exist", "build"))
     with pytest.raises(BackboneError, match="does_not_exist cannot be imported"):
         create_backbone("broken")
     assert create_backbone("tiny", depth=1, width=32, heads=2).family == "tiny"

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib.cameras import (
+from dex_edge.calib.cameras import (
     MEI,
     CameraModel,
     DoubleSphere,
@@ -18,7 +18,7 @@ from calib.cameras import (
     camera_from_dict,
     kb_theta_star,
 )
-from calib.errors import CameraModelError
+from dex_edge.calib.errors import CameraModelError
 from tests.conftest import shared_path
 
 # ------------------------------------------------------------------------------------------------ fixtures
@@ -517,7 +517,7 @@ def test_kb_inverse_exotic_coefficients_against_bisection(k: tuple[float, ...]) 
     assert np.max(np.abs(cam.theta_d(th[valid]) - td[valid]) / np.maximum(1.0, td[valid])) <= 1e-14
     assert np.all(np.isnan(th[~valid]))
     # the LUT fast path agrees with the float64 path to float32 rounding
-    from calib.lut import build_lut
+    from dex_edge.calib.lut import build_lut
 
     lut = build_lut(cam.cropped(-200.0, -150.0), 400, 300)
     rays, ok = cam.cropped(-200.0, -150.0).unproject(

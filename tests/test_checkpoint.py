@@ -7,11 +7,11 @@ import os
 import pytest
 import torch
 
-from export.attach import attach
-from export.backbones import create_backbone
-from export.checkpoint import (ExtenderMeta, ExtenderProbe, check_compatible, load_extenders, save_extenders)
-from export.errors import CheckpointError
-from export.extender import ExtenderStack
+from dex_edge.export.attach import attach
+from dex_edge.export.backbones import create_backbone
+from dex_edge.export.checkpoint import (ExtenderMeta, ExtenderProbe, check_compatible, load_extenders, save_extenders)
+from dex_edge.export.errors import CheckpointError
+from dex_edge.export.extender import ExtenderStack
 
 
 @pytest.fixture(scope="module")

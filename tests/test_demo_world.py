@@ -12,8 +12,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export import demo as demo_mod  # noqa: E402
-from export.demo import DEMO_SIZE, EXTENDERS_PATH, PROBE_PATH, TEACHER_PATH, demo_model, demo_probe  # noqa: E402
+from dex_edge.export import demo as demo_mod  # noqa: E402
+from dex_edge.export.demo import DEMO_SIZE, EXTENDERS_PATH, PROBE_PATH, TEACHER_PATH, demo_model, demo_probe  # noqa: E402
 
 pytestmark = pytest.mark.skipif(not (TEACHER_PATH.is_file() and EXTENDERS_PATH.is_file()),
                                 reason="trained demo assets are not in this tree (export/assets)")
@@ -25,8 +25,8 @@ TEACHER_ABSREL_BOUND = 0.25
 
 
 def _persp_views(n: int, seed: int = 424_242):
-    from calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
-    from train.teacher import pinhole_for_fov
+    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.train.teacher import pinhole_for_fov
 
     w, h = DEMO_SIZE[1], DEMO_SIZE[0]
     out = []
@@ -50,8 +50,8 @@ def test_asset_sizes_and_format():
 
 
 def test_teacher_gives_sensible_depth_on_perspective_renders():
-    from export.backbones import create_backbone
-    from train.teacher import depth_metrics, predict_depth
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.train.teacher import depth_metrics, predict_depth
 
     adapter = create_backbone("tiny", weights=str(TEACHER_PATH))   # default config loads it
     assert next(adapter.model.parameters()).dtype == torch.float32
@@ -69,7 +69,7 @@ def test_teacher_gives_sensible_depth_on_perspective_renders():
 
 
 def test_demo_model_returns_the_trained_stack():
-    from export.checkpoint import load_extenders
+    from dex_edge.export.checkpoint import load_extenders
 
     adapter, stack, meta = demo_model()
     ck = load_extenders(EXTENDERS_PATH)
@@ -90,8 +90,8 @@ def test_demo_model_returns_the_trained_stack():
 
 
 def test_shipped_checkpoint_is_compatible_and_carries_the_probe():
-    from export.backbones import create_backbone
-    from export.checkpoint import check_compatible, load_extenders
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.export.checkpoint import check_compatible, load_extenders
 
     ck = load_extenders(EXTENDERS_PATH)
     check_compatible(ck, create_backbone("tiny", weights=str(TEACHER_PATH)))
@@ -120,7 +120,7 @@ def test_dex_beats_base_on_the_scannetpp_like_kb_camera():
     """eval_world's headline on 3 held-out views: base z -> R through the LUT is far worse than DEX's R
     (measured on these 3 views: RMSE 2.02 m vs 0.54 m; over 24 views 1.97 m vs 0.71 m)."""
     from benchmarks.eval_world import EVAL_SCENE_SEED, SIZE, TorchModels, range_metrics, render_set, scannetpp_kb
-    from calib.lut import build_lut, range_from_depth
+    from dex_edge.calib.lut import build_lut, range_from_depth
 
     cam = scannetpp_kb()
     lut = build_lut(cam, *SIZE)
@@ -141,8 +141,8 @@ def test_trained_extenders_beat_e0_under_strong_kb_distortion():
     kb_sampled set, first 8 views), DEX's R against the same network with E = 0 read as R. Measured: mean RMSE
     1.292 m vs 1.549 m (-16.6 %; over 60 views -10.2 %), DEX better on 7 of the 8 views."""
     from benchmarks.eval_world import DECODE_SCENE_SEED, SIZE, TorchModels, range_metrics, render_set
-    from calib.warp import sample_kb
-    from runtime.calibration import fisheye_camera_for
+    from dex_edge.calib.warp import sample_kb
+    from dex_edge.runtime.calibration import fisheye_camera_for
 
     tm = TorchModels()
     cams = [fisheye_camera_for(k, *SIZE) for k in sample_kb(777, 8).k]
@@ -158,9 +158,9 @@ def test_trained_extenders_beat_e0_under_strong_kb_distortion():
 
 def test_demo_bundle_carries_the_shipped_probe(tmp_path):
     from benchmarks.make_demo import export_demo_bundle
-    from runtime import Session
-    from runtime.calibration import bundle_probe
-    from runtime.manifest import read_manifest, verify_files
+    from dex_edge.runtime import Session
+    from dex_edge.runtime.calibration import bundle_probe
+    from dex_edge.runtime.manifest import read_manifest, verify_files
 
     out = tmp_path / "demo"
     export_demo_bundle(out, quiet=True)                     # ONNX fp32 at the trained size 84x126

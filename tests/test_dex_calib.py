@@ -9,13 +9,13 @@ import struct
 import numpy as np
 import pytest
 
-from calib.errors import DexError, ProbeError
-from calib.probe import IntrinsicsPolicy, edge_theta_focal, load_probe
-from runtime.calib_cli import main as calib_main
-from runtime.calibration import (Calibrator, builtin_images, bundle_probe, collect_samples, read_extenders,
+from dex_edge.calib.errors import DexError, ProbeError
+from dex_edge.calib.probe import IntrinsicsPolicy, edge_theta_focal, load_probe
+from dex_edge.runtime.calib_cli import main as calib_main
+from dex_edge.runtime.calibration import (Calibrator, builtin_images, bundle_probe, collect_samples, read_extenders,
                                  read_safetensors, write_probe_to_bundle)
-from runtime.manifest import file_entry, read_manifest, verify_files, write_manifest_atomic
-from runtime.session import Session
+from dex_edge.runtime.manifest import file_entry, read_manifest, verify_files, write_manifest_atomic
+from dex_edge.runtime.session import Session
 from tests.bundle_factory import make_bundle
 
 L, M, D = 3, 4, 8
@@ -190,7 +190,7 @@ def test_read_extenders_sources_and_mismatches(bundle, tmp_path, ext_ckpt):
 
 
 def test_write_probe_is_hashed_and_toggles_files(bundle, ext_ckpt):
-    from calib.probe import Probe
+    from dex_edge.calib.probe import Probe
 
     rng = np.random.default_rng(0)
     p1 = Probe(rng.normal(size=(L, M, 4)), rng.normal(size=L), np.arange(L))
@@ -213,8 +213,8 @@ def test_write_probe_is_hashed_and_toggles_files(bundle, ext_ckpt):
 
 
 def test_corrupt_probe_in_bundle_fails_closed(bundle):
-    from calib.probe import Probe
-    from runtime.errors import BundleError
+    from dex_edge.calib.probe import Probe
+    from dex_edge.runtime.errors import BundleError
 
     write_probe_to_bundle(bundle, Probe(np.ones((L, M, 4)), np.ones(L), np.arange(L)))
     raw = read_manifest(bundle).raw
@@ -301,7 +301,7 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
         assert (c2.fx, c2.fy, c2.cx, c2.cy) == (50.0, 51.0, 30.0, 22.0)
         np.testing.assert_allclose(s2.calibration.k, cal.k, rtol=1e-6)
     # a user camera wins: no decoding
-    from calib.cameras import KannalaBrandt
+    from dex_edge.calib.cameras import KannalaBrandt
 
     user_cam = KannalaBrandt(40.0, 40.0, 31.5, 23.5, -0.1, 0.0, 0.0, 0.0)
     s3 = S(fitted, backend="onnxruntime", camera=user_cam)
@@ -328,13 +328,13 @@ def test_cli_decode_json_and_camera_file(fitted, ext_ckpt, tmp_path, capsys):
     r = json.loads(out.out)
     probe = bundle_probe(fitted)
     sess = Session(fitted, backend="onnxruntime")
-    from runtime.calibration import read_image_rgb
+    from dex_edge.runtime.calibration import read_image_rgb
 
     affs = np.stack([sess.run(read_image_rgb(p)).affinity for p in imgs])
     k = probe.decode(affs)
     np.testing.assert_allclose([r["k"][f"k{i}"] for i in range(1, 5)], k, rtol=1e-5, atol=1e-7)
     assert r["frames"] == 2 and len(r["per_frame_k"]) == 2 and r["intrinsics"]["kind"] == "bundle"
-    from calib.io import read_camera
+    from dex_edge.calib.io import read_camera
 
     cf = read_camera(cam_json)
     assert (cf.width, cf.height) == (W, H) and cf.camera.model == "kannala_brandt"
@@ -360,8 +360,8 @@ def test_cli_decode_json_and_camera_file(fitted, ext_ckpt, tmp_path, capsys):
 def test_real_export_checkpoint_and_import(bundle, tmp_path, capsys):
     """A checkpoint written by export.checkpoint (torch side) is read torch-free; its probe is imported."""
     torch = pytest.importorskip("torch")
-    from export.checkpoint import ExtenderProbe, save_extenders
-    from export.extender import ExtenderStack
+    from dex_edge.export.checkpoint import ExtenderProbe, save_extenders
+    from dex_edge.export.extender import ExtenderStack
 
     stack = ExtenderStack.create({i: D for i in range(L)}, layers=list(range(L)), M=M, d=4, seed=3)
     W_D = torch.randn(D, 4, generator=torch.Generator().manual_seed(0))
@@ -418,7 +418,7 @@ def test_cli_fit_from_image_dir_no_write(bundle, ext_ckpt, tmp_path, capsys):
 
 def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     """A bundle whose affinities are ring means of the image: the probe recovers k1 far better than the mean."""
-    from calib.probe import fit_probe, probe_metrics
+    from dex_edge.calib.probe import fit_probe, probe_metrics
 
     d = _ring_bundle(tmp_path / "ring")
     sess = Session(d, backend="onnxruntime")
@@ -433,7 +433,7 @@ def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     assert held.mse[0] < 0.4 * base.mse[0]  # k1 is read off the image
     assert held.mape[0] < base.mape[0]
     # its held-out skill says so, and travels with the probe: a Session auto-decodes from it
-    from calib.probe import probe_skill
+    from dex_edge.calib.probe import probe_skill
 
     skill = probe_skill(res.probe, smp.affinities[te], smp.k[te], smp.k[tr].mean(0))
     np.testing.assert_allclose(skill.mae, held.mae)
@@ -441,8 +441,8 @@ def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     assert skill.informative and skill.k1_ratio < 0.8
     # round trip through the bundle: decode on the first frame of a Session
     write_probe_to_bundle(d, res.probe.with_skill(skill), {"intrinsics": smp.convention})
-    from calib.cameras import Pinhole
-    from calib.warp import FisheyeWarp
+    from dex_edge.calib.cameras import Pinhole
+    from dex_edge.calib.warp import FisheyeWarp
 
     k_true = np.array([-0.6, -0.3, -0.2, -0.1])
     fish = IntrinsicsPolicy.center().camera_for(k_true, W, H)

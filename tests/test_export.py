@@ -9,10 +9,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.api import ExportOptions, export_bundle  # noqa: E402
-from export.cli import main as cli_main  # noqa: E402
-from export.errors import BackboneError, CheckpointError, ExportError, ParityGateError  # noqa: E402
-from runtime.manifest import read_manifest, sha256_file, verify_files  # noqa: E402
+from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
+from dex_edge.export.cli import main as cli_main  # noqa: E402
+from dex_edge.export.errors import BackboneError, CheckpointError, ExportError, ParityGateError  # noqa: E402
+from dex_edge.runtime.manifest import read_manifest, sha256_file, verify_files  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +81,8 @@ def test_exported_graph_matches_torch_on_new_input(demo_bundle):
     """The bundle's ONNX graph reproduces the torch reference on an input the gate never saw."""
     import onnxruntime as ort
 
-    from export.demo import demo_model
-    from export.graph import run_reference
+    from dex_edge.export.demo import demo_model
+    from dex_edge.export.graph import run_reference
 
     out, _ = demo_bundle
     adapter, stack, _ = demo_model()
@@ -97,9 +97,9 @@ def test_exported_graph_matches_torch_on_new_input(demo_bundle):
 
 
 def test_tiny_cnn_with_extenders_exports(tmp_path):
-    from export.backbones import create_backbone
-    from export.checkpoint import ExtenderMeta, save_extenders
-    from export.extender import ExtenderStack
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
+    from dex_edge.export.extender import ExtenderStack
 
     adapter = create_backbone("tiny", variant="cnn")
     stack = ExtenderStack.for_adapter(adapter, M=8, d=6, seed=3)
@@ -127,7 +127,7 @@ def test_tiny_cnn_with_extenders_exports(tmp_path):
 
 def test_broken_export_fails_gate_and_writes_nothing(tmp_path, monkeypatch):
     """A wrong constant folded into the fused Extenders must fail the gate: exit 1, no bundle."""
-    from export.extender import ExtenderStack
+    from dex_edge.export.extender import ExtenderStack
 
     real_fused = ExtenderStack.fused
 
@@ -193,8 +193,8 @@ def test_unwritable_out(tmp_path):
 
 
 def test_checkpoint_backbone_mismatch_is_named(tmp_path):
-    from export.checkpoint import ExtenderMeta, save_extenders
-    from export.extender import ExtenderStack
+    from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
+    from dex_edge.export.extender import ExtenderStack
 
     stack = ExtenderStack.create({i: 384 for i in range(6)}, M=12, d=20)
     ck = tmp_path / "ext.pt"
@@ -250,11 +250,11 @@ def test_dynamic_batch_is_gated_at_batch_two(tmp_path):
 def test_checkpoint_probe_and_extenders_go_into_the_bundle(tmp_path):
     """A checkpoint carrying probe.W_D / probe.W_L gives the bundle probe.npz (α = E W_D, W_L) and the Extenders
     themselves (extenders.safetensors, readable without torch) for dex-calib."""
-    from calib.probe import load_probe
-    from export.backbones import create_backbone
-    from export.checkpoint import ExtenderMeta, save_extenders
-    from export.extender import ExtenderStack
-    from runtime.calibration import read_extenders
+    from dex_edge.calib.probe import load_probe
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
+    from dex_edge.export.extender import ExtenderStack
+    from dex_edge.runtime.calibration import read_extenders
 
     adapter = create_backbone("tiny")
     stack = ExtenderStack.for_adapter(adapter, M=12, d=20, seed=4)

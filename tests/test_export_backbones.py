@@ -6,11 +6,11 @@ import pytest
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
-from export.api import ExportOptions, export_bundle  # noqa: E402
-from export.backbones import create_backbone  # noqa: E402
-from export.checkpoint import ExtenderMeta, save_extenders  # noqa: E402
-from export.extender import ExtenderStack  # noqa: E402
-from runtime.manifest import read_manifest, verify_files  # noqa: E402
+from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
+from dex_edge.export.backbones import create_backbone  # noqa: E402
+from dex_edge.export.checkpoint import ExtenderMeta, save_extenders  # noqa: E402
+from dex_edge.export.extender import ExtenderStack  # noqa: E402
+from dex_edge.runtime.manifest import read_manifest, verify_files  # noqa: E402
 
 
 def _ckpt(adapter, path, seed=0):
@@ -73,7 +73,7 @@ def test_depthanything_small_random_exports_and_passes(tmp_path):
 @pytest.fixture
 def small_unidepth(monkeypatch):
     """A small UniDepthV2 configuration (same architecture, tiny widths) registered for the test only."""
-    from export.backbones import unidepthv2_net as net
+    from dex_edge.export.backbones import unidepthv2_net as net
 
     cfg = net.UniDepthV2Config("test-small", dim=48, depth=4, heads=2, mlp_dim=96, out_blocks=(1, 2, 3, 4),
                                hidden=32, decoder_heads=2)

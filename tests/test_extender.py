@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from export.attach import attach, attached_stack, detach
-from export.backbones import create_backbone
-from export.errors import CheckpointError, ExportError
-from export.extender import DistortionExtender, ExtenderStack, FusedExtender
+from dex_edge.export.attach import attach, attached_stack, detach
+from dex_edge.export.backbones import create_backbone
+from dex_edge.export.errors import CheckpointError, ExportError
+from dex_edge.export.extender import DistortionExtender, ExtenderStack, FusedExtender
 
 
 def _random_extender(D=32, M=5, d=4, layout="tokens", seed=0, scale=1.0):
@@ -236,7 +236,7 @@ class _TupleBlock(nn.Module):
 
 
 def test_tuple_outputs_modulate_the_first_element_only():
-    from export.backbones.base import BackboneAdapter, BlockSite
+    from dex_edge.export.backbones.base import BackboneAdapter, BlockSite
 
     class A(BackboneAdapter):
         def sites(self):
@@ -355,7 +355,7 @@ def test_fused_extenders_export_to_onnx_and_compile_in_openvino(tmp_path, name):
 
 @pytest.mark.parametrize("name", ["tiny", "tiny-cnn"])
 def test_extender_cost_counts_match_the_formula(name):
-    from export.cost import extender_cost
+    from dex_edge.export.cost import extender_cost
 
     adapter = create_backbone(name)
     st = ExtenderStack.for_adapter(adapter, M=12, d=20)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
-from calib.cameras import MEI, DoubleSphere, KannalaBrandt, Pinhole, WoodScapePoly
-from calib.errors import CalibrationFileError, DexError
-from calib.io import (
+from dex_edge.calib.cameras import MEI, DoubleSphere, KannalaBrandt, Pinhole, WoodScapePoly
+from dex_edge.calib.errors import CalibrationFileError, DexError
+from dex_edge.calib.io import (
     FORMATS,
     CameraFile,
     camera_json_dict,

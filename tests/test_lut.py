@@ -9,9 +9,9 @@ import zipfile
 import numpy as np
 import pytest
 
-from calib.cameras import MEI, KannalaBrandt, Pinhole, camera_from_dict
-from calib.errors import LutError
-from calib.lut import (
+from dex_edge.calib.cameras import MEI, KannalaBrandt, Pinhole, camera_from_dict
+from dex_edge.calib.errors import LutError
+from dex_edge.calib.lut import (
     Lut,
     build_lut,
     camera_hash,
@@ -224,7 +224,7 @@ def test_save_is_atomic_on_failure(tmp_path, tumvi_lut: Lut, monkeypatch) -> Non
 
 
 def test_dex_camera_lut_cli(tmp_path, capsys) -> None:
-    from calib.cli import main
+    from dex_edge.calib.cli import main
 
     cam = KannalaBrandt(**TUMVI)
     p = tmp_path / "camera.json"

@@ -8,10 +8,21 @@ import sys
 
 from tests.conftest import REPO
 
-MODULES = ["calib", "calib.cameras", "calib.lut", "calib.warp", "calib.io", "calib.probe", "runtime",
-           "runtime.session", "runtime.backends", "runtime.preprocess", "runtime.postprocess", "runtime.profiling",
-           "runtime.manifest", "runtime.errors", "runtime.calibration", "runtime.overhead", "runtime.flops",
-           "runtime.profile_cli", "runtime.calib_cli", "calib.render", "calib.atomic", "calib.cli"]
+TORCH_FREE_PARTS = ("calib", "runtime")  # repository folders installed as dex_edge.<part>
+
+
+def _modules() -> list[str]:
+    """Every module of the torch-free parts, found on disk, so a new module is guarded without editing this list."""
+    mods = []
+    for part in TORCH_FREE_PARTS:
+        for f in sorted((REPO / part).rglob("*.py")):
+            rel = f.relative_to(REPO).with_suffix("")
+            parts = list(rel.parts[:-1]) if rel.name == "__init__" else list(rel.parts)
+            mods.append(".".join(["dex_edge", *parts]))
+    return mods
+
+
+MODULES = _modules()
 REQUIRED = MODULES  # every one of them exists: a missing module is a failure, not a skip
 FORBIDDEN = ["torch", "transformers", "onnx", "onnxsim", "onnxscript"]
 

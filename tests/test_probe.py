@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from calib.errors import ProbeError
-from calib.probe import (
+from dex_edge.calib.errors import ProbeError
+from dex_edge.calib.probe import (
     IntrinsicsPolicy, Probe, edge_theta_focal, fit_probe, select_ridge, format_table, format_tables, kb_theta_d,
     kb_theta_fold, load_probe, pad_extenders, probe_metrics, save_probe,
 )

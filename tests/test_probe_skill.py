@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from calib.errors import ProbeError
-from calib.probe import (INFORMATIVE_RATIO, SKILL_KEYS, Probe, ProbeSkill, load_probe, probe_skill,
+from dex_edge.calib.errors import ProbeError
+from dex_edge.calib.probe import (INFORMATIVE_RATIO, SKILL_KEYS, Probe, ProbeSkill, load_probe, probe_skill,
                          save_probe)
-from runtime.calib_cli import main as calib_main
-from runtime.calibration import bundle_probe, write_probe_to_bundle
-from runtime.manifest import read_manifest
-from runtime.session import Session
+from dex_edge.runtime.calib_cli import main as calib_main
+from dex_edge.runtime.calibration import bundle_probe, write_probe_to_bundle
+from dex_edge.runtime.manifest import read_manifest
+from dex_edge.runtime.session import Session
 from tests.bundle_factory import make_bundle
 
 L, M, D = 3, 4, 8
@@ -193,7 +193,7 @@ def test_uninformative_probe_is_not_auto_decoded(tmp_path, plain):
     s.run(_img(5))
     assert s.camera is None and s.calibration.status == "uninformative_probe"
     # a user camera wins and says where it came from
-    from calib.cameras import KannalaBrandt
+    from dex_edge.calib.cameras import KannalaBrandt
 
     s.set_camera(KannalaBrandt(40.0, 40.0, 31.5, 23.5, -0.1, 0.0, 0.0, 0.0), W, H)
     assert s.calibration.status == "user" and s.calibration.source == "user"

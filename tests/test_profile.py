@@ -9,8 +9,8 @@ import pytest
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-from runtime.errors import BundleError  # noqa: E402
-from runtime.flops import _count_openvino, count_flops  # noqa: E402
+from dex_edge.runtime.errors import BundleError  # noqa: E402
+from dex_edge.runtime.flops import _count_openvino, count_flops  # noqa: E402
 
 
 def _hand_graph(path):
@@ -68,7 +68,7 @@ def test_flops_error_names_file(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_bundle(tmp_path_factory):
     pytest.importorskip("torch")
-    from export.api import ExportOptions, export_bundle
+    from dex_edge.export.api import ExportOptions, export_bundle
 
     out = tmp_path_factory.mktemp("prof") / "b"
     export_bundle(ExportOptions(out=out, with_base=True, quiet=True))
@@ -76,7 +76,7 @@ def tiny_bundle(tmp_path_factory):
 
 
 def test_profile_report_fields_consistent(tiny_bundle, tmp_path):
-    from runtime.overhead import profile_bundle
+    from dex_edge.runtime.overhead import profile_bundle
 
     rep = profile_bundle(tiny_bundle, runs=6, warmup=1, threads=1, matmul_peak=True)
     assert {(r.backend, r.precision) for r in rep.results} == {("onnxruntime", "fp32"), ("openvino", "fp32")}
@@ -108,7 +108,7 @@ def test_profile_report_fields_consistent(tiny_bundle, tmp_path):
 
 
 def test_profile_cli_json_and_no_base_error(tiny_bundle, tmp_path, capsys):
-    from runtime.profile_cli import main
+    from dex_edge.runtime.profile_cli import main
 
     out = tmp_path / "r.json"
     assert main([str(tiny_bundle), "--runs", "3", "--warmup", "1", "--backends", "onnxruntime", "--no-peak",
@@ -117,7 +117,7 @@ def test_profile_cli_json_and_no_base_error(tiny_bundle, tmp_path, capsys):
     assert d["results"][0]["backend"] == "onnxruntime" and d["matmul_peak"] is None
     # a bundle without base graphs: clear error saying to export with --with-base
     pytest.importorskip("torch")
-    from export.api import ExportOptions, export_bundle
+    from dex_edge.export.api import ExportOptions, export_bundle
 
     nob = tmp_path / "nobase"
     export_bundle(ExportOptions(out=nob, formats=("onnx",), quiet=True))

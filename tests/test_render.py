@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from calib.cameras import MEI, DoubleSphere, KannalaBrandt, Pinhole
-from calib.errors import DexError
-from calib.render import (
+from dex_edge.calib.cameras import MEI, DoubleSphere, KannalaBrandt, Pinhole
+from dex_edge.calib.errors import DexError
+from dex_edge.calib.render import (
     Pose, Render, RenderError, Scene, look_at, pose_from_euler, random_pose, render, render_batch, render_rays,
     render_views, scene_seed,
 )
@@ -293,7 +293,7 @@ def test_render_does_not_import_torch_or_scipy():
 
 
 def test_texture_bank_does_not_depend_on_generation_order():
-    from calib.render import Texture, warm_texture_bank
+    from dex_edge.calib.render import Texture, warm_texture_bank
 
     code = ("import hashlib; from calib.render import Texture; "
             "t = Texture(kind='wood', bank_index=7, period_m=1.0, tint=(1.0, 1.0, 1.0)); "

@@ -9,14 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from calib.cameras import MEI, KannalaBrandt
-from calib.errors import DexError
-from calib.lut import build_lut, depth_from_range, points_from_range, range_from_depth
-from runtime import Prediction, ProfileReport, Session
-from runtime.errors import BackendUnavailableError, BundleError, CameraMismatchError, InputImageError
-from runtime.manifest import MANIFEST_NAME
-from runtime.preprocess import Preprocessor, make_plan
-from runtime.profiling import latency_stats, paired_ratio
+from dex_edge.calib.cameras import MEI, KannalaBrandt
+from dex_edge.calib.errors import DexError
+from dex_edge.calib.lut import build_lut, depth_from_range, points_from_range, range_from_depth
+from dex_edge.runtime import Prediction, ProfileReport, Session
+from dex_edge.runtime.errors import BackendUnavailableError, BundleError, CameraMismatchError, InputImageError
+from dex_edge.runtime.manifest import MANIFEST_NAME
+from dex_edge.runtime.preprocess import Preprocessor, make_plan
+from dex_edge.runtime.profiling import latency_stats, paired_ratio
 from tests.bundle_factory import make_bundle, reference
 
 H, W = 48, 64            # export size of the factory bundles
@@ -299,7 +299,7 @@ def test_graph_selection_errors(bundle, tmp_path):
 
 @pytest.mark.parametrize("missing", BACKENDS)
 def test_backend_not_installed_names_pip_package(bundle, monkeypatch, missing):
-    import runtime.session as rs
+    import dex_edge.runtime.session as rs
 
     monkeypatch.setattr(rs, "backend_installed", lambda name: name != missing)
     with pytest.raises(BackendUnavailableError, match=f"pip install {missing}"):
@@ -319,14 +319,14 @@ def test_backend_import_failure_names_pip_package(bundle, monkeypatch):
         return real(name, *a, **k)
 
     monkeypatch.setattr(builtins, "__import__", fake)
-    from runtime.backends import load_backend
+    from dex_edge.runtime.backends import load_backend
 
     with pytest.raises(BackendUnavailableError, match="pip install onnxruntime"):
         load_backend("onnxruntime", bundle / "dex_fp32.onnx")
 
 
 def test_corrupt_graph_with_matching_hash_is_bundle_error(bundle, tmp_path):
-    from runtime.manifest import file_entry
+    from dex_edge.runtime.manifest import file_entry
 
     d = _copy_bundle(bundle, tmp_path / "c")
     (d / "dex_fp32.onnx").write_bytes(b"this is not an onnx file")
@@ -374,7 +374,7 @@ def test_kb_bundle_camera_rescaled_and_cached(kb_bundle):
 
 
 def test_mei_camera_object_and_file(bundle, tmp_path):
-    from calib.io import write_camera_json
+    from dex_edge.calib.io import write_camera_json
 
     s = Session(bundle, backend="openvino", camera=MEI_CAM)  # bare model: calibrated at each image's size
     assert s.camera_source == "user" and s.camera_size is None
@@ -400,7 +400,7 @@ def test_set_camera_hook_and_bad_camera(kb_bundle, bundle):
     _assert_geometry(p, build_lut(KB, CAM_W, CAM_H))
     s.set_camera(None)  # back to the bundle's camera (none here)
     assert s.camera is None and s.run(img).depth_m is None
-    from calib.errors import CameraModelError
+    from dex_edge.calib.errors import CameraModelError
 
     with pytest.raises(CameraModelError, match="camera"):
         s.set_camera(42)
@@ -516,7 +516,7 @@ def test_latency_helpers():
 
 
 def test_cpu_info_flags(tmp_path):
-    from runtime.profiling import cpu_info
+    from dex_edge.runtime.profiling import cpu_info
 
     f = tmp_path / "cpuinfo"
     f.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile "
@@ -526,7 +526,7 @@ def test_cpu_info_flags(tmp_path):
 
 
 def test_intrinsics_mapped_back_to_image():
-    from runtime.postprocess import intrinsics_to_image
+    from dex_edge.runtime.postprocess import intrinsics_to_image
 
     for mode in ("squash", "letterbox"):
         plan = make_plan((100, 200), (H, W), mode)
@@ -539,7 +539,7 @@ def test_intrinsics_mapped_back_to_image():
 
 
 def test_calibration_state_without_probe(bundle):
-    from calib.errors import ProbeError
+    from dex_edge.calib.errors import ProbeError
 
     s = Session(bundle, backend="onnxruntime")
     assert s.calibration.source is None and s.camera is None

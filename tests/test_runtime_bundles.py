@@ -6,11 +6,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from calib.cameras import MEI, KannalaBrandt, Pinhole  # noqa: E402
-from calib.io import write_camera_json  # noqa: E402
-from calib.lut import build_lut, depth_from_range, points_from_range  # noqa: E402
-from export.api import ExportOptions, export_bundle  # noqa: E402
-from runtime import Session  # noqa: E402
+from dex_edge.calib.cameras import MEI, KannalaBrandt, Pinhole  # noqa: E402
+from dex_edge.calib.io import write_camera_json  # noqa: E402
+from dex_edge.calib.lut import build_lut, depth_from_range, points_from_range  # noqa: E402
+from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
+from dex_edge.runtime import Session  # noqa: E402
 
 KB = KannalaBrandt(150.0, 150.0, 159.5, 119.5, -0.05, -0.01, 0.002, 0.0)
 
@@ -27,8 +27,8 @@ def bundle(tmp_path_factory):
 
 @pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
 def test_session_range_matches_torch_within_gate(bundle, backend):
-    from export.demo import demo_model
-    from export.graph import run_reference
+    from dex_edge.export.demo import demo_model
+    from dex_edge.export.graph import run_reference
 
     adapter, stack, _ = demo_model()
     img = np.random.default_rng(3).integers(0, 256, (84, 126, 3), dtype=np.uint8)  # export size: no resize

@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 import torch
 
-from calib.cameras import Pinhole
-from calib.warp import PAPER_KB_RANGES, FisheyeWarp, kb_camera_for_perspective, range_from_z
-from export.backbones import create_backbone
-from export.checkpoint import load_extenders
-from export.extender import ExtenderStack
-from train.data import (EpochSampler, PerspectiveDataset, TrainDataError, collate, draw_k, pinhole_from_fov,
+from dex_edge.calib.cameras import Pinhole
+from dex_edge.calib.warp import PAPER_KB_RANGES, FisheyeWarp, kb_camera_for_perspective, range_from_z
+from dex_edge.export.backbones import create_backbone
+from dex_edge.export.checkpoint import load_extenders
+from dex_edge.export.extender import ExtenderStack
+from dex_edge.train.data import (EpochSampler, PerspectiveDataset, TrainDataError, collate, draw_k, pinhole_from_fov,
                         procedural_image)
-from train.objective import (ConsistencyObjective, back_valid, FisheyeBranch, base_to_target, to_fisheye, to_perspective,
+from dex_edge.train.objective import (ConsistencyObjective, back_valid, FisheyeBranch, base_to_target, to_fisheye, to_perspective,
                              tokens_to_map)
-from train.trainer import (TrainConfig, Trainer, TrainError, choose_micro_batch, evaluate, load_state,
+from dex_edge.train.trainer import (TrainConfig, Trainer, TrainError, choose_micro_batch, evaluate, load_state,
                            state_path, train)
 
 
@@ -73,7 +73,7 @@ def test_samples_are_pure_functions_of_seed_epoch_index_and_k_in_paper_ranges():
 
 
 def test_fill_shrinks_the_fisheye_circle_keeps_k_and_is_checked():
-    from train.data import check_fill, draw_fill
+    from dex_edge.train.data import check_fill, draw_fill
 
     full = PerspectiveDataset("builtin:8", (64, 48), seed=5)
     zoomed = PerspectiveDataset("builtin:8", (64, 48), seed=5, fill=(0.5, 0.5))
@@ -94,7 +94,7 @@ def test_fill_shrinks_the_fisheye_circle_keeps_k_and_is_checked():
 
 
 def test_k_ranges_are_used_recorded_and_checked(tmp_path):
-    from train.data import check_k_ranges, k_ranges
+    from dex_edge.train.data import check_k_ranges, k_ranges
 
     mild = [[-0.2, 0.0], [-0.1, 0.0], [-0.05, 0.0], [-0.02, 0.0]]
     ds = PerspectiveDataset("builtin:8", (56, 56), seed=5, k_ranges=mild)
@@ -105,7 +105,7 @@ def test_k_ranges_are_used_recorded_and_checked(tmp_path):
     for bad in [[[0, 1]] * 3, [[1, 0]] * 4, "x", [[0, float("nan")]] * 4]:
         with pytest.raises(TrainDataError, match="--k-ranges"):
             check_k_ranges(bad)
-    from train.cli import parse_fill, parse_k_ranges
+    from dex_edge.train.cli import parse_fill, parse_k_ranges
 
     assert parse_k_ranges("-0.2:0,-0.1:0,-0.05:0,-0.02:0") == mild and parse_fill("0.5,1") == (0.5, 1.0)
     for f, text in ((parse_k_ranges, "0:1"), (parse_k_ranges, "1:0,0:1,0:1,0:1"), (parse_fill, "0,1"),
@@ -164,8 +164,8 @@ def test_folder_images_and_errors(tmp_path):
     cam = pinhole_from_fov(56, 42, 70.0)
     np.testing.assert_allclose(s["ray_norm"][0].numpy(), range_from_z(np.ones((42, 56)), cam), rtol=1e-6)
     # with a calibration file: the intrinsics follow the crop (160x90 -> 120x90 at x0 = 20) and the resize
-    from calib.cameras import KannalaBrandt
-    from calib.io import write_camera_json
+    from dex_edge.calib.cameras import KannalaBrandt
+    from dex_edge.calib.io import write_camera_json
 
     cam_file = write_camera_json(tmp_path / "cam.json", Pinhole(100.0, 101.0, 80.2, 44.7), 160, 90)
     dsc = PerspectiveDataset(str(d), (56, 42), camera=str(cam_file))
@@ -353,7 +353,7 @@ def test_tiny_cnn_and_feature_objective_train(tmp_path):
 
 # ------------------------------------------------------------------------------------------------- CLI
 def test_cli_json_summary_checkpoint_and_errors(tmp_path, capsys):
-    from train.cli import main
+    from dex_edge.train.cli import main
 
     out = tmp_path / "run" / "ext.pt"
     rc = main(["--backbone", "tiny", "--images", "builtin:8", "--size", "56x56", "--steps", "3", "--batch", "2",
@@ -389,7 +389,7 @@ def test_torchrun_ddp_two_processes(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     port = str(29500 + (os.getpid() % 400))
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
-                        port, "-m", "train.cli", "--backbone", "tiny", "--images", "builtin:8", "--size", "56x56",
+                        port, "-m", "dex_edge.train.cli", "--backbone", "tiny", "--images", "builtin:8", "--size", "56x56",
                         "--steps", "2", "--batch", "4", "--layers", "0,5", "--out", str(out), "--json", "--quiet",
                         "--device", "cpu"], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -11,10 +11,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from export.backbones.unidepthv2 import (
+from dex_edge.export.backbones.unidepthv2 import (
     HUB_IDS, _image_chw, UniDepthV2Net, bilinear_aa_matrix, build_unidepthv2, camera_rays, fill_fixture_weights,
     load_unidepthv2_state_dict, plan_infer)
-from export.errors import BackboneError
+from dex_edge.export.errors import BackboneError
 from tests.conftest import shared_path
 
 FIX = ("fixtures", "unidepthv2")
@@ -83,7 +83,7 @@ def test_adapter_contract_all_variants():
 
 
 def test_registered_in_backbone_registry():
-    from export.backbones import BACKBONES, create_backbone, list_backbones
+    from dex_edge.export.backbones import BACKBONES, create_backbone, list_backbones
     assert "unidepthv2" in list_backbones() and "unidepthv2" in BACKBONES
     ad = create_backbone("unidepthv2", variant="vitb14", weights="random", device="meta")
     assert ad.variant == "vitb14" and len(ad.sites()) == 12
@@ -296,7 +296,7 @@ def test_given_rays_replace_prediction(adapter):
 
 
 def test_infer_with_calib_fisheye_camera(adapter):
-    cameras = pytest.importorskip("calib.cameras")
+    cameras = pytest.importorskip("dex_edge.calib.cameras")
     kb = cameras.KannalaBrandt(fx=60.0, fy=60.0, cx=55.5, cy=41.5, k1=-0.05, k2=0.01, k3=0.0, k4=0.0)
     rgb = np.random.RandomState(7).randint(0, 256, size=(84, 112, 3), dtype=np.uint8)
     pred = adapter.infer(rgb, camera=kb, size=(84, 112))

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from calib.cameras import KannalaBrandt, Pinhole, kb_theta_star
-from calib.errors import CameraModelError
-from calib.warp import (
+from dex_edge.calib.cameras import KannalaBrandt, Pinhole, kb_theta_star
+from dex_edge.calib.errors import CameraModelError
+from dex_edge.calib.warp import (
     PAPER_KB_RANGES,
     FisheyeWarp,
     KBSample,

@@ -14,9 +14,9 @@ __all__ = ["TrainConfig", "TrainResult", "Trainer", "TrainError", "train", "eval
 
 def __getattr__(name: str):
     if name in ("TrainConfig", "TrainResult", "Trainer", "TrainError", "train", "evaluate"):
-        from train import trainer
+        from dex_edge.train import trainer
         return getattr(trainer, name)
     if name == "PerspectiveDataset":
-        from train.data import PerspectiveDataset
+        from dex_edge.train.data import PerspectiveDataset
         return PerspectiveDataset
     raise AttributeError(f"module 'train' has no attribute {name!r}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from calib.errors import DexError
+from dex_edge.calib.errors import DexError
 
 EPILOG = """\
 examples:
@@ -12,7 +12,7 @@ examples:
   dex-train --backbone depthanything --variant v2-small --weights ./Depth-Anything-V2-Small-hf \\
             --images ./photos --fov-deg 70 --out da2s_ext.pt --ckpt-every 200
   dex-train ... --out da2s_ext.pt --resume                 # continue from da2s_ext.pt + da2s_ext.pt.state
-  torchrun --nproc-per-node 4 -m train.cli ...             # DDP: same arguments, --batch is the global batch
+  torchrun --nproc-per-node 4 -m dex_edge.train.cli ...             # DDP: same arguments, --batch is the global batch
 
 what it does:
   every perspective image I is warped to a synthetic Kannala-Brandt fisheye image T(I), k drawn per sample
@@ -42,7 +42,7 @@ def _size(s: str) -> tuple[int, int]:
 
 def parse_fill(s: str) -> tuple[float, float]:
     """``--fill LO,HI`` text -> (lo, hi), validated by :func:`train.data.check_fill` (argparse type)."""
-    from train.data import TrainDataError, check_fill
+    from dex_edge.train.data import TrainDataError, check_fill
 
     try:
         return check_fill(tuple(float(v) for v in s.split(",")))
@@ -52,7 +52,7 @@ def parse_fill(s: str) -> tuple[float, float]:
 
 def parse_k_ranges(s: str) -> list[list[float]]:
     """``--k-ranges LO:HI,...`` text -> [[lo, hi]] x 4, validated by :func:`train.data.check_k_ranges`."""
-    from train.data import TrainDataError, check_k_ranges
+    from dex_edge.train.data import TrainDataError, check_k_ranges
 
     try:
         return [list(r) for r in check_k_ranges([[float(x) for x in part.split(":")] for part in s.split(",")])]
@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from train.trainer import TrainConfig, train
+    from dex_edge.train.trainer import TrainConfig, train
 
     if args.micro_batch is not None and args.micro_batch <= 0:
         print(f"error: --micro-batch {args.micro_batch}: expected a positive integer", file=sys.stderr)
@@ -171,5 +171,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # torchrun -m train.cli
+if __name__ == "__main__":  # torchrun -m dex_edge.train.cli
     sys.exit(main())

@@ -31,7 +31,7 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 
-from calib.errors import CalibrationFileError, DexError
+from dex_edge.calib.errors import CalibrationFileError, DexError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 DEFAULT_BUILTIN_COUNT = 512
@@ -103,7 +103,7 @@ def procedural_image(rng: np.random.Generator | int, height: int, width: int) ->
 # ---------------------------------------------------------------------------------------------------------------
 def pinhole_from_fov(width: int, height: int, fov_deg: float):
     """A centred square-pixel pinhole whose horizontal field of view is ``fov_deg`` degrees."""
-    from calib.cameras import Pinhole
+    from dex_edge.calib.cameras import Pinhole
 
     if not (0.0 < float(fov_deg) < 180.0):
         raise TrainDataError(f"--fov-deg {fov_deg}: expected a horizontal field of view in (0, 180) degrees")
@@ -118,7 +118,7 @@ def draw_k(seed: int, epoch: int, index: int,
     Deterministic in (seed, epoch, index); drawn by :func:`calib.warp.sample_kb` in ``ranges`` (default: the
     paper's, :data:`calib.warp.PAPER_KB_RANGES`).
     """
-    from calib.warp import PAPER_KB_RANGES, sample_kb
+    from dex_edge.calib.warp import PAPER_KB_RANGES, sample_kb
 
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index), 0x6B62])
     s = sample_kb(rng, 1, ranges if ranges is not None else PAPER_KB_RANGES)
@@ -150,7 +150,7 @@ def draw_fill(seed: int, epoch: int, index: int, fill: tuple[float, float]) -> f
 
 def k_ranges(ranges: Any = None) -> list[list[float]]:
     """The k sampling ranges, [[lo, hi]] for k1..k4 (default :data:`calib.warp.PAPER_KB_RANGES`), checked."""
-    from calib.warp import PAPER_KB_RANGES
+    from dex_edge.calib.warp import PAPER_KB_RANGES
 
     return [[float(a), float(b)] for a, b in check_k_ranges(ranges if ranges is not None else PAPER_KB_RANGES)]
 
@@ -232,7 +232,7 @@ class WarpCache:
 
 def build_grids(pinhole, persp_size: tuple[int, int], fisheye, fisheye_size: tuple[int, int]) -> WarpGrids:
     """Grids for grid_sample from calib's :class:`~calib.warp.FisheyeWarp` maps of one camera pair."""
-    from calib.warp import FisheyeWarp
+    from dex_edge.calib.warp import FisheyeWarp
 
     pw, ph = persp_size
     fw, fh = fisheye_size
@@ -251,7 +251,7 @@ def build_grids(pinhole, persp_size: tuple[int, int], fisheye, fisheye_size: tup
 
 def ray_norms(pinhole, width: int, height: int) -> np.ndarray:
     """|K⁻¹ p| per pixel, (H, W) float32, so that R = z · |K⁻¹ p| (paper eq. 4-5; calib.warp.range_from_z of 1)."""
-    from calib.warp import range_from_z
+    from dex_edge.calib.warp import range_from_z
 
     return np.asarray(range_from_z(np.ones((height, width), np.float64), pinhole), np.float32)
 
@@ -349,7 +349,7 @@ class PerspectiveDataset(torch.utils.data.Dataset):
         if camera is not None:
             if self.builtin:
                 raise TrainDataError("--camera: builtin images have no camera file; use --fov-deg")
-            from calib.io import read_camera
+            from dex_edge.calib.io import read_camera
 
             cf = read_camera(camera)
             if getattr(cf.camera, "model", None) != "pinhole":
@@ -404,7 +404,7 @@ class PerspectiveDataset(torch.utils.data.Dataset):
         if self.fixed_epoch is not None:
             epoch = int(self.fixed_epoch)
         img, cam, norms = self.image(index)
-        from calib.warp import kb_camera_for_perspective
+        from dex_edge.calib.warp import kb_camera_for_perspective
 
         k, _ = draw_k(self.seed, epoch, index, self.k_ranges)
         u = draw_fill(self.seed, epoch, index, self.fill)

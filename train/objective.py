@@ -28,8 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export.attach import attach
-from export.errors import ExportError
+from dex_edge.export.attach import attach
+from dex_edge.export.errors import ExportError
 
 ObjectiveKind = Literal["range", "feature"]
 VALID_EPS = 1e-3

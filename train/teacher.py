@@ -12,7 +12,7 @@ Two stages, both deterministic in their seeds:
 * :func:`train_teacher` trains and writes the state dict as safetensors (fp16 storage, read back as fp32 by
   ``create_backbone("tiny", weights=...)``) and returns a :class:`TeacherResult` with held-out AbsRel / δ1.
 
-``python -m train.teacher --help`` runs both (one phase); ``python -m benchmarks.make_demo`` reproduces the shipped
+``python -m dex_edge.train.teacher --help`` runs both (one phase); ``python -m benchmarks.make_demo`` reproduces the shipped
 weights exactly as they were made (two phases: 550 steps at lr 7e-4, then 1300 from those weights at lr 1e-3) and
 chains them with the Extenders and the probe.
 """
@@ -35,7 +35,7 @@ __all__ = ["render_dataset", "load_dataset", "train_teacher", "evaluate_teacher"
 
 def pinhole_for_fov(width: int, height: int, fov_deg: float):
     """Centred square-pixel pinhole with horizontal field of view ``fov_deg``."""
-    from calib.cameras import Pinhole
+    from dex_edge.calib.cameras import Pinhole
 
     f = (width / 2.0) / math.tan(math.radians(float(fov_deg)) / 2.0)
     return Pinhole(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
@@ -43,7 +43,7 @@ def pinhole_for_fov(width: int, height: int, fov_deg: float):
 
 def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     seed, start, stop, width, height, fov_lo, fov_hi, pose_kw = args
-    from calib.render import Scene, random_pose, render, scene_seed
+    from dex_edge.calib.render import Scene, random_pose, render, scene_seed
 
     n = stop - start
     rgb = np.zeros((n, height, width, 3), np.uint8)
@@ -87,7 +87,7 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
     fov = np.concatenate([p[2] for p in parts])
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    from calib.atomic import atomic_path
+    from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         np.savez(tmp, rgb=rgb, depth=dep, fov=fov, seed=np.int64(seed), size=np.array([w, h]))
@@ -201,7 +201,7 @@ def save_state_fp16(model, path: str | os.PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sd = {k: v.detach().to(torch.float16).contiguous() for k, v in model.state_dict().items()}
-    from calib.atomic import atomic_path
+    from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         save_file(sd, str(tmp), metadata={"what": "dex-edge demo teacher: tiny ViT trained on perspective renders"})
@@ -223,7 +223,7 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
     import torch
     from tqdm import tqdm
 
-    from export.backbones import create_backbone
+    from dex_edge.export.backbones import create_backbone
 
     if threads:
         torch.set_num_threads(int(threads))
@@ -289,7 +289,7 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m train.teacher", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m dex_edge.train.teacher", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cache", default="/tmp/dex_teacher", help="folder for the render caches (default /tmp/dex_teacher)")
     p.add_argument("--n-train", type=int, default=3000, help="training views (default 3000)")
@@ -323,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         render_dataset(vap, a.n_val, seed=a.seed + 999_331, size=(w, h), fov_range=(lo, hi), workers=a.workers,
                        quiet=a.quiet)
     render_s = time.perf_counter() - t0
-    from calib.errors import DexError
+    from dex_edge.calib.errors import DexError
 
     try:
         res = train_teacher(trp, vap, a.out, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed,

@@ -24,9 +24,9 @@ from typing import Any, Callable
 
 import torch
 
-from calib.errors import DexError
-from train.data import EpochSampler, PerspectiveDataset, collate, k_ranges
-from train.objective import ConsistencyObjective, FisheyeBranch
+from dex_edge.calib.errors import DexError
+from dex_edge.train.data import EpochSampler, PerspectiveDataset, collate, k_ranges
+from dex_edge.train.objective import ConsistencyObjective, FisheyeBranch
 
 STATE_SUFFIX = ".state"
 STATE_FORMAT = "dex-train-state"
@@ -160,7 +160,7 @@ def state_path(out: str | os.PathLike) -> Path:
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    from calib.atomic import atomic_path
+    from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
@@ -261,8 +261,8 @@ class Trainer:
     """
 
     def __init__(self, config: TrainConfig, *, adapter=None, log: Callable[[str], None] | None = None) -> None:
-        from export.backbones import create_backbone
-        from export.extender import ExtenderStack
+        from dex_edge.export.backbones import create_backbone
+        from dex_edge.export.extender import ExtenderStack
 
         self.config = c = config
         if c.objective not in ("range", "feature"):
@@ -387,7 +387,7 @@ class Trainer:
     def save_checkpoint(self, final_loss: float | None) -> None:
         """Write ``out`` (export.checkpoint format) and ``out.state`` (rank 0 only), then sync ranks."""
         if self.dist.is_main:
-            from export.checkpoint import ExtenderMeta, save_extenders
+            from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
 
             out = Path(self.config.out)
             cpu_stack = self.stack if self.device.type == "cpu" else copy.deepcopy(self.stack).cpu()

@@ -3,15 +3,15 @@
 Family modules are imported lazily, when their builder is first called, so a family whose dependencies are
 missing (or whose module fails to import) does not break the others. Registering a family is one line::
 
-    BACKBONES["name"] = lazy("export.backbones.module", "function")
+    BACKBONES["name"] = lazy("dex_edge.export.backbones.module", "function")
 """
 from __future__ import annotations
 
 import importlib
 from typing import Callable
 
-from export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
-from export.errors import BackboneError
+from dex_edge.export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
+from dex_edge.export.errors import BackboneError
 
 Builder = Callable[..., BackboneAdapter]
 
@@ -35,12 +35,12 @@ def lazy(module: str, attr: str, **fixed) -> Builder:
 
 
 BACKBONES: dict[str, Builder] = {
-    "tiny": lazy("export.backbones.tiny", "build_tiny"),
-    "tiny-cnn": lazy("export.backbones.tiny", "build_tiny", variant="cnn"),
-    "depthanything": lazy("export.backbones.hf", "build_depthanything"),
-    "midas": lazy("export.backbones.hf", "build_midas"),
+    "tiny": lazy("dex_edge.export.backbones.tiny", "build_tiny"),
+    "tiny-cnn": lazy("dex_edge.export.backbones.tiny", "build_tiny", variant="cnn"),
+    "depthanything": lazy("dex_edge.export.backbones.hf", "build_depthanything"),
+    "midas": lazy("dex_edge.export.backbones.hf", "build_midas"),
     # UniDepthV2 (owned by the unidepth engineer) registers itself on the next line:
-    "unidepthv2": lazy("export.backbones.unidepthv2", "build_unidepthv2"),
+    "unidepthv2": lazy("dex_edge.export.backbones.unidepthv2", "build_unidepthv2"),
 }
 
 

@@ -13,7 +13,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from export.errors import BackboneError
+from dex_edge.export.errors import BackboneError
 
 Layout = Literal["tokens", "nchw"]
 OutputKind = Literal["metric_depth", "range", "disparity", "relative_depth"]

@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
-from export.errors import BackboneError
+from dex_edge.export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
+from dex_edge.export.errors import BackboneError
 
 _DEPTH_BIAS = math.log(math.expm1(3.0))      # softplus(_DEPTH_BIAS) = 3 m
 

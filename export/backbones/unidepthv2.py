@@ -39,9 +39,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
-from export.backbones.unidepthv2_net import CONFIGS, PATCH, UniDepthV2Net, bilinear_aa_matrix
-from export.errors import BackboneError
+from dex_edge.export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
+from dex_edge.export.backbones.unidepthv2_net import CONFIGS, PATCH, UniDepthV2Net, bilinear_aa_matrix
+from dex_edge.export.errors import BackboneError
 
 FAMILY = "unidepthv2"
 VARIANTS = tuple(CONFIGS)
