@@ -29,38 +29,33 @@ SUITE: dict[str, tuple[str, list[str], list[str], list[str]]] = {
     "unidepthv2": ("benchmarks.unidepthv2_latency", [], [], ["unidepthv2_latency"]),
     "calib_decode": ("benchmarks.calib_decode", [], [], ["calib_decode"]),
     "train": ("benchmarks.train_throughput", [], [], ["train_throughput"]),
+    # quick: the tiny VNL (same stages, small widths); --full: the real NYU VNL at 385x385 (~1 h on 2 cores)
+    "cnn_extender": ("benchmarks.cnn_extender_cost", ["--model", "vnl-tiny", "--size", "192x256", "--runs", "20"],
+                     ["--model", "vnl", "--runs", "10"], ["cnn_extender_cost_vnl-tiny"]),
 }
 
 
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
+MAX_ROWS = 12  # a summary shows the figures that matter; the JSON beside it has everything
 
 
-def _render(doc: dict) -> str:
-    """A Markdown table from a result file: its ``table``, else its list of row dicts, else its scalars."""
+def _render(name: str, doc: dict) -> str:
+    """One benchmark's section of summary.md: what ran where, its table (at most MAX_ROWS rows), the JSON link."""
+    link = f"[`{name}.json`]({name}.json)"
+    m = doc.get("machine") or {}
+    cpu = m.get("cpu") or (doc.get("cpu") or {}).get("model", "?")
+    where = f"{cpu}, {m.get('isa', '?')}" + (f", load {m['load_avg_1_5_15'][0]:.1f}" if m.get("load_avg_1_5_15") else "")
+    head = f"`{doc.get('command', 'python -m benchmarks.' + name)}` on {where}. All data: {link}.\n\n"
     t = doc.get("table")
-    if isinstance(t, dict) and "headers" in t:
-        return markdown(t["headers"], t["rows"])
-    for key in ("rows", "latency", "results"):
-        rows = doc.get(key)
-        if isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
-            head = [k for k, v in rows[0].items() if isinstance(v, (int, float, str, bool)) or v is None]
-            return markdown(head, [[_fmt(r.get(k)) for k in head] for r in rows])
-    flat: list[tuple[str, str]] = []
-
-    def walk(d: dict, pre: str, depth: int) -> None:
-        for k, v in d.items():
-            if k in ("name", "command", "machine", "cpu", "camera"):
-                continue
-            if isinstance(v, dict) and depth < 3:
-                walk(v, f"{pre}{k}.", depth + 1)
-            elif isinstance(v, (int, float, str, bool)):
-                flat.append((pre + k, _fmt(v)))
-
-    walk(doc, "", 0)
-    return markdown(["field", "value"], flat)
+    if not (isinstance(t, dict) and "headers" in t):
+        dicts = next((doc[k] for k in ("rows", "latency", "results") if isinstance(doc.get(k), list)), None)
+        if not (isinstance(dicts, list) and dicts and all(isinstance(r, dict) for r in dicts)):
+            return head + "(this result has no summary table)\n"
+        cols = [k for k, v in dicts[0].items() if isinstance(v, (int, float, str, bool)) or v is None]
+        t = {"headers": cols, "rows": [[f"{r.get(k):.4g}" if isinstance(r.get(k), float) else r.get(k)
+                                        for k in cols] for r in dicts]}
+    rows = t["rows"]
+    more = len(rows) - MAX_ROWS
+    return head + markdown(t["headers"], rows[:MAX_ROWS]) + (f"\n{more} more rows in {link}.\n" if more > 0 else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,8 +84,11 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         rc = 0 if a.collect_only else subprocess.call(cmd)
         status[n] = {"rc": rc, "seconds": round(time.perf_counter() - t0, 1), "command": " ".join(["python"] + cmd[1:])}
-    parts = [f"# dex-edge benchmarks\n\nMachine: {machine()['cpu']}, {machine()['logical_cores']} logical cores, "
-             f"flags {', '.join(machine()['flags'])}. Command: `python -m benchmarks{' --full' if a.full else ''}`.\n"]
+    mach = machine()
+    parts = [f"# dex-edge benchmarks\n\nOne short table per benchmark: the figures that matter, with a link to the "
+             f"JSON that holds every sample. Regenerate with `python -m benchmarks{' --full' if a.full else ''}` "
+             f"(`--collect-only` rebuilds this page from the JSON files).\n\nThis page was written on: {mach['cpu']}, "
+             f"{mach['logical_cores']} logical cores, ISA {mach['isa']}.\n"]
     collected = {}
     for n in names:
         for rj in SUITE[n][3]:
@@ -98,15 +96,16 @@ def main(argv: list[str] | None = None) -> int:
             if p.is_file() and status[n]["rc"] == 0:
                 doc = json.loads(p.read_text())
                 collected[rj] = doc
-                took = "" if a.collect_only else f" ({status[n]['seconds']} s)"
-                parts.append(f"\n## {rj}\n\n`{status[n]['command']}`{took}\n\n" + _render(doc))
+                took = "" if a.collect_only else f"Took {status[n]['seconds']} s. "
+                parts.append(f"\n## {rj}\n\n{took}" + _render(rj, doc))
             else:
                 parts.append(f"\n## {rj}\n\nFAILED or missing (exit {status[n]['rc']})\n")
     from dex_edge.calib.atomic import write_text_atomic
 
     write_text_atomic(RESULTS / "summary.md", "".join(parts))
-    write_text_atomic(RESULTS / "summary.json", json.dumps({"machine": machine(), "status": status,
-                                                            "results": collected}, indent=2, default=str))
+    from dex_edge.calib.cliutil import dumps
+
+    write_text_atomic(RESULTS / "summary.json", dumps({"machine": mach, "status": status, "results": collected}))
     print(f"\nwritten {RESULTS / 'summary.md'}")
     return 0 if all(s["rc"] == 0 for s in status.values()) else 1
 

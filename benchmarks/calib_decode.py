@@ -7,7 +7,7 @@ Cases (median and p99 over ``--reps`` calls, after warm-up):
 * ``probe.decode``: the contraction k = Σ_l W_L[l] ā(l) α(l) for (L, M) = (3, 4) (test bundle), (6, 12) (tiny
   demo), (12, 12) (ViT-S/B), (24, 12) (ViT-L, UniDepthV2-L) and (24, 24) (LSeg-like M);
 * ``decode_camera``: decode + intrinsics policy (bundle convention / centre / user) + the KB camera object;
-* ``maybe_decode``: the Session hook (decode + camera + ``Session.set_camera``) on a real Session over a factory
+* the Session's first-frame decode (``CameraDecoder.decode`` + ``Session.set_camera``) on a real Session over a factory
   bundle, measured on fresh Sessions (first frame each);
 * ``pending`` check: what every later frame pays (one boolean test);
 * for reference, the one-time LUT build for the decoded camera (the same cost as for any camera given by the
@@ -34,7 +34,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from dex_edge.calib.probe import IntrinsicsPolicy, Probe  # noqa: E402
-from dex_edge.runtime.calibration import Calibrator, decode_camera  # noqa: E402
+from dex_edge.runtime.decoder import CameraDecoder  # noqa: E402
 
 GOAL_MS = 5.0
 SHAPES = [(3, 4), (6, 12), (12, 12), (24, 12), (24, 24)]
@@ -85,8 +85,9 @@ def main(argv: list[str] | None = None) -> int:
         p, a = _probe(L, M), _aff(L, M)
         rows.append({"case": "probe.decode", "L": L, "M": M, **_stats(lambda: p.decode(a), args.reps)})
         for name, pol in policies.items():
-            rows.append({"case": f"decode_camera[{name}]", "L": L, "M": M,
-                         **_stats(lambda: decode_camera(p, a, w, h, pol), max(200, args.reps // 4))})
+            dec = CameraDecoder(p, pol)
+            rows.append({"case": f"CameraDecoder.decode[{name}]", "L": L, "M": M,
+                         **_stats(lambda: dec.decode(a, w, h), max(200, args.reps // 4))})
 
     # Session hook on a real Session
     from dex_edge.runtime.session import Session
@@ -109,10 +110,11 @@ def main(argv: list[str] | None = None) -> int:
     pend = None
     for i in range(args.sessions):
         si = Session(bundle, backend="onnxruntime")
-        cal = Calibrator(probe, policies["bundle-convention"])
+        dec = CameraDecoder(probe, policies["bundle-convention"])
         c0 = time.thread_time()
         t0 = time.perf_counter()
-        cal.maybe_decode(si, aff, w, h)
+        st = dec.decode(aff, w, h)  # what the Session's first frame does: decode, then set the camera
+        si.set_camera(st.camera, w, h, source="decoded")
         hook.append((time.perf_counter() - t0) * 1e3)
         hook_cpu.append((time.thread_time() - c0) * 1e3)
         assert si.camera_source == "decoded"
@@ -120,12 +122,12 @@ def main(argv: list[str] | None = None) -> int:
         si._luts.get(w, h)  # the one-time LUT build the first frame triggers (same for any camera)
         lut.append((time.perf_counter() - t0) * 1e3)
         if pend is None:
-            pend = _stats(lambda: cal.pending(si), args.reps)
-    rows.append({"case": "Session maybe_decode (decode+camera+set_camera)", "L": L, "M": M,
+            pend = _stats(lambda: si._decode_due(), args.reps)  # the per-frame check once a camera is set
+    rows.append({"case": "Session first-frame decode (decode+camera+set_camera)", "L": L, "M": M,
                  "median_ms": float(np.median(hook)), "p99_ms": float(np.percentile(hook, 99)),
                  "max_ms": float(np.max(hook)), "cpu_median_ms": float(np.median(hook_cpu)),
                  "cpu_p99_ms": float(np.percentile(hook_cpu, 99)), "reps": len(hook)})
-    rows.append({"case": "later frames: pending() check", "L": L, "M": M, **pend})
+    rows.append({"case": "later frames: decode-due check", "L": L, "M": M, **pend})
     ref = {"lut_build_ms_median": float(np.median(lut)), "lut_size": [w, h],
            "bundle_infer_ms_median": float(np.median(infer)), "bundle": bundle}
     if tmp is not None:

@@ -5,7 +5,6 @@ Every benchmark writes ``benchmarks/results/<name>.json`` with ``{"name", "machi
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
@@ -20,8 +19,26 @@ def machine() -> dict[str, Any]:
     from dex_edge.runtime.profiling import cpu_info
 
     c = cpu_info()
-    return {"cpu": c.model, "logical_cores": c.logical_cores, "flags": list(c.flags), "python": platform.python_version(),
-            "platform": platform.platform(), "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:  # pragma: no cover - not on Linux/macOS
+        load = None
+    return {"cpu": c.model, "isa": c.isa(), "logical_cores": c.logical_cores, "flags": list(c.flags),
+            "load_avg_1_5_15": load, "python": platform.python_version(), "platform": platform.platform(),
+            "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def runnable_precisions(requested: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """Split ``requested`` into the precisions this CPU runs natively and table rows for the others
+    ("bf16", "not on this CPU: ..."), so every benchmark runs on every CPU and says what it could not measure."""
+    from dex_edge.runtime.profiling import cpu_info
+
+    support = cpu_info().precision_support()
+    ok, skipped = [], []
+    for p in requested:
+        native, why = support.get(p, (False, f"unknown precision {p!r}"))
+        (ok.append(p) if native else skipped.append([p, f"not measured on this CPU: {why}"]))
+    return ok, skipped
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -44,7 +61,9 @@ def write_result(name: str, headers: Sequence[str], rows: Sequence[Sequence[Any]
            "table": {"headers": list(headers), "rows": [list(r) for r in rows]}}
     doc.update(extra or {})
     path = Path(out) if out else RESULTS / f"{name}.json"
-    write_text_atomic(path, json.dumps(doc, indent=2, default=str))
+    from dex_edge.calib.cliutil import dumps
+
+    write_text_atomic(path, dumps(doc))
     if not quiet:
         print(table(headers, rows))
         print(f"\nwritten {path}")
@@ -86,7 +105,7 @@ def unidepthv2_random_weights(path: Path, variant: str = "vits14") -> Path:
     """UniDepthV2 weights filled by the fixture rule, saved as model.safetensors in ``path``."""
     from safetensors.torch import save_file
 
-    from dex_edge.export.backbones.unidepthv2 import fill_fixture_weights
+    from dex_edge.export.backbones.weights import fill_fixture_weights
     from dex_edge.export.backbones.unidepthv2_net import UniDepthV2Net
 
     net = fill_fixture_weights(UniDepthV2Net(variant))

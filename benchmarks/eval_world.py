@@ -33,7 +33,7 @@ Calibration decoding (paper Table 6): held-out rooms rendered natively through K
 shipped probe from the affinities (torch and bundle); MSE, MAE, MAPE per coefficient, beside two references on
 the same k: predicting the mean k, and an oracle that sees the exact projection curve (:func:`decode_bounds`; it
 bounds what any decoder can reach, since an image shows k only through that curve). Also the decode on the
-ScanNet++ camera's renders. Held-out views use the demo world's pose prior (:data:`calib.render.DEMO_POSE`).
+ScanNet++ camera's renders. Held-out views use the demo world's pose prior (:data:`dex_edge.synth.DEMO_POSE`).
 
 Writes ``benchmarks/results/eval_world.json`` and ``.md``, figures ``benchmarks/results/world/*.png`` and point
 clouds ``benchmarks/results/world/ply/*.ply``.
@@ -87,7 +87,7 @@ def kitti360_mei():
 # ----------------------------------------------------------------------------------------------- rendering
 def render_set(camera, n: int, seed: int, cameras_per_view=None):
     """n held-out views (scene ``Scene.random(scene_seed(seed, i))``) through ``camera`` (or cameras_per_view[i])."""
-    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
 
     out = []
     for i in range(n):
@@ -162,7 +162,7 @@ class Undistorter:
             f = 5.0
             pin = None
             for f in np.geomspace(5.0, 400.0, 120):
-                pin = Pinhole(f, f, (w - 1) / 2.0, (h - 1) / 2.0)
+                pin = Pinhole.centred(w, h, f)
                 if FisheyeWarp(pin, (w, h), camera, (w, h)).perspective_valid.all():
                     break
             self.pinhole = pin
@@ -376,9 +376,9 @@ def warped_set_scores(tm: "TorchModels", n: int, seed: int = WARP_SCENE_SEED, fo
     warped to KB fisheyes with k from ``sample_kb(seed)`` and the full-fill focal rule; the ground-truth range is
     warped with them (nearest). Scores the teacher on the perspective originals (its range from z), and E = 0 /
     DEX on the warps, against the warped ground truth (RMSE, mean |log| error), averaged over views."""
-    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
-    from dex_edge.calib.warp import FisheyeWarp, kb_camera_for_perspective, range_from_z, sample_kb
-    from dex_edge.train.teacher import pinhole_for_fov
+    from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.calib.cameras import Pinhole
+    from dex_edge.calib.warp import FisheyeConvention, range_from_z, sample_kb, synthetic_fisheye
 
     ks = sample_kb(seed, n).k
     rows: dict[str, list] = {"teacher_perspective": [], "base_as_range": [], "dex": []}
@@ -390,13 +390,13 @@ def warped_set_scores(tm: "TorchModels", n: int, seed: int = WARP_SCENE_SEED, fo
     for i in range(n):
         scene = Scene.random(scene_seed(seed, i))
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
-        pin = pinhole_for_fov(SIZE[0], SIZE[1], fov_deg)
+        pin = Pinhole.from_fov(SIZE[0], SIZE[1], fov_deg)
         r = render(scene, pin, SIZE[0], SIZE[1], pose)
         ok = r.valid & np.isfinite(r.depth_z) & (r.depth_z > 0)
         Rg = range_from_z(np.where(ok, r.depth_z, 0.0), pin)
-        w = FisheyeWarp(pin, SIZE, kb_camera_for_perspective(pin, SIZE, ks[i], SIZE), SIZE)
-        img_f, vf = w.to_fisheye(r.rgb)
-        img_f = np.clip(img_f, 0, 255).astype(np.uint8)
+        sf = synthetic_fisheye(r.rgb, ks[i], SIZE, FisheyeConvention.fill(), pinhole=pin)
+        w, vf = sf.warp, sf.valid
+        img_f = np.clip(sf.image, 0, 255).astype(np.uint8)
         Rf, _ = w.to_fisheye(Rg, interpolation="nearest")
         okf, _ = w.to_fisheye(ok.astype(np.float32), interpolation="nearest")
         vmask = vf.astype(bool) & (okf > 0.5)
@@ -456,12 +456,13 @@ def main(argv: list[str] | None = None) -> int:
         bdir = work / "bundle"
         export_demo_bundle(bdir, quiet=True, formats=("onnx", "openvino"), with_base=True)
         if probe is not None:   # dex-export writes the demo's probe into the bundle; the bundle decodes use it
-            from dex_edge.runtime.calibration import bundle_probe, write_probe_to_bundle
+            from dex_edge.runtime.bundle import Bundle
+            from dex_edge.runtime.probe_fit import write_probe_to_bundle
 
-            bundle_pr = bundle_probe(bdir)
+            bundle_pr = Bundle.open(bdir).probe()
             if bundle_pr is None:
                 write_probe_to_bundle(bdir, probe, {"source": "export/assets/demo_probe.npz"})
-                bundle_pr = bundle_probe(bdir)
+                bundle_pr = Bundle.open(bdir).probe()
             np.testing.assert_allclose(bundle_pr.alpha, probe.alpha, rtol=1e-6, atol=1e-9)
             doc["bundle_probe"] = "the bundle's probe.npz (written by dex-export from the demo assets)"
         bundles = {b: BundleModels(bdir, b) for b in ("onnxruntime", "openvino")}
@@ -510,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
     # calibration decoding (Table 6): native KB renders with sampled k
     if probe is not None:
         from dex_edge.calib.warp import sample_kb
-        from dex_edge.runtime.calibration import fisheye_camera_for
+        from dex_edge.runtime.probe_fit import fisheye_camera_for
 
         t0 = time.perf_counter()
         kb = sample_kb(777, a.decode_views)
@@ -518,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
         dviews = render_set(None, a.decode_views, DECODE_SCENE_SEED, cameras_per_view=cams_k)
         affs = np.stack([tm.run(v["rgb"], "dex")["affinity"] for v in dviews])
         doc["decode"] = {"torch": decode_table(probe, affs, kb.k), "k_seed": 777, "n": a.decode_views,
-                         "intrinsics": "runtime.calibration.fisheye_camera_for (edge-θ 45°, centred)",
+                         "intrinsics": "runtime.probe_fit.fisheye_camera_for (edge-θ 45°, centred)",
                          "bounds": decode_bounds(kb.k), "probe_skill": None if probe.skill is None
                          else probe.skill.to_dict()}
         for bname, bm in bundles.items():

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import random_extenders, small_depthanything_like, write_result
+from benchmarks.common import random_extenders, runnable_precisions, small_depthanything_like, write_result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         adapter = create_backbone(family, variant=variant, weights=weights)
         ck = random_extenders(adapter, td / "ext.safetensors")
         stack = load_extenders(ck).stack.eval()
-        precs = ("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8")
+        precs, skipped = runnable_precisions(("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8"))
         t0 = time.perf_counter()
         export_bundle(ExportOptions(out=td / "b", backbone=family, variant=variant, weights=weights, ckpt=str(ck),
                                     size=size, precisions=precs, calib_samples=16, quiet=True, threads=a.threads))
@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             agree = [compare_arrays("range", r, engines[n](im)["range"]) for r, im in zip(refs, imgs)]
             rows.append([n, f"{st.p50:.1f}", f"{st.p90:.1f}", f"{base / st.p50:.2f}x",
                          f"{max(p.max_rel for p in agree):.1e}", f"{min(p.delta1 or 0 for p in agree):.4f}"])
+        rows += [[f"{b} {prec}", "-", "-", "-", "-", why] for prec, why in skipped for b in ("openvino",)]
         ctx.__exit__(None, None, None)
         del xt
     write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch", "max-rel vs torch",

@@ -4,8 +4,8 @@
 
 Stages (each reuses what an earlier run left in ``--work``):
 
-1. ``render``    perspective renders of procedural rooms (:mod:`calib.render`, pose prior
-                 :data:`calib.render.DEMO_POSE`, horizontal FOV 80–100°) at the demo size to an ``.npz`` cache;
+1. ``render``    perspective renders of procedural rooms (:mod:`dex_edge.synth`, pose prior
+                 :data:`dex_edge.synth.DEMO_POSE`, horizontal FOV 80–100°) at the demo size to an ``.npz`` cache;
 2. ``teacher``   the ``tiny`` ViT trained supervised on them (:mod:`train.teacher`)
                  -> ``export/assets/demo_teacher.safetensors``;
 3. ``images``    PNG folders of further perspective renders (other scenes): Extender training images
@@ -16,7 +16,7 @@ Stages (each reuses what an earlier run left in ``--work``):
                  shipped teacher -> ``export/assets/demo_extenders.safetensors``, then its loss with and without
                  the Extenders on 64 held-out renders;
 5. ``probe``     a DEX bundle of the demo exported with ``dex-export``'s API, the calibration probe fitted with
-                 ``runtime.calibration.collect_samples`` + ``calib.probe.fit_probe`` on synthetic KB warps of
+                 ``runtime.probe_fit.collect_samples`` + ``fit_bundle_probe`` on synthetic KB warps of
                  the probe images (80 % fit, 20 % held out: its skill against predicting the mean k), stored beside
                  the Extenders (``probe.W_D`` / ``probe.W_L``, skill in the metadata) and as
                  ``export/assets/demo_probe.npz`` (the bundle's ``probe.npz`` format).
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -51,20 +50,17 @@ SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000
 def _png_chunk(args: tuple) -> int:
     import cv2
 
-    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
-    from dex_edge.train.teacher import pinhole_for_fov
+    from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.calib.cameras import Pinhole
 
     folder, seed, start, stop, w, h, fov_kind, fov = args
     for i in range(start, stop):
         scene = Scene.random(scene_seed(seed, i))
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
         if fov_kind == "h":
-            cam = pinhole_for_fov(w, h, fov)
+            cam = Pinhole.from_fov(w, h, fov)
         else:                                  # half-FOV `fov` on the shorter side
-            from dex_edge.calib.cameras import Pinhole
-
-            f = 0.5 * min(w, h) / math.tan(math.radians(fov))
-            cam = Pinhole(f, f, (w - 1) / 2.0, (h - 1) / 2.0)
+            cam = Pinhole.from_fov(w, h, 2.0 * fov, side="shorter")
         r = render(scene, cam, w, h, pose)
         p = Path(folder) / f"{i:05d}.png"
         tmp = p.with_suffix(".tmp.png")
@@ -97,7 +93,7 @@ def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
 
 
 def stage_render(work: Path, a) -> dict:
-    from dex_edge.calib.render import DEMO_POSE
+    from dex_edge.synth import DEMO_POSE
     from dex_edge.train.teacher import render_dataset
 
     trp, vap = _teacher_paths(work, a)
@@ -185,26 +181,22 @@ def stage_probe(work: Path, a) -> dict:
     import torch
     from tqdm import tqdm
 
-    from dex_edge.calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, save_probe
+    from dex_edge.calib.probe import format_tables, save_probe
     from dex_edge.export.checkpoint import load_extenders, save_extenders
-    from dex_edge.runtime import Session
-    from dex_edge.runtime.calibration import collect_samples, list_images, read_extenders
+    from dex_edge.runtime import Bundle, Session
+    from dex_edge.runtime.images import list_images
+    from dex_edge.runtime.probe_fit import collect_samples, fit_bundle_probe, read_bundle_extenders
 
     bundle = work / "bundle_probe"
     export_demo_bundle(bundle, quiet=True)
-    s = Session(bundle, backend="onnxruntime", threads=1)
+    s = Session(bundle, backend="onnxruntime", threads=1, auto_decode=False)
     imgs = list_images(work / "probe_images")
     samples = collect_samples(s, imgs, a.n_probe, seed=a.probe_seed,
                               progress=None if a.quiet else (lambda it: tqdm(it, desc="probe samples")))
-    ext = read_extenders(bundle, ckpt=EXTENDERS)
-    n = len(samples.k)
-    n_tr = int(round(n * 0.8))
-    res = fit_probe(samples.affinities[:n_tr], ext.E, samples.k[:n_tr], ridge=a.ridge, layers=ext.layers)
-    k_tr = np.stack([res.probe.decode(x) for x in samples.affinities[:n_tr]])
-    k_ho = np.stack([res.probe.decode(x) for x in samples.affinities[n_tr:]])
-    m_tr = probe_metrics(k_tr, samples.k[:n_tr])
-    m_ho = probe_metrics(k_ho, samples.k[n_tr:])
-    skill = probe_skill(res.probe, samples.affinities[n_tr:], samples.k[n_tr:], samples.k[:n_tr].mean(0))
+    ext = read_bundle_extenders(Bundle.open(bundle), ckpt=EXTENDERS)
+    fit = fit_bundle_probe(samples, ext, heldout=0.2, seed=a.probe_seed, ridge=a.ridge)
+    res, skill, m_tr, m_ho = fit, fit.skill, fit.train_metrics, fit.heldout_metrics
+    n, n_tr = len(samples.k), len(fit.train)
     if not a.quiet:
         print(format_tables({"train": m_tr, "held-out": m_ho}))
         print(skill.summary())
@@ -213,7 +205,7 @@ def stage_probe(work: Path, a) -> dict:
     meta.training = dict(meta.training or {})
     meta.training["probe"] = {"samples": n, "train": n_tr, "seed": a.probe_seed, "ridge": a.ridge,
                               "convention": samples.convention, "skill": skill.to_dict()}
-    W_D = torch.from_numpy(np.asarray(res.W_D[: ext.dims[0]], np.float32))
+    W_D = torch.from_numpy(np.asarray(res.W_D, np.float32))  # (D_max, 4): the format's rule
     W_L = torch.from_numpy(np.asarray(res.W_L, np.float32))
     save_extenders(EXTENDERS, ck.stack, meta, probe={"W_D": W_D, "W_L": W_L})
     save_probe(PROBE_NPZ, res.probe.with_skill(skill))
@@ -221,7 +213,7 @@ def stage_probe(work: Path, a) -> dict:
 
     return {"samples": n, "train": n_tr, "train_metrics": asdict(m_tr), "heldout_metrics": asdict(m_ho),
             "skill": skill.to_dict(),
-            "convention": samples.convention, "iterations": res.iterations}
+            "convention": samples.convention, "iterations": fit.info["iterations"]}
 
 
 STAGES = {"render": stage_render, "teacher": stage_teacher, "images": stage_images, "extenders": stage_extenders,

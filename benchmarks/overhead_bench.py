@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.common import random_extenders, small_depthanything_like, write_result
+from benchmarks.common import random_extenders, runnable_precisions, small_depthanything_like, write_result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,12 +32,12 @@ def main(argv: list[str] | None = None) -> int:
             fam, var, w, size = "depthanything", "v2-small", str(small_depthanything_like(td / "w")), (518, 518)
         ad = create_backbone(fam, variant=var, weights=w)
         ck = random_extenders(ad, td / "ext.safetensors")
-        precs = tuple(a.precision.split(","))
+        precs, skipped = runnable_precisions(a.precision.split(","))
         export_bundle(ExportOptions(out=td / "b", backbone=fam, variant=var, weights=w, ckpt=str(ck), size=size,
                                     precisions=precs, with_base=True, quiet=True))
         rep = profile_bundle(td / "b", precisions=list(precs), runs=a.runs, warmup=5, threads=a.threads)
     print(rep)
-    rows = [r for r in rep.paper_rows()]
+    rows = [r for r in rep.paper_rows()] + [[f"openvino {p}", "-", "-", "-", why] for p, why in skipped]
     write_result(f"overhead_{a.model}", rep.PAPER_HEAD, rows,
                  {"report": rep.to_dict(with_samples=False), "detail_table": {"headers": rep.HEAD, "rows": rep.rows()}},
                  out=a.out)

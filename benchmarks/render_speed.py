@@ -1,4 +1,4 @@
-"""Renderer throughput (issue 10): views per second of ``calib.render`` at 256×256, one process.
+"""Renderer throughput (issue 10): views per second of ``dex_edge.synth`` at 256×256, one process.
 
     python benchmarks/render_speed.py                 # pinhole, KB fisheye, MEI; 1 and 4 views per scene
     python benchmarks/render_speed.py --n 200 --size 256 --views-per-scene 1
@@ -28,7 +28,7 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 
 from dex_edge.calib.cameras import MEI, KannalaBrandt, Pinhole  # noqa: E402
-from dex_edge.calib.render import render_views, warm_texture_bank  # noqa: E402
+from dex_edge.synth import render_views, warm_texture_bank  # noqa: E402
 
 GOAL_VIEWS_PER_S = 20.0
 
@@ -60,7 +60,7 @@ def write_samples(folder: Path, cams: dict[str, Any], size: int, seed: int) -> l
     """One scene and pose through every camera: RGB and a range map (0-8 m -> white-black) as PNGs."""
     import cv2
 
-    from dex_edge.calib.render import Scene, random_pose, render
+    from dex_edge.synth import Scene, random_pose, render
 
     folder.mkdir(parents=True, exist_ok=True)
     scene = Scene.random(seed)

@@ -291,10 +291,12 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(rows, ["backend", "measure", "value", "goal", ""]))
     for n in notes:
         print(f"note: {n}")
+    res["table"] = {"headers": ["backend", "measure", "value", "goal", ""], "rows": rows}
     a.json.parent.mkdir(parents=True, exist_ok=True)
     from dex_edge.calib.atomic import write_text_atomic
+    from dex_edge.calib.cliutil import dumps
 
-    write_text_atomic(a.json, json.dumps(res, indent=2) + "\n")
+    write_text_atomic(a.json, dumps(res) + "\n")
     if not a.quiet:
         print(f"wrote {a.json}", file=sys.stderr)
     if tmp is not None:

@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
-    from dex_edge.export.backbones.unidepthv2 import build_unidepthv2, fill_fixture_weights
+    from dex_edge.export.backbones.unidepthv2 import build_unidepthv2
+    from dex_edge.export.backbones.weights import fill_fixture_weights
 
     def progress(it):
         return it if a.quiet else tqdm(it, leave=False)

@@ -23,6 +23,7 @@ _LAZY = {
     "WoodScapePoly": "dex_edge.calib.cameras",
     "camera_from_dict": "dex_edge.calib.cameras",
     "kb_theta_star": "dex_edge.calib.cameras",
+    "kb_theta_d": "dex_edge.calib.cameras",
     "CAMERA_MODELS": "dex_edge.calib.cameras",
     # calib.lut
     "Lut": "dex_edge.calib.lut",
@@ -40,6 +41,8 @@ _LAZY = {
     "fisheye_focal_for_fov": "dex_edge.calib.warp",
     "kb_camera_for_perspective": "dex_edge.calib.warp",
     "range_from_z": "dex_edge.calib.warp",
+    "FisheyeConvention": "dex_edge.calib.warp",
+    "synthetic_fisheye": "dex_edge.calib.warp",
     # calib.io
     "read_camera": "dex_edge.calib.io",
     "write_camera_json": "dex_edge.calib.io",

@@ -3,44 +3,28 @@
     dex-camera lut CAMERA_FILE [--name cam0] [--json] [--out lut.npz] [--quiet]
 
 prints the LUT summary of the camera (model, size, valid fraction, θ range, θ*, image circle, build time)
-and optionally writes the LUT as ``.npz`` (``calib.lut`` format). Exit 0 on success, 2 on a user error
-(``error: ...`` on stderr).
+and optionally writes the LUT as ``.npz`` (``calib.lut`` format). Exit codes and ``--json`` follow
+:mod:`dex_edge.calib.cliutil` (0 ok, 2 bad input with ``error: ...`` on stderr).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from dex_edge.calib.errors import CalibrationFileError, DexError
+from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_USAGE, CliParser, check_writable_file, dumps, run_cli
 
 
 def _read(path: str, name: str | None) -> tuple[Any, int, int, str]:
-    """(camera, width, height, format) via calib.io.read_camera, or our camera.json read directly."""
-    try:
-        from dex_edge.calib.io import read_camera  # noqa: PLC0415
-    except ImportError:  # pragma: no cover - calib.io is part of the package; this is the bootstrap path
-        read_camera = None
-    if read_camera is not None:
-        cf = read_camera(path, name=name)
-        return cf.camera, int(cf.width), int(cf.height), str(getattr(cf, "format", "") or "")
-    from dex_edge.calib.cameras import camera_from_dict  # noqa: PLC0415
+    """(camera, width, height, format) via :func:`dex_edge.calib.io.read_camera` (any supported format)."""
+    from dex_edge.calib.io import read_camera
 
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CalibrationFileError(f"{p}: cannot read camera.json ({e})") from None
-    for key in ("width", "height", "camera"):
-        if key not in doc:
-            raise CalibrationFileError(f"{p}: missing field '{key}'")
-    return camera_from_dict(doc["camera"]), int(doc["width"]), int(doc["height"]), "dex"
+    cf = read_camera(path, name=name)
+    return cf.camera, int(cf.width), int(cf.height), str(cf.format or "")
 
 
 def lut_summary(camera: Any, lut: Any, build_s: float) -> dict[str, Any]:
@@ -106,6 +90,8 @@ def _print_summary(s: dict[str, Any], source: str, out: str | None) -> None:
 def _cmd_lut(args: argparse.Namespace) -> int:
     from dex_edge.calib.lut import build_lut  # noqa: PLC0415
 
+    if args.out:
+        check_writable_file(args.out, "--out")  # before reading or building anything
     camera, w, h, _fmt = _read(args.camera_file, args.name)
     t0 = time.perf_counter()
     lut = build_lut(camera, w, h)
@@ -113,30 +99,27 @@ def _cmd_lut(args: argparse.Namespace) -> int:
     summary = lut_summary(camera, lut, dt)
     summary["source"] = str(args.camera_file)
     if args.out:
-        out = Path(args.out)
-        if not out.parent.exists():
-            raise DexError(f"--out {out}: folder {out.parent} does not exist")
-        lut.save(out)
-        summary["out"] = str(out)
+        lut.save(args.out)
+        summary["out"] = str(args.out)
     if args.json:
-        print(json.dumps(summary, indent=2, allow_nan=False))
+        print(dumps(summary))
     elif not args.quiet:
         _print_summary(summary, str(args.camera_file), args.out)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = CliParser(
         prog="dex-camera",
         description="Inspect a camera calibration file and the per-pixel lookup table (rays, cos θ, validity) "
-                    "dex-edge builds from it.")
+                    "dex-edge builds from it.", epilog=EXIT_CODES_HELP)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     lp = sub.add_parser(
         "lut", help="build the camera's LUT and print a summary",
         description="Read CAMERA_FILE (our camera.json, OpenCV / ROS / Kalibr YAML, KITTI-360 image_0x.yaml, "
                     "COLMAP cameras.txt, nerfstudio transforms.json, WoodScape JSON), build its LUT at the "
                     "file's native size and print: model, size, fraction of pixels with a ray, θ range, θ* (KB "
-                    "fold), image-circle radius.")
+                    "fold), image-circle radius.", epilog=EXIT_CODES_HELP)
     lp.add_argument("camera_file", metavar="CAMERA_FILE", help="calibration file")
     lp.add_argument("--name", default=None, help="camera to pick in multi-camera files (Kalibr cam0, COLMAP id)")
     lp.add_argument("--out", default=None, metavar="LUT_NPZ", help="also write the LUT to this .npz file")
@@ -151,12 +134,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
-        return 2
-    try:
-        return int(args.func(args))
-    except DexError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    return run_cli(lambda: int(args.func(args)), "dex-camera", json_mode=getattr(args, "json", False))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -16,6 +16,7 @@ import json
 import os
 import zipfile
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,27 @@ __all__ = [
 ]
 
 LUT_FORMAT_VERSION = 1
+#: no camera has a wider or taller image (a 150 MP medium-format sensor is 14204 wide)
+MAX_SIDE_PX = 65536
+#: bytes per pixel while building a LUT: the float64 unprojection (rays, norms, θ) and the float32 result
+_BUILD_BYTES_PER_PIXEL = 96
+
+
+def check_lut_size(width: int, height: int) -> None:
+    """Refuse a LUT that no camera needs or this machine cannot hold, before allocating it."""
+    if width > MAX_SIDE_PX or height > MAX_SIDE_PX:
+        raise LutError(f"build_lut: {width}x{height} is larger than any camera image (at most {MAX_SIDE_PX} pixels a "
+                       "side); check the calibration file's image size")
+    need = width * height * _BUILD_BYTES_PER_PIXEL
+    try:
+        import psutil
+
+        avail = int(psutil.virtual_memory().available)
+    except ImportError:  # pragma: no cover - psutil is a dependency
+        return
+    if need > avail:
+        raise LutError(f"build_lut: a {width}x{height} LUT needs about {need / 1e9:.1f} GB while it is built, but "
+                       f"only {avail / 1e9:.1f} GB is available")
 
 
 def camera_hash(camera: CameraModel, width: int, height: int) -> str:
@@ -86,6 +108,28 @@ class Lut:
         """(H,W) float32 angle from the optical axis (rad), NaN where no ray."""
         return np.arccos(np.clip(self.cos_theta, -1.0, 1.0))
 
+    # --- the forms post-processing multiplies with (computed once per LUT, on first use) ----------------------
+    @cached_property
+    def cos_z(self) -> np.ndarray:
+        """(H,W) float32: cos θ where z is defined (a ray with θ < 90°), NaN elsewhere, so ``z = R · cos_z``."""
+        with np.errstate(invalid="ignore"):
+            ok = self.valid & np.isfinite(self.cos_theta) & (self.cos_theta > 0)
+        return np.where(ok, self.cos_theta, np.float32(np.nan)).astype(np.float32)
+
+    @cached_property
+    def rays_planar(self) -> np.ndarray:
+        """(3,H,W) float32 C-contiguous unit rays, NaN where the pixel has no ray, so ``points[c] = R · rays[c]``.
+
+        Planar because one multiply per plane is about twice as fast as an (H,W,1)·(H,W,3) broadcast."""
+        ok = self.ray_valid
+        return np.ascontiguousarray(np.where(ok[None], self.rays.transpose(2, 0, 1), np.float32(np.nan)),
+                                    dtype=np.float32)
+
+    @cached_property
+    def ray_valid(self) -> np.ndarray:
+        """(H,W) bool: the pixel has a finite unit ray (``valid`` and finite rays)."""
+        return np.asarray(self.valid, dtype=bool) & np.isfinite(self.rays).all(axis=-1)
+
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the LUT as ``.npz`` atomically (temp file in the same folder, then ``os.replace``)."""
         p = Path(path)
@@ -125,6 +169,7 @@ def build_lut(camera: CameraModel, width: int, height: int) -> Lut:
         raise LutError(f"build_lut: width/height must be integers, got {width!r}, {height!r}") from None
     if w <= 0 or h <= 0 or w != width or h != height:
         raise LutError(f"build_lut: width/height must be positive integers, got {width!r}, {height!r}")
+    check_lut_size(w, h)
     rays, valid = camera.grid_rays(w, h)
     cos_theta = np.ascontiguousarray(rays[..., 2])
     return Lut(camera=camera, width=w, height=h, cos_theta=cos_theta, rays=rays, valid=valid,
@@ -186,23 +231,41 @@ def _check_map(values: Any, lut: Lut, name: str) -> np.ndarray:
 
 
 def depth_from_range(range_m: Any, lut: Lut) -> np.ndarray:
-    """Range R (..., H, W) → z-depth ``R cos θ``; NaN where θ ≥ 90° or the pixel has no ray."""
+    """Range R (..., H, W) → z-depth ``R cos θ``; NaN where θ ≥ 90° or the pixel has no ray.
+
+    >>> import numpy as np
+    >>> from dex_edge.calib.cameras import KannalaBrandt
+    >>> lut = build_lut(KannalaBrandt(40.0, 40.0, 31.5, 23.5, 0.0, 0.0, 0.0, 0.0), 64, 48)
+    >>> z = depth_from_range(np.full((48, 64), 2.0, np.float32), lut)
+    >>> z.shape, z.dtype, bool(np.all(z <= 2.0 + 1e-6))
+    ((48, 64), dtype('float32'), True)
+    """
     r = _check_map(range_m, lut, "range_m")
-    with np.errstate(invalid="ignore"):
-        cos = np.where(lut.cos_theta > 0, lut.cos_theta, np.nan).astype(r.dtype)
-    return r * cos
+    return np.multiply(r, lut.cos_z, dtype=np.result_type(r.dtype, np.float32))
 
 
 def range_from_depth(depth_m: Any, lut: Lut) -> np.ndarray:
     """z-depth (..., H, W) → range ``z / cos θ``; NaN where θ ≥ 90° or the pixel has no ray."""
     d = _check_map(depth_m, lut, "depth_m")
-    with np.errstate(invalid="ignore"):
-        cos = np.where(lut.cos_theta > 0, lut.cos_theta, np.nan).astype(d.dtype)
-    return d / cos
+    return np.divide(d, lut.cos_z, dtype=np.result_type(d.dtype, np.float32))
 
 
 def points_from_range(range_m: Any, lut: Lut) -> np.ndarray:
-    """Range R (..., H, W) → 3-D points ``R · ray`` (..., H, W, 3); defined past 90° wherever there is a ray,
-    NaN where the pixel has no ray."""
+    """Range R (..., H, W) → 3-D points ``R · ray`` (..., H, W, 3), camera frame (x right, y down, z forward).
+
+    Defined past 90° wherever there is a ray; NaN where the pixel has no ray. The result is a view of a planar
+    (3, ..., H, W) array (not C-contiguous: ``np.ascontiguousarray`` interleaves it).
+
+    >>> import numpy as np
+    >>> from dex_edge.calib.cameras import KannalaBrandt
+    >>> lut = build_lut(KannalaBrandt(40.0, 40.0, 31.5, 23.5, 0.0, 0.0, 0.0, 0.0), 64, 48)
+    >>> P = points_from_range(np.full((48, 64), 2.0, np.float32), lut)
+    >>> P.shape, bool(np.allclose(np.linalg.norm(P, axis=-1), 2.0))
+    ((48, 64, 3), True)
+    """
     r = _check_map(range_m, lut, "range_m")
-    return r[..., None] * lut.rays.astype(r.dtype, copy=False)
+    dt = np.result_type(r.dtype, np.float32)
+    pts = np.empty((3,) + r.shape, dtype=dt)
+    for c in range(3):
+        np.multiply(r, lut.rays_planar[c], out=pts[c])
+    return np.moveaxis(pts, 0, -1)

@@ -1,4 +1,5 @@
-"""Fisheye warps (perspective → fisheye ``T`` and back ``T⁻¹``), the paper's KB sampler, z → range.
+"""Fisheye warps (perspective → fisheye ``T`` and back ``T⁻¹``), the paper's KB sampler, the synthetic-fisheye
+sampler, z → range.
 
 ``FisheyeWarp(pinhole, (pw, ph), fisheye, (fw, fh))`` holds two remap tables, cached per camera pair:
 
@@ -10,6 +11,25 @@
 
 ``to_fisheye`` / ``to_perspective`` resample with ``cv2.remap`` (bilinear for images, nearest for depth and
 labels). Invalid output pixels are set to ``fill`` (0) and reported in the returned mask.
+
+The synthetic-fisheye sampler (:func:`synthetic_fisheye`) is the one definition of "k → KB camera → warp": a
+:class:`FisheyeConvention` says which KB camera k gives (its focal rule) and which pinhole a perspective image
+is assumed to have; ``dex-calib fit`` uses :data:`PROBE_FIT_CONVENTION` (the edge-θ rule), the export parity
+gate :data:`PARITY_CONVENTION` (the perspective field of view fills the image circle), ``dex-train``
+``FisheyeConvention.fill(margin=u)`` with the image's own pinhole.
+
+>>> import numpy as np
+>>> from dex_edge.calib.cameras import KannalaBrandt, Pinhole
+>>> from dex_edge.calib.warp import FisheyeWarp
+>>> pin = Pinhole.from_fov(64, 48, 90.0)
+>>> fish = KannalaBrandt(20.0, 20.0, 31.5, 23.5, -0.05, 0.0, 0.0, 0.0)
+>>> warp = FisheyeWarp(pin, (64, 48), fish, (64, 48))
+>>> warp.fisheye_map.shape, warp.perspective_map.shape
+((48, 64, 2), (48, 64, 2))
+>>> image = np.full((48, 64, 3), 200, np.uint8)
+>>> fisheye, valid = warp.to_fisheye(image)
+>>> fisheye.shape, fisheye.dtype, bool((fisheye[valid] == 200).all()), bool((fisheye[~valid] == 0).all())
+((48, 64, 3), dtype('uint8'), True, True)
 """
 from __future__ import annotations
 
@@ -17,13 +37,14 @@ import math
 from collections import OrderedDict
 from dataclasses import dataclass
 from threading import Lock
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
 
 from dex_edge.calib.cameras import CameraModel, KannalaBrandt, Pinhole, kb_theta_star
 from dex_edge.calib.errors import CameraModelError
+from dex_edge.calib.probe.intrinsics import DEFAULT_FOLD_MARGIN, DEFAULT_THETA_EDGE_DEG, IntrinsicsPolicy
 
 __all__ = [
     "FisheyeWarp",
@@ -33,7 +54,11 @@ __all__ = [
     "fisheye_focal_for_fov",
     "kb_camera_for_perspective",
     "range_from_z",
-    "clear_warp_cache",
+    "FisheyeConvention",
+    "PROBE_FIT_CONVENTION",
+    "PARITY_CONVENTION",
+    "SyntheticFisheye",
+    "synthetic_fisheye",
 ]
 
 #: The paper's sampling ranges for the KB coefficients (inclusive): k1, k2, k3 ∈ [-1.3, -0.005], k4 ∈ [-0.5, 0].
@@ -163,12 +188,6 @@ _CACHE_LOCK = Lock()
 _CACHE_SIZE = 16
 
 
-def clear_warp_cache() -> None:
-    """Drop the cached remap tables."""
-    with _CACHE_LOCK:
-        _CACHE.clear()
-
-
 def _remap_tables(src: CameraModel, src_size: tuple[int, int], dst: CameraModel,
                   dst_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """For every pixel of ``dst``: the ``src`` pixel its ray projects to ((h, w, 2) float32) and validity."""
@@ -283,3 +302,133 @@ class FisheyeWarp:
     def __repr__(self) -> str:
         return (f"FisheyeWarp({self.pinhole!r}, {self.persp_size}, {self.fisheye!r}, {self.fisheye_size}, "
                 f"valid_f={float(self.fisheye_valid.mean()):.3f})")
+
+
+# ------------------------------------------------------------------------------------ synthetic fisheyes
+@dataclass(frozen=True)
+class FisheyeConvention:
+    """How a synthetic Kannala-Brandt fisheye camera is made from coefficients k, and which pinhole a perspective
+    image is assumed to have when its camera is not given. Both principal points are the image centres
+    ``((w-1)/2, (h-1)/2)``, pixels are square.
+
+    ``kind="fill"``: the fisheye focal is :func:`fisheye_focal_for_fov`: the perspective field of view (up to the
+    fold θ*) fills ``margin`` × the fisheye image's inscribed circle. The assumed perspective camera has the full
+    field of view ``persp_fov_deg`` across ``persp_fov_side`` (``"horizontal"`` or ``"shorter"``).
+
+    ``kind="edge_theta"``: the fisheye focal is the edge-θ rule
+    (:func:`~dex_edge.calib.probe.intrinsics.edge_theta_focal`: ``f · θ_d(min(θ_edge, fold_margin · θ*)) =
+    min(w, h)/2``), the probe's decoding convention; the assumed perspective camera has the half field of view
+    ``theta_edge_deg`` on its shorter side.
+
+    Build one with :meth:`fill` or :meth:`edge_theta`.
+    """
+
+    kind: Literal["fill", "edge_theta"]
+    margin: float = 1.0
+    theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG
+    fold_margin: float = DEFAULT_FOLD_MARGIN
+    persp_fov_deg: float = 90.0
+    persp_fov_side: Literal["horizontal", "shorter"] = "horizontal"
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("fill", "edge_theta"):
+            raise CameraModelError(f"FisheyeConvention: kind must be 'fill' or 'edge_theta', got {self.kind!r}")
+        for name in ("margin", "theta_edge_deg", "fold_margin", "persp_fov_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise CameraModelError(f"FisheyeConvention: {name} must be a positive number, got {v!r}")
+
+    @classmethod
+    def fill(cls, margin: float = 1.0, persp_fov_deg: float = 90.0,
+             persp_fov_side: Literal["horizontal", "shorter"] = "horizontal") -> "FisheyeConvention":
+        """The perspective view fills ``margin`` × the image circle (``dex-train``, the export parity gate)."""
+        return cls("fill", margin=float(margin), persp_fov_deg=float(persp_fov_deg), persp_fov_side=persp_fov_side)
+
+    @classmethod
+    def edge_theta(cls, theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG,
+                   fold_margin: float = DEFAULT_FOLD_MARGIN) -> "FisheyeConvention":
+        """The probe's edge-θ rule (``dex-calib fit``): perspective half-FOV ``theta_edge_deg`` on the shorter
+        side, fisheye focal by :func:`~dex_edge.calib.probe.intrinsics.edge_theta_focal`."""
+        return cls("edge_theta", theta_edge_deg=float(theta_edge_deg), fold_margin=float(fold_margin),
+                   persp_fov_deg=2.0 * float(theta_edge_deg), persp_fov_side="shorter")
+
+    def pinhole(self, width: int, height: int) -> Pinhole:
+        """The assumed camera of a ``width`` × ``height`` perspective image (:meth:`Pinhole.from_fov`)."""
+        return Pinhole.from_fov(width, height, self.persp_fov_deg, self.persp_fov_side)
+
+    def camera(self, k: Any, fisheye_size: tuple[int, int], pinhole: Pinhole | None = None,
+               persp_size: tuple[int, int] | None = None) -> KannalaBrandt:
+        """The KB camera of coefficients ``k`` (4,) for a fisheye image of ``fisheye_size = (w, h)`` made from a
+        perspective image of ``persp_size`` seen by ``pinhole`` (``"fill"`` needs both; ``"edge_theta"`` neither)."""
+        fw, fh = _size(fisheye_size, "fisheye_size")
+        if self.kind == "fill":
+            if pinhole is None or persp_size is None:
+                raise CameraModelError("FisheyeConvention.camera: the 'fill' rule needs the perspective pinhole and "
+                                       "persp_size (its field of view sets the focal)")
+            return kb_camera_for_perspective(pinhole, persp_size, k, (fw, fh), margin=self.margin)
+        kk = np.asarray(k, dtype=np.float64).reshape(-1)
+        if kk.shape != (4,) or not np.all(np.isfinite(kk)):
+            raise CameraModelError(f"FisheyeConvention.camera: k must be 4 finite numbers, got {k!r}")
+        return IntrinsicsPolicy.center(self.theta_edge_deg, self.fold_margin).camera_for(kk, fw, fh)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe record; for ``"edge_theta"`` the manifest's ``probe.intrinsics`` convention."""
+        if self.kind == "edge_theta":
+            return {"rule": "edge_theta", "theta_edge_deg": self.theta_edge_deg, "fold_margin": self.fold_margin,
+                    "principal_point": "center", "square_pixels": True,
+                    "definition": "f * theta_d(min(theta_edge, fold_margin * theta_star)) = min(w, h) / 2"}
+        return {"rule": "fill", "margin": self.margin, "persp_fov_deg": self.persp_fov_deg,
+                "persp_fov_side": self.persp_fov_side, "principal_point": "center", "square_pixels": True,
+                "definition": "f * theta_d(min(theta_border(pinhole), theta_star)) = margin * min(w, h) / 2"}
+
+
+#: ``dex-calib fit``'s synthetic samples (the probe's decoding convention): the edge-θ rule at 45°, margin 0.95.
+PROBE_FIT_CONVENTION = FisheyeConvention.edge_theta()
+#: The export parity gate's inputs: photos assumed 90° horizontal FOV, filling the fisheye image circle.
+PARITY_CONVENTION = FisheyeConvention.fill(margin=1.0, persp_fov_deg=90.0)
+
+
+@dataclass(frozen=True)
+class SyntheticFisheye:
+    """A perspective image warped to a synthetic fisheye: ``image`` (fh, fw[, C]) of the input dtype (0 where not
+    ``valid``), ``valid`` (fh, fw), the fisheye ``camera``, the perspective ``pinhole`` and the ``warp`` between
+    them (its ``to_perspective`` maps fisheye outputs back: the paper's T⁻¹)."""
+
+    image: np.ndarray
+    valid: np.ndarray
+    camera: KannalaBrandt
+    pinhole: Pinhole
+    warp: FisheyeWarp
+
+
+def synthetic_fisheye(image: Any, k: Any, size: tuple[int, int], convention: FisheyeConvention,
+                      pinhole: Pinhole | None = None) -> SyntheticFisheye:
+    """Warp a perspective ``image`` (h, w[, C]) to the synthetic KB fisheye of coefficients ``k`` (4,) at
+    ``size = (fw, fh)``, by ``convention`` (:class:`FisheyeConvention`).
+
+    ``pinhole``: the image's camera; None assumes ``convention.pinhole(w, h)``. Bilinear resampling
+    (:meth:`FisheyeWarp.to_fisheye`); draw k with :func:`sample_kb`.
+
+    >>> import numpy as np
+    >>> from dex_edge.calib.warp import PARITY_CONVENTION, PROBE_FIT_CONVENTION, synthetic_fisheye
+    >>> image = np.full((48, 64, 3), 200, np.uint8)
+    >>> s = synthetic_fisheye(image, [-0.3, -0.1, -0.05, -0.01], (56, 56), PROBE_FIT_CONVENTION)
+    >>> s.image.shape, s.valid.shape, s.camera.cx, s.pinhole.cx
+    ((56, 56, 3), (56, 56), 27.5, 31.5)
+    >>> s = synthetic_fisheye(image, [-0.3, -0.1, -0.05, -0.01], (56, 56), PARITY_CONVENTION)
+    >>> bool(s.valid[28, 28]), bool((s.image[s.valid] == 200).all())
+    (True, True)
+    """
+    a = np.asarray(image)
+    if a.ndim not in (2, 3) or a.shape[0] < 1 or a.shape[1] < 1:
+        raise CameraModelError(f"synthetic_fisheye: image must be (h, w) or (h, w, C), got shape {a.shape}")
+    if not isinstance(convention, FisheyeConvention):
+        raise CameraModelError(f"synthetic_fisheye: convention must be a FisheyeConvention, got "
+                               f"{type(convention).__name__}")
+    ph, pw = a.shape[:2]
+    pin = convention.pinhole(pw, ph) if pinhole is None else pinhole
+    fisheye_size = _size(size, "size")
+    camera = convention.camera(k, fisheye_size, pin, (pw, ph))
+    warp = FisheyeWarp(pin, (pw, ph), camera, fisheye_size)
+    warped, valid = warp.to_fisheye(a)
+    return SyntheticFisheye(image=warped, valid=valid, camera=camera, pinhole=pin, warp=warp)

@@ -1,25 +1,15 @@
-"""The Extender checkpoint format: ``ext.pt`` and ``ext.safetensors`` (README, "Extender checkpoints").
+"""Extender checkpoints with torch: ``save_extenders`` / ``load_extenders`` (``ext.pt``, ``ext.safetensors``).
 
-Tensors (float32)::
-
-    extenders.{layer}.E    (M, D)      one triple per block index `layer` the Extender sits after
-    extenders.{layer}.W1   (d, D)
-    extenders.{layer}.W2   (d, D)
-    probe.W_D              (D, 4)      optional calibration probe (DESIGN.md, "Calibration decoding")
-    probe.W_L              (L,)        optional, one weight per layer in sorted layer order
-
-Metadata (:class:`ExtenderMeta`): ``format_version`` (1), ``backbone_family``, ``backbone_variant``, ``layers``,
-``num_extenders`` (M), ``rank`` (d), ``dims`` (layer -> D), ``layouts`` (layer -> "tokens"|"nchw"; an
-extension, omitted means "tokens" or whatever the backbone says), ``training`` (free-form JSON).
+The format itself (tensor names, metadata schema, validation, the probe rule) is defined once, torch-free, in
+:mod:`dex_edge.runtime.checkpoint_format`; this module converts between that format and torch modules.
 
 - ``.pt``: ``torch.save({"format_version": 1, "meta": {...}, "state_dict": {name: tensor}})``, read with
   ``torch.load(weights_only=True)``. A pickle that needs ``weights_only=False`` is refused.
-- ``.safetensors``: the tensors, with the metadata as JSON in the header key ``dex_extenders`` (and
-  ``format_version``).
+- ``.safetensors``: the tensors, with the metadata as JSON in the header (see the format module).
 - A bare state dict (a ``.pt`` dict of tensors, or a ``.safetensors`` without our header) with these names is
   accepted too: the metadata is inferred from the shapes.
 
-Writes are atomic (temp file in the same directory, then ``os.replace``).
+Writes are atomic (``dex_edge.calib.atomic``).
 """
 from __future__ import annotations
 
@@ -27,7 +17,7 @@ import json
 import os
 import pickle
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -36,73 +26,11 @@ import torch
 
 from dex_edge.export.errors import CheckpointError
 from dex_edge.export.extender import DistortionExtender, ExtenderStack
+from dex_edge.runtime import checkpoint_format as fmt
+from dex_edge.runtime.checkpoint_format import FORMAT_VERSION, ExtenderMeta, probe_alpha
 
-FORMAT_VERSION = 1
-_SAFETENSORS_KEY = "dex_extenders"
-_NAME = re.compile(r"^extenders\.(\d+)\.(E|W1|W2)$")
-_PROBE_NAMES = ("probe.W_D", "probe.W_L")
-
-
-@dataclass
-class ExtenderMeta:
-    """What a checkpoint says about its Extenders. ``dims``/``layouts`` are keyed by block index."""
-
-    format_version: int = FORMAT_VERSION
-    backbone_family: str = ""
-    backbone_variant: str = ""
-    layers: list[int] = field(default_factory=list)
-    num_extenders: int = 12
-    rank: int = 20
-    dims: dict[int, int] = field(default_factory=dict)
-    training: dict = field(default_factory=dict)
-    layouts: dict[int, str] = field(default_factory=dict)
-
-    @classmethod
-    def from_stack(cls, stack: ExtenderStack, backbone_family: str = "", backbone_variant: str = "",
-                   training: Mapping | None = None) -> "ExtenderMeta":
-        return cls(backbone_family=backbone_family, backbone_variant=backbone_variant, layers=stack.layers,
-                   num_extenders=stack.num_extenders, rank=int(stack.rank or 0), dims=stack.dims,
-                   training=dict(training or {}), layouts=stack.layouts)
-
-    @classmethod
-    def for_adapter(cls, adapter, stack: ExtenderStack, training: Mapping | None = None) -> "ExtenderMeta":
-        return cls.from_stack(stack, adapter.family, adapter.variant, training)
-
-    def to_dict(self) -> dict:
-        """JSON-safe (dict keys become strings)."""
-        d = asdict(self)
-        d["dims"] = {str(k): int(v) for k, v in self.dims.items()}
-        d["layouts"] = {str(k): str(v) for k, v in self.layouts.items()}
-        d["layers"] = [int(i) for i in self.layers]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping, where: str = "meta") -> "ExtenderMeta":
-        if not isinstance(d, Mapping):
-            raise CheckpointError(f"{where}: expected a JSON object, got {type(d).__name__}")
-        known = {f for f in cls.__dataclass_fields__}
-        extra = sorted(set(d) - known)
-        if extra:
-            raise CheckpointError(f"{where}: unknown field(s) {extra}; expected {sorted(known)}")
-        try:
-            fv = int(d.get("format_version", FORMAT_VERSION))
-            meta = cls(
-                format_version=fv,
-                backbone_family=str(d.get("backbone_family", "") or ""),
-                backbone_variant=str(d.get("backbone_variant", "") or ""),
-                layers=[int(i) for i in d.get("layers", [])],
-                num_extenders=int(d.get("num_extenders", 0)),
-                rank=int(d.get("rank", 0)),
-                dims={int(k): int(v) for k, v in dict(d.get("dims", {})).items()},
-                training=dict(d.get("training", {}) or {}),
-                layouts={int(k): str(v) for k, v in dict(d.get("layouts", {}) or {}).items()},
-            )
-        except (TypeError, ValueError) as e:
-            raise CheckpointError(f"{where}: malformed field ({e})") from e
-        bad = {k: v for k, v in meta.layouts.items() if v not in ("tokens", "nchw")}
-        if bad:
-            raise CheckpointError(f"{where}.layouts: {bad} — each must be 'tokens' or 'nchw'")
-        return meta
+__all__ = ["FORMAT_VERSION", "ExtenderMeta", "ExtenderProbe", "ExtenderCheckpoint", "save_extenders",
+           "load_extenders", "check_compatible"]
 
 
 @dataclass
@@ -113,9 +41,9 @@ class ExtenderProbe:
     W_L: torch.Tensor
 
     def alpha(self, stack: ExtenderStack) -> np.ndarray:
-        """(L, M, 4) ``α(l) = E(l) W_D`` in layer order (what ``probe.npz`` stores)."""
-        W = self.W_D.detach().double()
-        return np.stack([(stack[i].E.detach().double() @ W).numpy() for i in stack.layers])
+        """(L, M, 4) ``α(l) = E(l) W_D[:D_l]`` in layer order (what ``probe.npz`` stores; the format's rule)."""
+        return probe_alpha([stack[i].E.detach().double().numpy() for i in stack.layers],
+                           self.W_D.detach().double().numpy())
 
     def to_npz_arrays(self, stack: ExtenderStack) -> dict[str, np.ndarray]:
         """``alpha`` (L,M,4), ``W_L`` (L,), ``layers`` (L,): the bundle's probe.npz keys."""
@@ -156,8 +84,8 @@ def _tensors(stack: ExtenderStack, probe: ExtenderProbe | None) -> dict[str, tor
     if not all(isinstance(e, DistortionExtender) for _, e in stack.items()):
         raise CheckpointError("save_extenders: the stack is fused (export form); save the training-form stack "
                               "(it has W1 and W2)")
-    out = {f"extenders.{i}.{n}": getattr(e, n).detach().to("cpu", torch.float32).contiguous().clone()
-           for i, e in stack.items() for n in ("E", "W1", "W2")}
+    out = {fmt.extender_key(i, n): getattr(e, n).detach().to("cpu", torch.float32).contiguous().clone()
+           for i, e in stack.items() for n in fmt.EXTENDER_TENSORS}
     if probe is not None:
         out["probe.W_D"] = probe.W_D.detach().to("cpu", torch.float32).contiguous().clone()
         out["probe.W_L"] = probe.W_L.detach().to("cpu", torch.float32).contiguous().clone()
@@ -202,7 +130,7 @@ def save_extenders(path: str | os.PathLike, stack: ExtenderStack, meta: Extender
         _atomic_write(path, lambda tmp: torch.save(payload, tmp))
     else:
         from safetensors.torch import save_file
-        header = {_SAFETENSORS_KEY: json.dumps(md, sort_keys=True), "format_version": str(FORMAT_VERSION)}
+        header = {fmt.SAFETENSORS_META_KEY: json.dumps(md, sort_keys=True), "format_version": str(FORMAT_VERSION)}
         _atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=header))
     return path
 
@@ -241,9 +169,9 @@ def _read_pt(path: Path) -> tuple[dict[str, torch.Tensor], dict | None]:
         if meta is not None and not isinstance(meta, Mapping):
             raise CheckpointError(f"{path}: 'meta' must be a dict, got {type(meta).__name__}")
         return dict(sd), (dict(meta) if meta is not None else None)
-    nested = [k for k, v in obj.items() if isinstance(v, Mapping) and any(isinstance(n, str) and _NAME.match(n)
+    nested = [k for k, v in obj.items() if isinstance(v, Mapping) and any(isinstance(n, str) and fmt.parse_key(n)
                                                                           for n in v)]
-    if nested and not any(isinstance(k, str) and _NAME.match(k) for k in obj):
+    if nested and not any(fmt.parse_key(k) for k in obj):
         raise CheckpointError(f"{path}: the Extender tensors sit under {nested[0]!r}, not at the top level or under "
                               "'state_dict' (a dex-train resume state?); pass the ext.pt / ext.safetensors that "
                               "save_extenders wrote")
@@ -258,119 +186,18 @@ def _read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict | None]
             sd = {k: f.get_tensor(k) for k in f.keys()}
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: not a readable safetensors file ({e})") from None
-    if _SAFETENSORS_KEY not in header:
-        return sd, None
-    try:
-        meta = json.loads(header[_SAFETENSORS_KEY])
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: header field {_SAFETENSORS_KEY} is not valid JSON ({e})") from None
-    if "format_version" in header and isinstance(meta, dict):
-        try:
-            meta.setdefault("format_version", int(header["format_version"]))
-        except ValueError:
-            raise CheckpointError(f"{path}: header format_version {header['format_version']!r} is not an int") \
-                from None
-    return sd, meta
+    return sd, fmt.meta_from_header(header, str(path))
 
 
-def _group(sd: Mapping[str, Any], where: str) -> dict[int, dict[str, torch.Tensor]]:
-    layers: dict[int, dict[str, torch.Tensor]] = {}
-    unknown = []
-    for k, v in sd.items():
-        if not isinstance(k, str):
-            unknown.append(repr(k))
-            continue
-        if k in _PROBE_NAMES:
-            continue
-        m = _NAME.match(k)
-        if not m:
-            unknown.append(k)
-            continue
-        if not isinstance(v, torch.Tensor):
-            raise CheckpointError(f"{where}: {k} is a {type(v).__name__}, expected a tensor")
-        layers.setdefault(int(m.group(1)), {})[m.group(2)] = v
-    if unknown:
-        raise CheckpointError(f"{where}: unexpected tensor name(s) {sorted(unknown)[:5]}; expected "
-                              "extenders.{layer}.E|W1|W2 and optionally probe.W_D, probe.W_L")
-    if not layers:
-        raise CheckpointError(f"{where}: no Extender tensors (expected extenders.{{layer}}.E|W1|W2)")
-    for i, t in sorted(layers.items()):
-        miss = [n for n in ("E", "W1", "W2") if n not in t]
-        if miss:
-            raise CheckpointError(f"{where}: layer {i} lacks {', '.join(f'extenders.{i}.{n}' for n in miss)}")
-    return layers
-
-
-def _shape(t: torch.Tensor) -> str:
-    return "×".join(str(s) for s in t.shape) if t.dim() else "a scalar"
+def _numpy_view(sd: Mapping[str, Any]) -> dict[str, Any]:
+    """Checkpoint tensors as numpy arrays for the format's validator (non-tensors pass through, so the validator
+    can name them)."""
+    return {k: (v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v) for k, v in sd.items()}
 
 
 def _validate(sd: Mapping[str, Any], meta: ExtenderMeta | None, where: str) -> ExtenderMeta:
-    """Check names, shapes, finiteness and agreement with ``meta``; return the meta (inferred if None)."""
-    layers = _group(sd, where)
-    first = layers[min(layers)]
-    for i, t in sorted(layers.items()):
-        E, W1, W2 = t["E"], t["W1"], t["W2"]
-        for n, v in (("E", E), ("W1", W1), ("W2", W2)):
-            if v.dim() != 2:
-                raise CheckpointError(f"{where}: layer {i}: {n} is {_shape(v)}, expected a matrix")
-            if not v.is_floating_point():
-                raise CheckpointError(f"{where}: layer {i}: {n} has dtype {v.dtype}, expected floating point")
-            if not bool(torch.isfinite(v).all()):
-                raise CheckpointError(f"{where}: layer {i}: {n} has non-finite values")
-        D = E.shape[1]
-        if W1.shape[1] != D or W2.shape != W1.shape:
-            raise CheckpointError(f"{where}: layer {i}: E is {_shape(E)}, W1 is {_shape(W1)}, W2 is {_shape(W2)}; "
-                                  f"expected W1 and W2 both d×{D}")
-        if E.shape[0] != first["E"].shape[0]:
-            raise CheckpointError(f"{where}: layer {i}: E is {_shape(E)} but layer {min(layers)} has "
-                                  f"M = {first['E'].shape[0]}; every layer needs the same M")
-        if W1.shape[0] != first["W1"].shape[0]:
-            raise CheckpointError(f"{where}: layer {i}: W1 is {_shape(W1)} but layer {min(layers)} has "
-                                  f"d = {first['W1'].shape[0]}; every layer needs the same d")
-    inferred = ExtenderMeta(layers=sorted(layers), num_extenders=int(first["E"].shape[0]),
-                            rank=int(first["W1"].shape[0]), dims={i: int(t["E"].shape[1]) for i, t in layers.items()})
-    if meta is None:
-        out = inferred
-    else:
-        out = meta
-        if meta.format_version > FORMAT_VERSION or meta.format_version < 1:
-            raise CheckpointError(f"{where}: format_version {meta.format_version} is not readable by this dex-edge "
-                                  f"(it reads format_version {FORMAT_VERSION})")
-        if sorted(meta.layers) != inferred.layers:
-            raise CheckpointError(f"{where}: meta.layers {sorted(meta.layers)} but the tensors are for layers "
-                                  f"{inferred.layers}")
-        if meta.num_extenders != inferred.num_extenders:
-            raise CheckpointError(f"{where}: meta.num_extenders is {meta.num_extenders}, the E tensors have "
-                                  f"M = {inferred.num_extenders}")
-        if meta.rank != inferred.rank:
-            raise CheckpointError(f"{where}: meta.rank is {meta.rank}, the W1/W2 tensors have d = {inferred.rank}")
-        for i, D in inferred.dims.items():
-            if i in meta.dims and meta.dims[i] != D:
-                raise CheckpointError(f"{where}: meta.dims[{i}] is {meta.dims[i]}, extenders.{i}.E is "
-                                      f"{_shape(layers[i]['E'])}")
-        out.dims = dict(inferred.dims)
-        extra = sorted(set(meta.layouts) - set(inferred.layers))
-        if extra:
-            raise CheckpointError(f"{where}: meta.layouts names layers {extra} that have no tensors")
-    present = [n for n in _PROBE_NAMES if n in sd]
-    if present:
-        if len(present) != 2:
-            raise CheckpointError(f"{where}: probe needs both probe.W_D and probe.W_L; only {present[0]} present")
-        W_D, W_L = sd["probe.W_D"], sd["probe.W_L"]
-        Ds = set(out.dims.values())
-        if W_D.dim() != 2 or W_D.shape[1] != 4 or (len(Ds) == 1 and W_D.shape[0] not in Ds):
-            raise CheckpointError(f"{where}: probe.W_D is {_shape(W_D)}, expected D×4 with D = "
-                                  f"{'/'.join(map(str, sorted(Ds)))}")
-        if W_D.shape[0] not in Ds:
-            raise CheckpointError(f"{where}: probe.W_D is {_shape(W_D)}, no Extender layer has D = {W_D.shape[0]}")
-        if W_L.dim() != 1 or W_L.shape[0] != len(out.layers):
-            raise CheckpointError(f"{where}: probe.W_L is {_shape(W_L)}, expected ({len(out.layers)},) "
-                                  "— one weight per layer")
-        for n, v in (("probe.W_D", W_D), ("probe.W_L", W_L)):
-            if not bool(torch.isfinite(v).all()):
-                raise CheckpointError(f"{where}: {n} has non-finite values")
-    return out
+    """The format's validation (names, shapes, finiteness, agreement with ``meta``) on torch tensors."""
+    return fmt.validate(_numpy_view(sd), meta, where)
 
 
 def load_extenders(path: str | os.PathLike, adapter=None) -> ExtenderCheckpoint:
@@ -392,7 +219,7 @@ def load_extenders(path: str | os.PathLike, adapter=None) -> ExtenderCheckpoint:
             sd, meta_d = _read_pt(path)
     meta = ExtenderMeta.from_dict(meta_d, where=f"{path}: meta") if meta_d is not None else None
     meta = _validate(sd, meta, str(path))
-    layers = _group(sd, str(path))
+    layers = fmt.group_layers(sd, str(path))
     exts = {}
     for i in meta.layers:
         t = layers[i]

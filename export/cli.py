@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from dex_edge.calib.errors import DexError
+from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, dumps, run_cli
 
 EPILOG = """\
 examples:
@@ -22,17 +21,36 @@ which precisions each format offers:
 
 parity gates (against torch fp32 on >= 4 fisheye inputs at the export size):
   fp32 max-rel <= 1e-4 and cosine >= 0.99999 | fp16 max-rel <= 1e-2 | bf16 max-rel <= 3e-2, d1 >= 0.99 |
-  int8 d1 agreement >= 0.95. A failed gate exits 1 and writes nothing.
-exit codes: 0 ok, 1 parity gate failed, 2 bad input (message names the argument), 3 internal error.
-"""
+  int8 d1 agreement >= 0.95. A failed gate exits 1 and writes nothing (--keep-passing: writes the graphs
+  that passed, listing the failed ones in the manifest and the report).
+""" + EXIT_CODES_HELP + "\n"
 
 
 def _size(s: str) -> tuple[int, int]:
     try:
-        h, w = s.lower().split("x")
-        return int(h), int(w)
+        h, w = (int(v) for v in s.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected HxW such as 518x518, got {s!r}") from None
+    if h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"height and width must be positive, got {s!r}")
+    return h, w
+
+
+def _positive(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _gate_inputs(s: str) -> int:
+    v = _positive(s)
+    if v < 4:
+        raise argparse.ArgumentTypeError(f"the parity gate needs at least 4 inputs, got {v}")
+    return v
 
 
 def _csv(s: str) -> tuple[str, ...]:
@@ -40,9 +58,9 @@ def _csv(s: str) -> tuple[str, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dex-export", description=__doc__, epilog=EPILOG,
+    p = CliParser(prog="dex-export", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backbone", help="backbone family (tiny, tiny-cnn, depthanything, midas, unidepthv2); "
+    p.add_argument("--backbone", help="backbone family (tiny, tiny-cnn, depthanything, midas, unidepthv2, vnl); "
                                       "omitted: the built-in tiny demo model with its demo Extenders")
     p.add_argument("--variant", help="variant of the family (e.g. vits14, v2-small, dpt-large, vit, cnn)")
     p.add_argument("--weights", help="backbone weights: a local directory/file, or a hub id (needs network)")
@@ -60,8 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-simplify", action="store_true", help="skip onnxsim")
     p.add_argument("--with-base", action="store_true", help="also export the backbone-only graphs (dex-profile)")
     p.add_argument("--batch", choices=("1", "dynamic"), default="1", help="batch dimension (default 1)")
-    p.add_argument("--gate-inputs", type=int, default=4, help="number of parity-gate inputs (>= 4)")
-    p.add_argument("--threads", type=int, help="CPU threads for torch and the gate runs")
+    p.add_argument("--gate-inputs", type=_gate_inputs, default=4, help="number of parity-gate inputs (>= 4)")
+    p.add_argument("--threads", type=_positive, help="CPU threads for torch and the gate runs (>= 1)")
+    p.add_argument("--keep-passing", action="store_true",
+                   help="when some graphs fail their gate, write the ones that passed (the failed ones are listed "
+                        "in the manifest and the report) instead of writing nothing")
     p.add_argument("--out", required=True, help="bundle directory to write (refused if it exists, see --force)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
@@ -72,45 +93,30 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from dex_edge.export.api import ExportOptions, export_bundle
-    from dex_edge.export.errors import ParityGateError
 
     opts = ExportOptions(out=Path(args.out), backbone=args.backbone, variant=args.variant, weights=args.weights,
                          ckpt=args.ckpt, size=args.size, camera=args.camera, formats=args.formats,
                          precisions=args.precision, opset=args.opset, exporter=args.exporter,
                          calib_images=args.calib_images, simplify=not args.no_simplify, with_base=args.with_base,
                          batch=args.batch, force=args.force, quiet=args.quiet or args.json,
-                         gate_inputs=args.gate_inputs, threads=args.threads)
-    try:
-        rep = export_bundle(opts)
-    except ParityGateError as e:
-        rep = getattr(e, "report", None)
-        if args.json and rep is not None:
-            print(json.dumps(rep.to_dict(), indent=2))
-        else:
-            if rep is not None:
-                print(rep.table())
-            print(f"error: {e}", file=sys.stderr)
-        return 1
-    except DexError as e:
-        if args.json:
-            print(json.dumps({"ok": False, "error": str(e)}))
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    except Exception as e:  # a bug or a tool failure, not a user mistake: keep the traceback for the report
-        import traceback
+                         gate_inputs=args.gate_inputs, threads=args.threads, keep_passing=args.keep_passing)
 
-        traceback.print_exc()
-        print(f"internal error: {type(e).__name__}: {e} (nothing was written; please report this)", file=sys.stderr)
-        return 3
-    if args.json:
-        print(json.dumps(rep.to_dict(), indent=2))
-    else:
-        print(rep.table())
-        print(f"\nbundle written to {rep.out} in {rep.total_seconds:.1f} s")
-    return 0
+    def work() -> int:
+        rep = export_bundle(opts)
+        if args.json:
+            print(dumps(rep.to_dict()))
+        else:
+            print(rep.table())
+            print(f"\nbundle written to {rep.out} in {rep.total_seconds:.1f} s")
+        return EXIT_OK
+
+    def failure(exc: BaseException) -> dict:
+        rep = getattr(exc, "report", None)
+        if rep is not None and not args.json:
+            print(rep.table(), file=sys.stderr)
+        return {} if rep is None else rep.to_dict() | {"ok": False}
+
+    return run_cli(work, "dex-export", json_mode=args.json, failure=failure)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -5,7 +5,7 @@ counts matrix products and convolutions, 2 FLOPs per multiply-add). Extender FLO
 the fused (deployed) form and, separately, analytically including the element-wise work the counter ignores
 (softmax, the residual add, the affinity mean)::
 
-    per layer, N tokens (or H·W positions) of width D, M Extenders:
+    per layer, N tokens (or H·W positions) of width D, M Extenders (M of that layer):
       matmul:      2·N·D·M (logits X S'ᵀ) + 2·N·M·D (A E)            = 4·N·D·M
       elementwise: softmax ≈ 4·N·M (max, sub+exp, sum, div) + N·D (add) + N·M (mean)
 """
@@ -126,7 +126,7 @@ def extender_cost(adapter, stack: ExtenderStack, size: tuple[int, int] | None = 
     per = []
     for i in stack.layers:
         e, shp = stack[i], shapes[i]
-        D = int(e.dim)
+        D, M = int(e.dim), int(e.num_extenders)         # M may differ per layer (VNL: 72/18/9/4/2)
         N = int(shp[1]) if e.layout == "tokens" else int(shp[2] * shp[3])
         n_params = M * D + 2 * d * D if d else 2 * M * D
         per.append(LayerCost(layer=i, tokens=N, dim=D, params=n_params, params_fused=2 * M * D,
@@ -136,7 +136,7 @@ def extender_cost(adapter, stack: ExtenderStack, size: tuple[int, int] | None = 
     ext_params = sum(c.params for c in per)
     ext_fused = sum(c.params_fused for c in per)
     return ExtenderCost(
-        size=(H, W), layers=stack.layers, num_extenders=M, rank=d,
+        size=(H, W), layers=stack.layers, num_extenders=stack.num_extenders, rank=d,
         extender_params=ext_params, extender_params_fused=ext_fused, extender_bytes=4 * ext_fused,
         checkpoint_bytes=4 * ext_params,
         extender_flops=sum(c.matmul_flops + c.elementwise_flops for c in per),

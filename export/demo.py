@@ -3,7 +3,7 @@
 Shipped assets (``export/assets/``, reproduced by ``python -m benchmarks.make_demo``; issue 10):
 
 - ``demo_teacher.safetensors``: the default ``tiny`` ViT (D = 192, 6 blocks, patch 14) trained, supervised, on
-  perspective renders of procedural rooms (:mod:`calib.render`, pinhole, horizontal FOV 60–90°) at 126×84, a
+  perspective renders of procedural rooms (:mod:`dex_edge.synth`, pinhole, horizontal FOV 60–90°) at 126×84, a
   perspective metric-depth "foundation model" in miniature (fp16 storage, loaded as fp32);
 - ``demo_extenders.safetensors``: Extenders after all 6 blocks (M = 12, d = 20) trained with ``dex-train`` on
   perspective renders only (synthetic KB warps), carrying the calibration probe (``probe.W_D``, ``probe.W_L``);

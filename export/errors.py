@@ -12,9 +12,12 @@ class BackboneError(ExportError, ValueError):
     """Unknown backbone or variant, missing/malformed weights, or a size the backbone cannot take."""
 
 
-class CheckpointError(ExportError, ValueError):
-    """An Extender checkpoint is malformed, unsafe to load, or does not match the backbone."""
+# One checkpoint error type for the torch loader and the torch-free reader (defined beside the format).
+from dex_edge.runtime.errors import CheckpointError  # noqa: E402,F401
 
 
 class ParityGateError(ExportError):
-    """An exported graph does not match the torch reference within its gate; no bundle is written."""
+    """An exported graph does not match the torch reference within its gate; no bundle is written (exit code 1:
+    the work ran and failed, unlike the exit code 2 of a bad argument)."""
+
+    exit_code = 1

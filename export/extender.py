@@ -1,4 +1,4 @@
-"""Distortion Extenders (DESIGN.md, "The Extender, exactly").
+"""Distortion Extenders (design notes: ../shared/DESIGN.md, "The Extender, exactly").
 
 Per block, with tokens ``X`` (B, N, D) (every token, class token included) or a feature map (B, C, H, W) read as
 (B, HW, C)::
@@ -14,6 +14,11 @@ form: ``S' = E W1ᵀ W2 / √D`` is folded into a constant buffer and the ops ar
 
 Both record the mean affinity over tokens ``ā = mean_N A`` (B, M) in ``last_affinity`` during forward when
 ``record_affinity`` is true (the default); :meth:`ExtenderStack.affinities` stacks them to (B, L, M).
+
+M may differ per layer (the paper's VNL uses 72/18/9/4/2 on its five stages). Then ``ExtenderStack.num_extenders``
+is the largest M and :meth:`ExtenderStack.affinities` zero-pads each layer's (B, M_l) to it: a padded column is
+an Extender whose affinity is always 0, so ``ā(l) α(l)`` (calibration) is unchanged when α is zero-padded alike.
+A stack with one M for every layer behaves exactly as before (no padding op in its graph).
 """
 from __future__ import annotations
 
@@ -165,16 +170,14 @@ class ExtenderStack(nn.Module):
     """Extenders by block index. ``stack[i]`` is the Extender after block ``i``; ``stack.layers`` is sorted.
 
     Its ``state_dict()`` keys are the checkpoint names ``extenders.{layer}.E|W1|W2`` (``E``/``S_scaled`` for a
-    fused stack). ``affinities()`` stacks the ``last_affinity`` of each layer (layer order) to (B, L, M).
+    fused stack). ``affinities()`` stacks the ``last_affinity`` of each layer (layer order) to (B, L, M), with
+    M = ``num_extenders`` = the largest per-layer M (smaller layers zero-padded; ``num_extenders_per_layer``).
     """
 
     def __init__(self, extenders: Mapping[int, AnyExtender], rank: int | None = None) -> None:
         super().__init__()
         if not extenders:
             raise ExportError("ExtenderStack: no layers given (expected at least one block index)")
-        ms = {int(e.num_extenders) for e in extenders.values()}
-        if len(ms) != 1:
-            raise ExportError(f"ExtenderStack: every layer needs the same M; got {sorted(ms)}")
         for k in extenders:
             if not isinstance(k, int) or isinstance(k, bool) or k < 0:
                 raise ExportError(f"ExtenderStack: layer {k!r} is not a block index (expected an int >= 0)")
@@ -186,30 +189,40 @@ class ExtenderStack(nn.Module):
 
     # --- construction -------------------------------------------------------------------------------------
     @classmethod
-    def create(cls, site_dims: Mapping[int, int], layers: Iterable[int] | None = None, M: int = 12, d: int = 20,
-               seed: int = 0, zero_E: bool = False,
+    def create(cls, site_dims: Mapping[int, int], layers: Iterable[int] | None = None,
+               M: int | Mapping[int, int] = 12, d: int = 20, seed: int = 0, zero_E: bool = False,
                layout: Layout | Mapping[int, Layout] = "tokens") -> "ExtenderStack":
         """New training-form Extenders after ``layers`` (default: every site), deterministic from ``seed``.
 
-        site_dims: block index -> D (``adapter.site_dims()``). layout: one layout for all, or per block index.
+        site_dims: block index -> D (``adapter.site_dims()``). M: one M for all, or per block index (every
+        chosen layer must have one). layout: one layout for all, or per block index.
         """
         layers = sorted(site_dims) if layers is None else sorted({int(i) for i in layers})
         missing = [i for i in layers if i not in site_dims]
         if missing:
             raise ExportError(f"layers {missing}: not a block of this backbone (blocks: {sorted(site_dims)})")
+        if not isinstance(M, int):
+            no_m = [i for i in layers if i not in M]
+            if no_m:
+                raise ExportError(f"M: no number of Extenders given for layers {no_m} (M has layers {sorted(M)})")
         g = torch.Generator().manual_seed(int(seed))
         exts: dict[int, DistortionExtender] = {}
         for i in layers:
             lay = layout if isinstance(layout, str) else layout[i]
-            e = DistortionExtender(int(site_dims[i]), M, d, lay)
+            e = DistortionExtender(int(site_dims[i]), M if isinstance(M, int) else M[i], d, lay)
             e.reset_parameters(generator=g, zero_E=zero_E)
             exts[i] = e
         return cls(exts, rank=d)
 
     @classmethod
-    def for_adapter(cls, adapter, layers: Iterable[int] | None = None, M: int = 12, d: int = 20, seed: int = 0,
-                    zero_E: bool = False) -> "ExtenderStack":
-        """:meth:`create` with dims and layouts taken from ``adapter.sites()`` (default layers: every site)."""
+    def for_adapter(cls, adapter, layers: Iterable[int] | None = None, M: int | Mapping[int, int] | None = None,
+                    d: int = 20, seed: int = 0, zero_E: bool = False) -> "ExtenderStack":
+        """:meth:`create` with dims and layouts taken from ``adapter.sites()`` (default layers: every site).
+
+        ``M=None`` (the default) takes the backbone's default (``adapter.default_num_extenders()``: 12 for every block unless
+        the family says otherwise, e.g. VNL's 72/18/9/4/2)."""
+        if M is None:
+            M = adapter.default_num_extenders()
         sites = adapter.sites()
         return cls.create({s.index: s.dim for s in sites}, layers, M=M, d=d, seed=seed, zero_E=zero_E,
                           layout={s.index: s.layout for s in sites})
@@ -236,7 +249,18 @@ class ExtenderStack(nn.Module):
 
     @property
     def num_extenders(self) -> int:
-        return int(next(iter(self.extenders.values())).num_extenders)
+        """M, the width of :meth:`affinities`: the common M, or the largest one when M differs per layer."""
+        return max(int(e.num_extenders) for _, e in self.items())
+
+    @property
+    def num_extenders_per_layer(self) -> dict[int, int]:
+        """Layer -> its own M."""
+        return {i: int(e.num_extenders) for i, e in self.items()}
+
+    @property
+    def uniform_num_extenders(self) -> bool:
+        """True when every layer has the same M (the ViT families; no padding anywhere)."""
+        return len(set(self.num_extenders_per_layer.values())) == 1
 
     @property
     def rank(self) -> int | None:
@@ -261,21 +285,23 @@ class ExtenderStack(nn.Module):
             if not on:
                 e.last_affinity = None
 
-    def clear_affinities(self) -> None:
-        for _, e in self.items():
-            e.last_affinity = None
-
     def fused(self) -> "ExtenderStack":
         """A new stack of :class:`FusedExtender` (export form), same layers and rank metadata."""
         return ExtenderStack({i: e.fused() for i, e in self.items()}, rank=self._rank)
 
     def affinities(self) -> torch.Tensor:
-        """(B, L, M): ``last_affinity`` of every layer, in layer order, from the last forward."""
+        """(B, L, M): ``last_affinity`` of every layer, in layer order, from the last forward.
+
+        With per-layer M, layer ``l``'s (B, M_l) is zero-padded on the right to M = :attr:`num_extenders`."""
         missing = [i for i, e in self.items() if e.last_affinity is None]
         if missing:
             raise ExportError(f"no affinity recorded for layers {missing}: run a forward with the stack attached "
                               "and record_affinity on first")
-        return torch.stack([self[i].last_affinity for i in self.layers], dim=1)
+        M = self.num_extenders
+        affs = [self[i].last_affinity for i in self.layers]
+        if not self.uniform_num_extenders:
+            affs = [a if a.shape[-1] == M else F.pad(a, (0, M - a.shape[-1])) for a in affs]
+        return torch.stack(affs, dim=1)
 
     def forward(self, *args, **kwargs):  # pragma: no cover - a container, not a layer
         raise ExportError("ExtenderStack is not called directly: attach it to a backbone (export.attach.attach)")

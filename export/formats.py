@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +22,9 @@ import numpy as np
 import torch
 
 from dex_edge.export.errors import ExportError
+from dex_edge.export.graph import INPUT_NAME
 
 TWO_GB = 2 * 1024 ** 3
-FORMAT_PRECISIONS = {"onnx": ("fp32", "fp16", "int8"), "openvino": ("fp32", "fp16", "bf16", "int8")}
 
 
 @dataclass
@@ -38,7 +37,7 @@ class GraphFiles:
     note: str = ""
 
 
-def _onnx_files(path: Path) -> list[str]:
+def onnx_files(path: Path) -> list[str]:
     """The .onnx file plus any external-data files it references."""
     import onnx
 
@@ -63,20 +62,20 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, n
     path = out_dir / name
     dyn = None
     if dynamic_batch:
-        dyn = {"image": {0: "batch"}, **{o: {0: "batch"} for o in output_names}}
+        dyn = {INPUT_NAME: {0: "batch"}, **{o: {0: "batch"} for o in output_names}}
     nbytes = sum(p.numel() * p.element_size() for p in module.parameters())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             if exporter == "torchscript":
-                torch.onnx.export(module, (example,), str(path), input_names=["image"],
+                torch.onnx.export(module, (example,), str(path), input_names=[INPUT_NAME],
                                   output_names=list(output_names), opset_version=opset,
                                   dynamic_axes=dyn, dynamo=False, do_constant_folding=True)
             elif exporter == "dynamo":
                 kwargs = {}
                 if dynamic_batch:
                     kwargs["dynamic_shapes"] = ({0: torch.export.Dim("batch", min=1, max=64)},)
-                prog = torch.onnx.export(module, (example,), input_names=["image"],
+                prog = torch.onnx.export(module, (example,), input_names=[INPUT_NAME],
                                          output_names=list(output_names), opset_version=opset,
                                          dynamo=True, external_data=nbytes > TWO_GB * 0.9, **kwargs)
                 prog.save(str(path), external_data=nbytes > TWO_GB * 0.9)
@@ -90,7 +89,7 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, n
         m = onnx.load(str(path))
         onnx.save_model(m, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
                         location=name + ".data", size_threshold=1024)
-    return GraphFiles(main=name, files=_onnx_files(path))
+    return GraphFiles(main=name, files=onnx_files(path))
 
 
 def simplify_onnx(src: Path, dst: Path, quiet: bool = False) -> tuple[bool, str]:
@@ -100,7 +99,7 @@ def simplify_onnx(src: Path, dst: Path, quiet: bool = False) -> tuple[bool, str]
         import onnxsim
     except ImportError:
         return False, "onnxsim not installed"
-    if src.stat().st_size > TWO_GB * 0.9 or len(_onnx_files(src)) > 1:
+    if src.stat().st_size > TWO_GB * 0.9 or len(onnx_files(src)) > 1:
         return False, "model past the 2 GB protobuf limit (onnxsim cannot take it)"
     try:
         with warnings.catch_warnings(), silenced(quiet):
@@ -137,33 +136,11 @@ def openvino_from_onnx(onnx_path: Path, out_dir: Path, stem: str, fp16: bool) ->
     return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin")
 
 
-def cpu_flags() -> set[str]:
-    """CPU feature flags of this machine (Linux /proc/cpuinfo; empty elsewhere)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
 def bf16_supported() -> tuple[bool, str]:
-    """Whether OpenVINO can run bf16 on this CPU natively (AMX or avx512_bf16)."""
-    flags = cpu_flags()
-    have = sorted(flags & {"amx_bf16", "avx512_bf16"})
-    if have:
-        return True, ",".join(have)
-    try:
-        import openvino as ov
+    """Whether OpenVINO can run bf16 on this CPU natively (the runtime's one CPU-capability table)."""
+    from dex_edge.runtime.profiling import cpu_info
 
-        caps = ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-        if "BF16" in caps:
-            return True, "OPTIMIZATION_CAPABILITIES has BF16"
-    except Exception:
-        pass
-    return False, "this CPU has neither AMX (amx_bf16) nor avx512_bf16"
+    return cpu_info().precision_support()["bf16"]
 
 
 def _keep_float(name: str, float_scopes: list[str]) -> bool:
@@ -251,11 +228,6 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
     note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender/head ops and every "
             f"Softmax kept in float (head: {', '.join(float_scopes or []) or 'none'})")
     return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin"), note
-
-
-def copy_into(src_dir: Path, names: list[str], dst_dir: Path) -> None:
-    for n in names:
-        shutil.copy2(src_dir / n, dst_dir / n)
 
 
 def total_size(directory: Path, names: list[str]) -> int:

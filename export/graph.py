@@ -20,6 +20,9 @@ from torch import nn
 
 from dex_edge.export.backbones.base import BackboneAdapter
 
+#: the name of every exported graph's image input (recorded in the manifest as ``input.name``)
+INPUT_NAME = "image"
+
 
 @dataclass(frozen=True)
 class GraphSpec:

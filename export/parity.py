@@ -2,8 +2,12 @@
 
 Inputs (:func:`gate_images`): fisheye warps of natural photographs (scikit-image ships real photos in its
 wheel) or of procedural images when it is not installed, plus uniform noise; at least 4, at the export size.
-Metrics per output (:func:`compare`): max abs, max relative to the reference's max |value|, cosine, and for
-positive maps the δ1 agreement ``mean(max(a/b, b/a) < 1.25)``.
+Metrics per output (:func:`compare_arrays`): max abs, max relative to the reference's max |value|, cosine, and
+two agreements (:func:`delta1_agreement`): δ1, the share of the reference's *positive* pixels where the graph is
+within 1.25× of it, and the zero agreement, the share of its zero or negative pixels (sky in a disparity map,
+the border of a fisheye image) where the graph stays below 1 % of the map's largest value too. For relative
+outputs (disparity, relative depth: defined up to scale and shift) the graph's map is first aligned to the
+reference by least-squares scale and shift, as such models are evaluated.
 """
 from __future__ import annotations
 
@@ -21,13 +25,23 @@ GATES: dict[str, dict[str, float]] = {
 }
 
 
+RELATIVE_KINDS = ("disparity", "relative_depth")
+
+
 @dataclass
 class OutputParity:
+    """``delta1``: δ1 over the reference's positive pixels (None without any); ``positive_share``: share of the
+    reference's pixels that are > 0; ``zero_agreement``: share of the other pixels where the graph is near zero too
+    (None when there are none); ``aligned``: scale-and-shift aligned first."""
+
     name: str
     max_abs: float
     max_rel: float
     cosine: float
     delta1: float | None
+    positive_share: float | None = None
+    zero_agreement: float | None = None
+    aligned: bool = False
 
 
 @dataclass
@@ -96,21 +110,13 @@ def natural_images(n: int, seed: int = 0) -> list[np.ndarray]:
 
 
 def fisheye_warp_images(images: list[np.ndarray], height: int, width: int, seed: int = 0) -> list[np.ndarray]:
-    """Warp perspective images to synthetic KB fisheye images of (height, width) with k from the sampler."""
-    from dex_edge.calib.cameras import Pinhole
-    from dex_edge.calib.warp import FisheyeWarp, kb_camera_for_perspective, sample_kb
+    """Warp perspective images to synthetic KB fisheye images of (height, width) with k from the sampler, by
+    :data:`calib.warp.PARITY_CONVENTION` (the photo assumed 90° horizontal FOV, filling the image circle)."""
+    from dex_edge.calib.warp import PARITY_CONVENTION, sample_kb, synthetic_fisheye
 
-    rng = np.random.default_rng(seed)
-    ks = sample_kb(rng, len(images)).k
-    out = []
-    for img, k in zip(images, ks):
-        ph, pw = img.shape[:2]
-        f = 0.5 * pw / np.tan(np.deg2rad(45.0))  # 90° horizontal FOV assumed for the photo
-        pin = Pinhole(f, f, (pw - 1) / 2, (ph - 1) / 2)
-        kb = kb_camera_for_perspective(pin, (pw, ph), k, (width, height))
-        warped, _ = FisheyeWarp(pin, (pw, ph), kb, (width, height)).to_fisheye(img)
-        out.append(np.ascontiguousarray(warped))
-    return out
+    ks = sample_kb(np.random.default_rng(seed), len(images)).k
+    return [np.ascontiguousarray(synthetic_fisheye(img, k, (width, height), PARITY_CONVENTION).image)
+            for img, k in zip(images, ks)]
 
 
 def gate_images(height: int, width: int, n: int = 4, seed: int = 0) -> list[np.ndarray]:
@@ -128,17 +134,36 @@ def to_nchw_float(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image.transpose(2, 0, 1)[None].astype(np.float32))
 
 
-def _delta1(ref: np.ndarray, got: np.ndarray) -> float | None:
-    r = ref.astype(np.float64).ravel()
-    g = got.astype(np.float64).ravel()
-    m = np.isfinite(r) & np.isfinite(g) & (r > 0) & (g > 0)
-    if not m.any() or (r <= 0).mean() > 0.01:
-        return None  # not a positive map
-    ratio = np.maximum(r[m] / g[m], g[m] / r[m])
-    return float((ratio < 1.25).mean() * m.mean())
+ZERO_FRACTION = 1e-2  # "near zero": below 1 % of the reference map's largest |value|
 
 
-def compare_arrays(name: str, ref: np.ndarray, got: np.ndarray) -> OutputParity:
+def delta1_agreement(ref: np.ndarray, got: np.ndarray,
+                     relative: bool = False) -> tuple[float | None, float | None, float | None]:
+    """(δ1 over the positive reference pixels, their share, zero agreement over the others) where both maps are
+    finite; see the module docstring. ``relative``: align ``got`` to ``ref`` by least-squares scale and shift."""
+    r = np.asarray(ref, dtype=np.float64).ravel()
+    g = np.asarray(got, dtype=np.float64).ravel()
+    m = np.isfinite(r) & np.isfinite(g)
+    if not m.any():
+        return None, None, None
+    r, g = r[m], g[m]
+    if relative and r.size > 1 and np.ptp(g) > 0:
+        (scale, shift), *_ = np.linalg.lstsq(np.stack([g, np.ones_like(g)], axis=1), r, rcond=None)
+        g = scale * g + shift
+    big = max(float(np.abs(r).max()), 1e-30)
+    pos = r > 1e-6 * big
+    d1 = None
+    if pos.any():
+        rp, gp = r[pos], g[pos]
+        ok = gp > 0
+        ratio = np.full(rp.shape, np.inf)
+        ratio[ok] = np.maximum(rp[ok] / gp[ok], gp[ok] / rp[ok])
+        d1 = float((ratio < 1.25).mean())
+    zero = None if pos.all() else float((np.abs(g[~pos]) <= ZERO_FRACTION * big).mean())
+    return d1, float(pos.mean()), zero
+
+
+def compare_arrays(name: str, ref: np.ndarray, got: np.ndarray, relative: bool = False) -> OutputParity:
     r = np.asarray(ref, dtype=np.float64)
     g = np.asarray(got, dtype=np.float64)
     if r.shape != g.shape:
@@ -149,21 +174,45 @@ def compare_arrays(name: str, ref: np.ndarray, got: np.ndarray) -> OutputParity:
     scale = max(float(np.abs(r).max()), 1e-12)
     denom = float(np.linalg.norm(r) * np.linalg.norm(g))
     cos = float((r * g).sum() / denom) if denom > 0 else (1.0 if np.allclose(r, g) else 0.0)
-    return OutputParity(name, float(diff.max()), float(diff.max() / scale), cos, _delta1(r, g))
+    d1, pos, zero = delta1_agreement(r, g, relative)
+    return OutputParity(name, float(diff.max()), float(diff.max() / scale), cos, d1, pos, zero, relative)
 
 
 def _worst(a: OutputParity, b: OutputParity) -> OutputParity:
     d = [x for x in (a.delta1, b.delta1) if x is not None]
+    pos = [x for x in (a.positive_share, b.positive_share) if x is not None]
+    zero = [x for x in (a.zero_agreement, b.zero_agreement) if x is not None]
     return OutputParity(a.name, max(a.max_abs, b.max_abs), max(a.max_rel, b.max_rel), min(a.cosine, b.cosine),
-                        min(d) if d else None)
+                        min(d) if d else None, min(pos) if pos else None, min(zero) if zero else None, a.aligned)
+
+
+def _delta1_failures(primary: str, pm: OutputParity | None, need: float) -> list[str]:
+    """Why the primary output fails its δ1 gate, saying what was measured (empty when it passes)."""
+    if pm is None:
+        return [f"{primary}: missing from the graph's outputs"]
+    if pm.delta1 is None and pm.zero_agreement is None:
+        return [f"{primary}: δ1 agreement undefined (no pixel where both the reference and the graph are finite)"]
+    aligned = "; after least-squares scale-and-shift alignment (relative output)" if pm.aligned else ""
+    out = []
+    if pm.delta1 is not None and not pm.delta1 >= need:
+        out.append(f"{primary}: δ1 agreement {pm.delta1:.4f} < {need} (share of the reference's positive pixels, "
+                   f"{100 * (pm.positive_share or 0):.1f} % of the map, where the graph is within 1.25x of it"
+                   f"{aligned})")
+    if pm.zero_agreement is not None and not pm.zero_agreement >= need:
+        out.append(f"{primary}: zero agreement {pm.zero_agreement:.4f} < {need} (of the reference's "
+                   f"{100 * (1 - (pm.positive_share or 0)):.1f} % zero or negative pixels, the share where the graph "
+                   f"is within {ZERO_FRACTION:g} of the map's largest value too{aligned})")
+    return out
 
 
 def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
-             outs: list[dict[str, np.ndarray]], gate: dict[str, float] | None = None) -> ParityResult:
+             outs: list[dict[str, np.ndarray]], gate: dict[str, float] | None = None,
+             primary_kind: str = "range") -> ParityResult:
     """Compare graph outputs with the reference over all inputs and apply the precision's gate.
 
-    Every output must meet ``max_rel``/``cosine`` where the gate sets them (except ``affinity`` for int8, whose
-    softmaxes stay in float but whose inputs are quantised); ``delta1`` applies to the primary output.
+    Every output must meet ``max_rel``/``cosine`` where the gate sets them; ``delta1`` applies to the primary
+    output (of kind ``primary_kind``: relative kinds are scale-and-shift aligned first). A failure says what was
+    measured, so a user can tell a broken graph from a gate that does not fit the output.
     """
     gate = dict(GATES[precision] if gate is None else gate)
     per: dict[str, OutputParity] = {}
@@ -172,7 +221,7 @@ def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
             if name not in out:
                 per[name] = OutputParity(name, float("inf"), float("inf"), 0.0, 0.0)
                 continue
-            p = compare_arrays(name, rv, out[name])
+            p = compare_arrays(name, rv, out[name], relative=name == primary and primary_kind in RELATIVE_KINDS)
             per[name] = _worst(per[name], p) if name in per else p
     failures = []
     for name, p in per.items():
@@ -182,8 +231,6 @@ def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
             failures.append(f"{name}: cosine {p.cosine:.7f} < {gate['cosine']}")
     pm = per.get(primary)
     if "delta1" in gate:
-        d1 = pm.delta1 if pm is not None else None
-        if d1 is None or not d1 >= gate["delta1"]:
-            failures.append(f"{primary}: δ1 agreement {d1} < {gate['delta1']}")
+        failures += _delta1_failures(primary, pm, gate["delta1"])
     return ParityResult(precision=precision, num_inputs=len(refs), outputs=per, primary=primary,
                         passed=not failures, failures=failures, gate=gate)

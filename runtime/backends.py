@@ -17,8 +17,31 @@ import numpy as np
 from dex_edge.runtime.errors import BackendUnavailableError, BundleError
 
 BACKENDS = ("onnxruntime", "openvino")
+#: the one backend → bundle graph format table
+BACKEND_FORMAT = {"onnxruntime": "onnx", "openvino": "openvino"}
+#: its inverse: which backend runs a graph format
+FORMAT_BACKEND = {fmt: backend for backend, fmt in BACKEND_FORMAT.items()}
 #: pip requirement that brings each backend (both are dependencies of dex-edge; a slim device install may drop one)
 PIP_REQUIREMENT = {"onnxruntime": "onnxruntime", "openvino": "openvino"}
+
+
+def logical_cpus() -> int:
+    """Logical CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def cap_threads(threads: int | None) -> tuple[int | None, str | None]:
+    """``threads`` capped at :func:`logical_cpus` → (threads, note or None). More intra-op threads than CPUs only
+    oversubscribe (ONNX Runtime spends ~1 min creating 1000 threads and runs 10× slower), so they are capped."""
+    if threads is None:
+        return None, None
+    n = logical_cpus()
+    if threads > n:
+        return n, f"threads={threads} capped at this machine's {n} logical CPUs"
+    return threads, None
 
 
 def backend_installed(name: str) -> bool:
@@ -26,7 +49,8 @@ def backend_installed(name: str) -> bool:
     return importlib.util.find_spec(name) is not None
 
 
-def _unavailable(name: str) -> BackendUnavailableError:
+def unavailable(name: str) -> BackendUnavailableError:
+    """The error for a backend that is not installed (names the pip requirement that brings it)."""
     return BackendUnavailableError(
         f"backend {name!r} is not installed: pip install {PIP_REQUIREMENT[name]} "
         f"(or pip install dex-edge, which brings both onnxruntime and openvino)")
@@ -38,6 +62,7 @@ class Backend(Protocol):
     input_names: list[str]
     output_names: list[str]
     threads_effective: int | None
+    threads_note: str | None
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
@@ -52,7 +77,7 @@ class OrtBackend:
         try:
             import onnxruntime as ort
         except ImportError:
-            raise _unavailable("onnxruntime") from None
+            raise unavailable("onnxruntime") from None
         self.version = ort.__version__
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -68,8 +93,7 @@ class OrtBackend:
             self._sess = ort.InferenceSession(os.fspath(graph_path), sess_options=so,
                                               providers=["CPUExecutionProvider"])
         except Exception as e:  # ORT raises its own Fail/InvalidGraph types
-            raise BundleError(f"{graph_path}: ONNX Runtime cannot load this graph ({type(e).__name__}: "
-                              f"{str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
+            raise BundleError(f"{graph_path}: ONNX Runtime cannot load this graph ({_tool_reason(e)})") from None
         self.input_names = [i.name for i in self._sess.get_inputs()]
         self.output_names = [o.name for o in self._sess.get_outputs()]
         if threads:
@@ -91,6 +115,22 @@ class OrtBackend:
 _OV_PRECISION = {"f32": "f32", "fp32": "f32", "bf16": "bf16", "f16": "f16", "fp16": "f16"}
 
 
+def _tool_reason(e: Exception) -> str:
+    """The useful part of an ONNX Runtime / OpenVINO message: its lines without the C++ source locations
+    ("Exception from src/...cpp:84:", "Check '...' failed at ..."), joined."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    keep = [ln for ln in lines if not ln.startswith(("Exception from src/", "Check '")) and ".cpp:" not in ln]
+    text = "; ".join(keep or lines)
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _ov_file_blamed(reason: str, graph_path: Path, weights_path: Path | None) -> Path:
+    """The file an OpenVINO read error is about: the weights file when the message is about weights."""
+    if weights_path is not None and any(w in reason.lower() for w in ("weight", ".bin", "offset")):
+        return weights_path
+    return graph_path
+
+
 class OpenVinoBackend:
     """OpenVINO CPU compiled model: PERFORMANCE_HINT LATENCY, INFERENCE_NUM_THREADS = threads (when given),
     INFERENCE_PRECISION_HINT = ``inference_precision`` (f32 for fp32 graphs, so a CPU with AMX/bf16 does not
@@ -104,7 +144,7 @@ class OpenVinoBackend:
         try:
             import openvino as ov
         except ImportError:
-            raise _unavailable("openvino") from None
+            raise unavailable("openvino") from None
         self.version = ov.get_version()
         core = ov.Core()
         prec = _OV_PRECISION.get((inference_precision or "f32").lower())
@@ -118,12 +158,15 @@ class OpenVinoBackend:
         try:
             model = core.read_model(os.fspath(graph_path), os.fspath(weights_path) if weights_path else None)
         except Exception as e:
-            raise BundleError(f"{graph_path}: OpenVINO cannot read this graph ({type(e).__name__}: "
-                              f"{str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
+            why = _tool_reason(e)
+            blamed = _ov_file_blamed(why, graph_path, weights_path)
+            what = "weights file" if blamed != graph_path else "graph"
+            raise BundleError(f"{blamed}: OpenVINO cannot read this {what} ({why})"
+                              + (f"; graph {graph_path.name}" if blamed != graph_path else "")) from None
         try:
             self._compiled = core.compile_model(model, "CPU", config)
         except Exception as e:
-            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            msg = _tool_reason(e)
             if prec != "f32":
                 raise BackendUnavailableError(f"{graph_path}: OpenVINO could not compile with inference precision "
                                               f"{prec} on this CPU ({msg})") from None
@@ -161,8 +204,17 @@ class OpenVinoBackend:
 def load_backend(name: str, graph_path: str | os.PathLike, threads: int | None = None,
                  inference_precision: str | None = None, weights_path: str | os.PathLike | None = None,
                  options: dict[str, Any] | None = None) -> Backend:
-    """Load ``graph_path`` with backend ``name`` ("onnxruntime" | "openvino"). Raises BackendUnavailableError
-    when the backend is not installed, BundleError when it cannot load the graph."""
+    """Load ``graph_path`` with backend ``name`` ("onnxruntime" | "openvino"). ``threads`` is capped at the
+    machine's logical CPUs (:func:`cap_threads`; the backend's ``threads_note`` says so). Raises
+    BackendUnavailableError when the backend is not installed, BundleError when it cannot load the graph."""
+    threads, note = cap_threads(threads)
+    be = _load(name, graph_path, threads, inference_precision, weights_path, options)
+    be.threads_note = note
+    return be
+
+
+def _load(name: str, graph_path: str | os.PathLike, threads: int | None, inference_precision: str | None,
+          weights_path: str | os.PathLike | None, options: dict[str, Any] | None) -> Backend:
     if name == "onnxruntime":
         return OrtBackend(Path(graph_path), threads, options)
     if name == "openvino":

@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -15,6 +14,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, run_cli
 from dex_edge.calib.errors import DexError
 
 EPILOG_FIT = """\
@@ -62,11 +62,22 @@ def _size_arg(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (e.g. 640x480), got {s!r}") from None
 
 
+def _threads(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = CliParser(
         prog="dex-calib",
         description="Fit a bundle's calibration probe (Kannala-Brandt distortion from the Extender affinities, "
-                    "paper section 5 'DEX Decoding') and decode cameras from images.")
+                    "paper section 5 'DEX Decoding') and decode cameras from images.",
+        epilog=EXIT_CODES_HELP)
     sub = p.add_subparsers(dest="cmd", metavar="{fit,decode,import}")
     sub.required = True
 
@@ -76,18 +87,19 @@ def build_parser() -> argparse.ArgumentParser:
                         help="inference backend (default: auto)")
         sp.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8"],
                         help="which of the bundle's DEX graphs to run (default: fp32)")
-        sp.add_argument("--threads", type=int, default=None, help="intra-op threads (default: backend's)")
+        sp.add_argument("--threads", type=_threads, default=None,
+                        help="intra-op threads (default: backend's; capped at the logical CPUs)")
         sp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bars, only the result")
 
     f = sub.add_parser("fit", help="fit the probe on synthetic fisheye warps and write it into the bundle",
                        description="Fit the calibration probe by ALS and write it into the bundle.",
-                       epilog=EPILOG_FIT, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       epilog=EPILOG_FIT + "\n" + EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(f)
     src = f.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", metavar="DIR", help="perspective images to warp (png/jpg/...)")
     src.add_argument("--synthetic", type=int, metavar="N",
-                     help="N samples from built-in renders of procedural rooms (calib.render)")
+                     help="N samples from built-in renders of procedural rooms (dex_edge.synth)")
     f.add_argument("--samples", type=int, default=None, metavar="N",
                    help="number of fisheye samples with --images (default: 4 per image); images are reused "
                         "with different k")
@@ -114,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("decode", help="decode k1..k4 (and the camera they imply) from images",
                        description="Decode Kannala-Brandt distortion from images with the bundle's probe.",
-                       epilog=EPILOG_DECODE, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       epilog=EPILOG_DECODE + "\n" + EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     common(d)
     d.add_argument("images", nargs="+", metavar="IMAGE", help="fisheye image(s) of one camera")
     d.add_argument("--intrinsics", choices=["bundle", "center", "user"], default=None,
@@ -138,25 +150,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------------------------------------
-def _session(args: argparse.Namespace, auto_decode: bool = True):
+def _session(args: argparse.Namespace):
+    """A Session that never decodes a camera by itself (fitting and decoding ask for affinities explicitly)."""
     from dex_edge.runtime.session import Session
 
-    s = Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads)
-    cal = getattr(s, "_calibrator", None)
-    if cal is not None and not auto_decode:
-        cal.auto = False  # fitting: never decode a camera from an older probe
-    return s
+    return Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads,
+                   auto_decode=False)
 
 
 def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
-    from dex_edge.calib.probe import fit_probe, format_tables, probe_metrics, probe_skill, select_ridge
-    from dex_edge.runtime.calibration import (builtin_images, collect_samples, list_images, read_extenders, utc_now,
-                                     write_probe_to_bundle)
-    from dex_edge.runtime.manifest import read_manifest
+    from dex_edge.calib.probe import format_tables
+    from dex_edge.runtime.bundle import Bundle
+    from dex_edge.runtime.images import list_images
+    from dex_edge.runtime.probe_fit import (builtin_images, collect_samples, fit_bundle_probe, read_bundle_extenders,
+                                            write_probe_to_bundle)
 
     say = (lambda *a: None) if (args.quiet or args.json) else (lambda *a: print(*a, file=sys.stderr))
-    m = read_manifest(args.bundle)
-    ext = read_extenders(args.bundle, m, ckpt=args.ckpt)  # fail early, before running anything
+    ext = read_bundle_extenders(Bundle.open(args.bundle), ckpt=args.ckpt)  # fail early, before running anything
     if args.iters < 1:
         raise DexError(f"--iters: expected >= 1, got {args.iters}")
     t0 = time.perf_counter()
@@ -172,67 +182,35 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
         n_img = min(n, 48)
         say(f"rendering {n_img} built-in perspective images ...")
         images = builtin_images(n_img, seed=args.seed, theta_edge_deg=args.theta_edge)
-        img_desc = f"{n_img} built-in renders (calib.render, seed {args.seed})"
+        img_desc = f"{n_img} built-in renders (procedural rooms, seed {args.seed})"
     if n < 2:
         raise DexError(f"--samples: expected at least 2, got {n}")
-    s = _session(args, auto_decode=False)
+    s = _session(args)
     samples = collect_samples(s, images, n, seed=args.seed, size=args.size, theta_edge_deg=args.theta_edge,
                               progress=_progress(args.quiet or args.json, "samples"))
     t_collect = time.perf_counter() - t0
-    tr, te = samples.split(args.heldout, args.seed)
     t1 = time.perf_counter()
-    sel = None
-    if str(args.ridge).lower() == "auto":
-        sel = select_ridge(samples.affinities[tr], ext.E, samples.k[tr], groups=samples.image_index[tr],
-                           folds=min(4, max(2, len(tr) // 4)), seed=args.seed)
-        ridge = sel.ridge
-        say("ridge by cross-validation: " + ", ".join(f"{g:g}: {m:.3e}" for g, m in zip(sel.grid, sel.cv_mse))
-            + f" -> {ridge:g}")
-    else:
-        try:
-            ridge = float(args.ridge)
-        except ValueError:
-            raise DexError(f"--ridge: expected a number >= 0 or 'auto', got {args.ridge!r}") from None
-    res = fit_probe(samples.affinities[tr], ext.E, samples.k[tr], ridge=ridge, iters=args.iters,
-                    seed=args.seed, layers=ext.layers, restarts=args.restarts)
+    fit = fit_bundle_probe(samples, ext, heldout=args.heldout, seed=args.seed, ridge=args.ridge, iters=args.iters,
+                           restarts=args.restarts, log=say)
     t_fit = time.perf_counter() - t1
-    m_tr = probe_metrics(res.probe.decode_each(samples.affinities[tr]), samples.k[tr])
-    splits = {f"train (N={len(tr)})": m_tr}
-    m_te = None
-    if len(te):
-        m_te = probe_metrics(res.probe.decode_each(samples.affinities[te]), samples.k[te])
-        splits[f"held-out (N={len(te)})"] = m_te
-    # the trivial baseline: always predict the training mean of k
-    base = probe_metrics(np.repeat(samples.k[tr].mean(0, keepdims=True), len(te) or len(tr), axis=0),
-                         samples.k[te] if len(te) else samples.k[tr])
-    table = format_tables(splits, fmt=args.table_format)
-    # the held-out skill (probe vs the mean-k baseline) travels with the probe; unknown without held-out samples
-    skill = (probe_skill(res.probe, samples.affinities[te], samples.k[te], samples.k[tr].mean(0))
-             if len(te) else None)
-    probe = res.probe.with_skill(skill)
-    fit_info = {
-        "created_utc": utc_now(), "n_train": int(len(tr)), "n_heldout": int(len(te)), "ridge": ridge,
-        "ridge_selection": None if sel is None else {"grid": sel.grid, "cv_mse": sel.cv_mse, "folds": sel.folds},
-        "seed": args.seed, "iterations": res.iterations, "converged": res.converged, "notes": res.notes,
-        "images": img_desc, "size": list(samples.size), "extenders_source": ext.source,
-        "metrics": {"train": m_tr.to_dict(), "heldout": None if m_te is None else m_te.to_dict(),
-                    "mean_k_baseline": base.to_dict()},
-        "skill": None if skill is None else skill.to_dict(),
-    }
+    splits = {f"train (N={len(fit.train)})": fit.train_metrics}
+    if fit.heldout_metrics is not None:
+        splits[f"held-out (N={len(fit.heldout)})"] = fit.heldout_metrics
+    fit_info = dict(fit.info, images=img_desc)
     written = None
     if not args.no_write:
-        written = write_probe_to_bundle(args.bundle, probe,
-                                        {"intrinsics": samples.convention, "fit": fit_info})
+        written = write_probe_to_bundle(args.bundle, fit.probe, {"intrinsics": samples.convention, "fit": fit_info})
     if args.save_wd:
-        np.savez(args.save_wd, W_D=res.W_D, W_L=res.W_L, layers=np.asarray(ext.layers))
+        np.savez(args.save_wd, W_D=fit.W_D, W_L=fit.W_L, layers=np.asarray(ext.layers))
     if args.save_samples:
         np.savez(args.save_samples, affinities=samples.affinities, k=samples.k, theta_star=samples.theta_star,
-                 focal=samples.focal, image_index=samples.image_index, train=tr, heldout=te)
-    return {"command": "fit", "bundle": str(args.bundle), "probe_file": written, "table": table,
-            "fit": fit_info, "skill": fit_info["skill"], "W_L": res.W_L.tolist(), "layers": ext.layers,
+                 focal=samples.focal, image_index=samples.image_index, train=fit.train, heldout=fit.heldout)
+    return {"command": "fit", "bundle": str(args.bundle), "probe_file": written,
+            "table": format_tables(splits, fmt=args.table_format),
+            "fit": fit_info, "skill": fit_info["skill"], "W_L": fit.W_L.tolist(), "layers": ext.layers,
             "timings_s": {"collect": t_collect, "fit": t_fit},
             "infer_ms_median": float(np.nanmedian(samples.infer_ms)) if samples.infer_ms else None,
-            "baseline_table": format_tables({"mean-k baseline": base}, fmt=args.table_format)}
+            "baseline_table": format_tables({"mean-k baseline": fit.baseline_metrics}, fmt=args.table_format)}
 
 
 def _policy(args: argparse.Namespace, manifest_raw: dict):
@@ -256,28 +234,29 @@ def _policy(args: argparse.Namespace, manifest_raw: dict):
 
 
 def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
-    from dex_edge.runtime.calibration import bundle_probe, decode_camera, read_image_rgb
+    from dex_edge.runtime.decoder import CameraDecoder
+    from dex_edge.runtime.images import read_image_rgb
 
-    s = _session(args, auto_decode=False)
-    probe = bundle_probe(args.bundle, s.manifest)
+    s = _session(args)
+    probe = s.bundle.probe()
     if probe is None:
         raise DexError(f"{args.bundle}: the bundle has no probe; fit one first with `dex-calib fit {args.bundle} "
                        "--synthetic 200 --ckpt ext.safetensors`")
-    policy = _policy(args, s.manifest.raw)
-    affs, sizes, infer = [], set(), []
+    decoder = CameraDecoder(probe, _policy(args, s.manifest.raw))
+    affs, sizes, infer = [], [], []
     for path in _progress(args.quiet or args.json, "decode")(args.images):
         img = read_image_rgb(path)
-        sizes.add((img.shape[1], img.shape[0]))
-        if len(sizes) > 1:
-            raise DexError(f"{path}: size {img.shape[1]}x{img.shape[0]} differs from the first image's "
-                           f"{sorted(sizes)[0]}; decode the images of one camera (one size) together")
-        p = s.run(img)
-        if p.affinity is None:
-            raise DexError(f"{args.bundle}: the graph has no 'affinity' output; decoding needs a DEX graph")
-        affs.append(p.affinity)
-        infer.append(p.timings_ms.get("infer", float("nan")))
-    w, h = sizes.pop()
-    st = decode_camera(probe, np.stack(affs), w, h, policy)
+        wh = (img.shape[1], img.shape[0])
+        if sizes and wh != sizes[0][0]:
+            (fw, fh), first = sizes[0]
+            raise DexError(f"{path}: size {wh[0]}x{wh[1]} differs from the first image's {fw}x{fh} ({first}); "
+                           "decode the images of one camera (one size) together")
+        sizes.append((wh, path))
+        aff, ms = s.affinity(img)
+        affs.append(aff)
+        infer.append(ms)
+    (w, h), _first = sizes[0]
+    st = decoder.decode(np.stack(affs), w, h)
     cam = st.camera
     if args.write_camera:
         from dex_edge.calib.io import write_camera_json
@@ -299,12 +278,13 @@ def cmd_decode(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_import(args: argparse.Namespace) -> dict[str, Any]:
-    from dex_edge.runtime.calibration import probe_from_checkpoint, utc_now, write_probe_to_bundle
+    from dex_edge.runtime.bundle import Bundle
+    from dex_edge.runtime.probe_fit import probe_from_checkpoint, utc_now, write_probe_to_bundle
 
-    probe = probe_from_checkpoint(args.bundle, args.ckpt)
-    conv = {"rule": "edge_theta", "theta_edge_deg": float(args.theta_edge), "fold_margin": 0.95,
-            "principal_point": "center", "square_pixels": True,
-            "definition": "f * theta_d(min(theta_edge, fold_margin * theta_star)) = min(w, h) / 2"}
+    probe = probe_from_checkpoint(Bundle.open(args.bundle), args.ckpt)
+    from dex_edge.calib.warp import FisheyeConvention
+
+    conv = FisheyeConvention.edge_theta(float(args.theta_edge), 0.95).to_dict()
     name = write_probe_to_bundle(args.bundle, probe, {"intrinsics": conv,
                                                       "fit": {"source": f"checkpoint {args.ckpt}",
                                                               "created_utc": utc_now()}})
@@ -363,21 +343,26 @@ def _print_decode(r: dict) -> None:
         print(f"camera written: {r['camera_file']}")
 
 
+_OUTPUT_ARGS = (("save_samples", "--save-samples"), ("save_wd", "--save-wd"), ("write_camera", "--write-camera"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+
+    def work() -> int:
+        for attr, flag in _OUTPUT_ARGS:  # refuse unwritable outputs before any inference
+            if getattr(args, attr, None):
+                check_writable_file(getattr(args, attr), flag)
         r = {"fit": cmd_fit, "decode": cmd_decode, "import": cmd_import}[args.cmd](args)
-    except DexError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(r, indent=2, default=float))
-    else:
-        if args.cmd == "import":
+        if args.json:
+            print(dumps(r))
+        elif args.cmd == "import":
             print(f"probe imported from {args.ckpt}: {r['bundle']}/{r['probe_file']} (layers {r['layers']})")
         else:
             (_print_fit if args.cmd == "fit" else _print_decode)(r)
-    return 0
+        return EXIT_OK
+
+    return run_cli(work, "dex-calib", json_mode=getattr(args, "json", False))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,3 +18,13 @@ class BackendUnavailableError(DexError, ImportError):
 
 class CameraMismatchError(DexError, ValueError):
     """A camera's image size cannot be mapped onto the image being processed."""
+
+
+class CheckpointError(DexError, ValueError):
+    """An Extender checkpoint is malformed, unsafe to load, or does not match the backbone (the one type for both
+    the torch loader in ``dex_edge.export.checkpoint`` and the torch-free reader in
+    ``dex_edge.runtime.checkpoint_format``; ``dex_edge.export.errors`` re-exports it)."""
+
+
+class TokenizerError(DexError, ValueError):
+    """A label cannot be tokenized (empty, too long, not a string) or the vocabulary file is missing/altered."""

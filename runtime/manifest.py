@@ -25,7 +25,9 @@ A bundle is a directory holding ``manifest.json`` and the files it lists. Schema
     }
 
 Paths are relative to the bundle directory and use ``/``. Every file a graph, the LUT or the probe names is
-listed in ``files``; :func:`verify_files` checks sizes and hashes and fails closed, naming the file.
+listed in ``files`` (a graph's ``files`` also names its ONNX external-data files). This module validates the
+structure; :class:`dex_edge.runtime.bundle.Bundle` is the one reader (it checks sizes and hashes and fails closed,
+naming the file).
 """
 from __future__ import annotations
 
@@ -69,11 +71,12 @@ class GraphEntry:
     weights: str | None = None
     inference_precision: str | None = None
     parity: dict = field(default_factory=dict)
+    files: tuple[str, ...] = ()  # every file the graph reads (main, weights, ONNX external data)
 
     def to_dict(self) -> dict:
         return {"id": self.id, "variant": self.variant, "format": self.format, "precision": self.precision,
                 "file": self.file, "weights": self.weights, "inference_precision": self.inference_precision,
-                "parity": self.parity}
+                "parity": self.parity, "files": list(self.files)}
 
 
 @dataclass
@@ -127,8 +130,14 @@ class Manifest:
 
     @property
     def graphs(self) -> list[GraphEntry]:
-        return [GraphEntry(**{k: g.get(k) for k in GraphEntry.__dataclass_fields__ if k in g})
-                for g in self.raw["graphs"]]
+        out = []
+        for g in self.raw["graphs"]:
+            kw = {k: g.get(k) for k in GraphEntry.__dataclass_fields__ if k in g}
+            names = list(g.get("files") or [])
+            names += [n for n in (g["file"], g.get("weights")) if n and n not in names]
+            kw["files"] = tuple(names)
+            out.append(GraphEntry(**kw))
+        return out
 
     def find_graph(self, variant: str, fmt: str, precision: str) -> GraphEntry | None:
         for g in self.graphs:
@@ -205,6 +214,9 @@ def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
         for k in ("file", "weights"):
             if g.get(k) is not None and g[k] not in raw["files"]:
                 raise _fail(where, f"graphs[{i}].{k}", f"names {g[k]!r}, which 'files' does not list")
+        for f in g.get("files") or []:
+            if f not in raw["files"]:
+                raise _fail(where, f"graphs[{i}].files", f"names {f!r}, which 'files' does not list")
     for k in ("lut",):
         if raw.get(k) is not None and raw[k] not in raw["files"]:
             raise _fail(where, k, f"names {raw[k]!r}, which 'files' does not list")
@@ -216,7 +228,7 @@ def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
 
 
 def read_manifest(bundle_dir: str | os.PathLike) -> Manifest:
-    """Read and validate ``bundle_dir/manifest.json`` (does not hash files; see :func:`verify_files`)."""
+    """Read and validate ``bundle_dir/manifest.json`` (does not hash files; :class:`dex_edge.runtime.bundle.Bundle` does)."""
     d = Path(bundle_dir)
     if not d.is_dir():
         raise BundleError(f"{d}: not a bundle directory (expected a directory holding {MANIFEST_NAME})")
@@ -230,26 +242,6 @@ def read_manifest(bundle_dir: str | os.PathLike) -> Manifest:
     m = validate_manifest(raw, where=str(p))
     m.path = p
     return m
-
-
-def verify_files(bundle_dir: str | os.PathLike, manifest: Manifest, only: list[str] | None = None) -> None:
-    """Check size and sha256 of every listed file (or of ``only``). Fails closed, naming the file."""
-    d = Path(bundle_dir)
-    names = only if only is not None else list(manifest.files)
-    for name in names:
-        meta = manifest.files.get(name)
-        if meta is None:
-            raise BundleError(f"{d / MANIFEST_NAME}: file {name!r} is used but not listed in 'files'")
-        f = d / name
-        if not f.is_file():
-            raise BundleError(f"{f}: listed in the manifest but missing from the bundle")
-        size = f.stat().st_size
-        if size != int(meta["size"]):
-            raise BundleError(f"{f}: size {size} bytes, manifest says {meta['size']} (file truncated or replaced)")
-        digest = sha256_file(f)
-        if digest != meta["sha256"]:
-            raise BundleError(f"{f}: sha256 {digest[:12]}… does not match the manifest's {meta['sha256'][:12]}… "
-                              "(file corrupt or tampered with)")
 
 
 def file_entry(path: str | os.PathLike) -> dict:

@@ -3,7 +3,9 @@
 What is measured, exactly: the graph call alone (``backend.run`` on a preallocated (1,3,H,W) float32 input,
 outputs returned as numpy arrays), with no pre/post-processing; base and DEX graphs are loaded side by side and
 called in alternating pairs, the order flipped every pair (A B, B A, A B …) so drift and cache effects hit both
-equally. The DEX/base ratio is median(DEX)/median(base) with a 95 % percentile bootstrap over the pairs.
+equally. The DEX/base ratio is the median over pairs of DEX/base, each pair timed back to back (slow load changes
+cancel within a pair; the median ignores single preempted calls), with a 95 % percentile bootstrap over the pairs;
+an interval wider than ±5 % is reported as too noisy to conclude.
 Memory is reported two ways: the graph's weight bytes on disk and the process RSS growth when the graph is
 loaded and run once (the paper's "memory" column is the former).
 """
@@ -18,8 +20,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from dex_edge.runtime.bundle import Bundle
 from dex_edge.runtime.errors import BundleError
-from dex_edge.runtime.manifest import Manifest, read_manifest, verify_files
 from dex_edge.runtime.profiling import (CpuInfo, LatencyStats, RatioCI, cpu_info, current_rss_mb, latency_stats,
                                paired_ratio, peak_rss_mb)
 
@@ -136,8 +138,9 @@ class OverheadReport:
     skipped: list[str] = field(default_factory=list)
     python: str = field(default_factory=platform.python_version)
     what: str = ("graph call only (backend.run on a preallocated 1x3xHxW float32 input), base and DEX loaded side "
-                 "by side, alternating pairs with the order flipped every pair; ratio = median(DEX)/median(base), "
-                 "95% percentile bootstrap over pairs")
+                 "by side, alternating pairs with the order flipped every pair; ratio = median over pairs of "
+                 "DEX/base (each pair timed back to back), 95% percentile bootstrap over pairs; 'too noisy to "
+                 "conclude' when the interval is wider than +-5%")
 
     def to_dict(self, with_samples: bool = True) -> dict:
         return {"bundle": self.bundle, "backbone": self.backbone, "input_size": list(self.input_size),
@@ -170,7 +173,8 @@ class OverheadReport:
             out.append([f"{r.backend} {r.precision}", f"{r.base.weight_bytes / 1e6:.2f} MB",
                         f"{r.dex.weight_bytes / 1e6:.2f} MB (+{(r.dex.weight_bytes - r.base.weight_bytes) / 1e6:.3f})",
                         f"{r.added_ms:+.2f} ms ({r.added_pct:+.1f} %)",
-                        f"{r.ratio.ratio:.3f} [{r.ratio.lo:.3f}, {r.ratio.hi:.3f}]"])
+                        f"{r.ratio.ratio:.3f} [{r.ratio.lo:.3f}, {r.ratio.hi:.3f}]"
+                        + (" (too noisy to conclude)" if r.ratio.noisy else "")])
         return out
 
     PAPER_HEAD = ["backend", "Base memory", "DEX memory", "Inference", "DEX/base (95% CI)"]
@@ -182,7 +186,8 @@ class OverheadReport:
         lines = [f"dex-profile: {self.bundle}  ({self.backbone.get('family')}/{self.backbone.get('variant')}, "
                  f"{h}x{w}, {self.extender_layers} Extender layers x M={self.num_extenders}, "
                  f"{self.extender_parameters:,} params = {self.extender_bytes / 1e6:.3f} MB)",
-                 f"CPU: {self.cpu.model} ({self.cpu.logical_cores} logical cores; {', '.join(self.cpu.flags)})"]
+                 f"CPU: {self.cpu.model} ({self.cpu.logical_cores} logical cores; ISA {self.cpu.isa()}; flags "
+                 f"{', '.join(self.cpu.flags)})"]
         if self.matmul_peak:
             mp = self.matmul_peak
             lines.append(f"fp32 matmul peak: {mp.gflops:.1f} GFLOP/s ({mp.size}² sgemm, {mp.library}, "
@@ -229,8 +234,8 @@ class OverheadReport:
         plt.close(fig)
 
 
-def _input(manifest: Manifest, image: str | None) -> np.ndarray:
-    h, w = manifest.input_size
+def _input(bundle: Bundle, image: str | None) -> np.ndarray:
+    h, w = bundle.input.size
     if image is None:
         rng = np.random.default_rng(0)
         return np.ascontiguousarray(rng.uniform(0, 255, (1, 3, h, w)).astype(np.float32))
@@ -245,119 +250,138 @@ def _input(manifest: Manifest, image: str | None) -> np.ndarray:
     return np.ascontiguousarray(im.transpose(2, 0, 1)[None].astype(np.float32))
 
 
-def _weight_bytes(bundle: Path, manifest: Manifest, graph: dict) -> int:
-    return int(sum(manifest.files[f]["size"] for f in graph.get("files", [graph["file"]]) if f in manifest.files))
+def _weight_bytes(bundle: Bundle, graph) -> int:
+    files = bundle.manifest.files
+    return int(sum(files[f]["size"] for f in graph.files if f in files))
+
+
+def _check_bundle(b: Bundle, backends: list[str] | None, runs: int) -> list[str]:
+    """Refuse, before any timing, a bundle without a base+DEX pair or bad arguments; → the backends to time."""
+    from dex_edge.runtime.backends import BACKEND_FORMAT, backend_installed
+
+    variants = {g.variant for g in b.manifest.graphs}
+    if "base" not in variants:
+        raise BundleError(f"{b.dir}: has no base graphs to compare with; export it with --with-base "
+                          "(dex-export ... --with-base)")
+    if "dex" not in variants:
+        raise BundleError(f"{b.dir}: has no DEX graphs (exported without --ckpt?)")
+    if runs < 2:
+        raise BundleError(f"--runs {runs}: need at least 2 paired runs")
+    if backends is None:
+        backends = [name for name in ("onnxruntime", "openvino") if backend_installed(name)]
+    for name in backends:
+        if name not in BACKEND_FORMAT:
+            raise BundleError(f"--backends: unknown backend {name!r}; expected onnxruntime, openvino")
+    return backends
+
+
+@dataclass
+class _Loaded:
+    """One graph loaded for timing, with what loading it cost."""
+
+    graph: Any
+    backend: Any
+    load_ms: float
+    first_ms: float
+    rss_growth_mb: float
+
+
+def _load(b: Bundle, g: Any, backend: str, threads: int | None, feed: str, x: np.ndarray) -> _Loaded:
+    gc.collect()
+    rss0 = current_rss_mb()
+    t0 = time.perf_counter()
+    be = b.load_backend(g, backend, threads=threads, inference_precision=g.inference_precision)
+    load_ms = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    be.run({feed: x})
+    first_ms = (time.perf_counter() - t0) * 1e3
+    return _Loaded(g, be, load_ms, first_ms, current_rss_mb() - rss0)
+
+
+def _time_pairs(loaded: dict[str, _Loaded], feed: str, x: np.ndarray, runs: int, warmup: int,
+                max_runs: int | None = None) -> dict[str, list]:
+    """Alternating pairs, the order flipped every pair (A B, B A, ...), after ``warmup`` untimed pairs. With
+    ``max_runs`` > ``runs``, more batches of ``runs`` pairs follow while the DEX/base interval is still noisy
+    (:class:`~dex_edge.runtime.profiling.RatioCI`), up to ``max_runs`` pairs."""
+    for _ in range(warmup):
+        loaded["base"].backend.run({feed: x})
+        loaded["dex"].backend.run({feed: x})
+    samples: dict[str, list] = {"base": [], "dex": []}
+    target = max(runs, max_runs or runs)
+    i = 0
+    while i < target:
+        for variant in (("base", "dex") if i % 2 == 0 else ("dex", "base")):
+            t0 = time.perf_counter()
+            loaded[variant].backend.run({feed: x})
+            samples[variant].append((time.perf_counter() - t0) * 1e3)
+        i += 1
+        if i >= runs and i % runs == 0 and not paired_ratio(samples["base"], samples["dex"]).noisy:
+            break
+    return samples
+
+
+def _variant_result(b: Bundle, variant: str, ld: _Loaded, samples: list[float], gflop: float | None,
+                    peak: MatmulPeak | None) -> VariantResult:
+    st = latency_stats(samples)
+    ach = gflop / (st.p50 / 1e3) if gflop else None
+    return VariantResult(variant=variant, file=ld.graph.file, weight_bytes=_weight_bytes(b, ld.graph),
+                         load_ms=ld.load_ms, first_inference_ms=ld.first_ms, rss_growth_mb=ld.rss_growth_mb,
+                         latency=st, throughput_fps=1e3 / st.mean, gflop=gflop, achieved_gflops=ach,
+                         roofline_fraction=(ach / peak.gflops) if (ach and peak) else None,
+                         samples_ms=[float(v) for v in samples])
 
 
 def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precisions: list[str] | None = None,
                    runs: int = 50, warmup: int = 5, threads: int | None = None, image: str | None = None,
-                   matmul_peak: bool = True, progress: Callable[[str], None] | None = None) -> OverheadReport:
-    """Time base vs DEX graphs of ``bundle`` for each backend × precision (see the module docstring)."""
-    from dex_edge.runtime.backends import backend_installed, load_backend
+                   matmul_peak: bool = True, progress: Callable[[str], None] | None = None,
+                   max_runs: int | None = None) -> OverheadReport:
+    """Time base vs DEX graphs of ``bundle`` for each backend × precision (see the module docstring); ``max_runs``:
+    keep adding pairs while the interval is noisy, up to this many."""
+    from dex_edge.runtime.backends import BACKEND_FORMAT
 
-    bundle = Path(bundle)
-    m = read_manifest(bundle)
-    raw_graphs = m.raw["graphs"]
-    if not any(g["variant"] == "base" for g in raw_graphs):
-        raise BundleError(f"{bundle}: has no base graphs to compare with; export it with --with-base "
-                          "(dex-export ... --with-base)")
-    if not any(g["variant"] == "dex" for g in raw_graphs):
-        raise BundleError(f"{bundle}: has no DEX graphs (exported without --ckpt?)")
-    if runs < 2:
-        raise BundleError(f"--runs {runs}: need at least 2 paired runs")
-    fmt_of = {"onnxruntime": "onnx", "openvino": "openvino"}
-    if backends is None:
-        backends = [b for b in ("onnxruntime", "openvino") if backend_installed(b)]
-    for b in backends:
-        if b not in fmt_of:
-            raise BundleError(f"--backends: unknown backend {b!r}; expected onnxruntime, openvino")
+    b = Bundle.open(bundle)
+    m = b.manifest
+    backends = _check_bundle(b, backends, runs)
     precisions = precisions or ["fp32"]
-    x = _input(m, image)
+    x, feed = _input(b, image), b.input.name
     log = progress or (lambda s: None)
+    peak = measure_matmul_peak(threads=threads) if matmul_peak else None
+    gflops: dict[str, float | None] = {}
+    for variant in ("base", "dex"):  # FLOPs are a property of the fp32 ONNX graph (other precisions compute the same)
+        g = m.find_graph(variant, "onnx", "fp32")
+        if g is not None:
+            from dex_edge.runtime.flops import count_flops
 
-    ext = m.extenders or {}
-    n_params = int(ext.get("parameters") or 0)
+            gflops[variant] = count_flops(b.file(g.file)).gflops
     results: list[PairResult] = []
     skipped: list[str] = []
-    flops_cache: dict[str, Any] = {}
-    peak = measure_matmul_peak(threads=threads) if matmul_peak else None
-
-    def gflop_of(variant: str) -> float | None:
-        # FLOPs are a property of the fp32 ONNX graph (the other precisions compute the same products)
-        if variant not in flops_cache:
-            g = next((g for g in raw_graphs if g["variant"] == variant and g["format"] == "onnx"
-                      and g["precision"] == "fp32"), None)
-            if g is None:
-                flops_cache[variant] = None
-            else:
-                from dex_edge.runtime.flops import count_flops
-
-                flops_cache[variant] = count_flops(bundle / g["file"]).gflops
-        return flops_cache[variant]
-
     for backend in backends:
         for prec in precisions:
-            pair = {}
-            for variant in ("base", "dex"):
-                g = next((g for g in raw_graphs if g["variant"] == variant and g["format"] == fmt_of[backend]
-                          and g["precision"] == prec), None)
-                if g is None:
-                    break
-                pair[variant] = g
-            if len(pair) < 2:
+            pair = {v: m.find_graph(v, BACKEND_FORMAT[backend], prec) for v in ("base", "dex")}
+            if None in pair.values():
                 skipped.append(f"{backend} {prec}: no base+DEX pair in the bundle")
                 log(skipped[-1] + ", skipped")
                 continue
-            verify_files(bundle, m, only=sorted({f for g in pair.values() for f in g.get("files", [g["file"]])}))
-            loaded, info = {}, {}
-            for variant, g in pair.items():
-                gc.collect()
-                rss0 = current_rss_mb()
-                t0 = time.perf_counter()
-                be = load_backend(backend, bundle / g["file"], threads=threads,
-                                  inference_precision=g.get("inference_precision"),
-                                  weights_path=(bundle / g["weights"]) if g.get("weights") else None)
-                load_ms = (time.perf_counter() - t0) * 1e3
-                t0 = time.perf_counter()
-                be.run({"image": x})
-                first_ms = (time.perf_counter() - t0) * 1e3
-                loaded[variant] = be
-                info[variant] = (load_ms, first_ms, current_rss_mb() - rss0)
+            loaded = {v: _load(b, g, backend, threads, feed, x) for v, g in pair.items()}
             log(f"{backend} {prec}: warm-up {warmup}, {runs} paired runs")
-            for _ in range(warmup):
-                loaded["base"].run({"image": x})
-                loaded["dex"].run({"image": x})
-            samples = {"base": [], "dex": []}
-            for i in range(runs):
-                order = ("base", "dex") if i % 2 == 0 else ("dex", "base")
-                for variant in order:
-                    t0 = time.perf_counter()
-                    loaded[variant].run({"image": x})
-                    samples[variant].append((time.perf_counter() - t0) * 1e3)
-            vres = {}
-            for variant in ("base", "dex"):
-                st = latency_stats(samples[variant])
-                gf = gflop_of(variant)
-                ach = gf / (st.p50 / 1e3) if gf else None
-                vres[variant] = VariantResult(
-                    variant=variant, file=pair[variant]["file"], weight_bytes=_weight_bytes(bundle, m, pair[variant]),
-                    load_ms=info[variant][0], first_inference_ms=info[variant][1], rss_growth_mb=info[variant][2],
-                    latency=st, throughput_fps=1e3 / st.mean, gflop=gf, achieved_gflops=ach,
-                    roofline_fraction=(ach / peak.gflops) if (ach and peak) else None,
-                    samples_ms=[float(s) for s in samples[variant]])
-            ratio = paired_ratio(samples["base"], samples["dex"])
+            samples = _time_pairs(loaded, feed, x, runs, warmup, max_runs)
+            vres = {v: _variant_result(b, v, loaded[v], samples[v], gflops.get(v), peak) for v in ("base", "dex")}
             added = vres["dex"].latency.p50 - vres["base"].latency.p50
-            be = loaded["dex"]
+            be = loaded["dex"].backend
             results.append(PairResult(backend=backend, backend_version=str(getattr(be, "version", "?")),
-                                      precision=prec, threads=getattr(be, "threads_effective", threads), runs=runs,
-                                      warmup=warmup, base=vres["base"], dex=vres["dex"], ratio=ratio,
+                                      precision=prec, threads=getattr(be, "threads_effective", threads),
+                                      runs=len(samples["base"]),
+                                      warmup=warmup, base=vres["base"], dex=vres["dex"],
+                                      ratio=paired_ratio(samples["base"], samples["dex"]),
                                       added_ms=added, added_pct=100.0 * added / vres["base"].latency.p50))
             del loaded
     if not results:
-        have = sorted({(g["format"], g["precision"]) for g in raw_graphs})
+        have = sorted({(g.format, g.precision) for g in m.graphs})
         raise BundleError(f"{bundle}: no base+DEX pair for any of {', '.join(backends)} x {', '.join(precisions)}; "
                           f"the bundle has {', '.join(f'{f} {p}' for f, p in have)}")
-    return OverheadReport(bundle=str(bundle), skipped=skipped, backbone=m.backbone, input_size=m.input_size,
+    ext = m.extenders or {}
+    n_params = int(ext.get("parameters") or 0)
+    return OverheadReport(bundle=str(bundle), skipped=skipped, backbone=m.backbone, input_size=b.input.size,
                           extender_parameters=n_params, extender_bytes=4 * n_params,
                           extender_layers=len(ext.get("layers", [])), num_extenders=int(ext.get("num_extenders", 0)),
                           results=results, cpu=cpu_info(), matmul_peak=peak, peak_rss_mb=peak_rss_mb())

@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -99,12 +99,21 @@ def make_plan(src_hw: tuple[int, int], dst_hw: tuple[int, int], mode: str) -> Re
     return ResizePlan(sh, sw, dh, dw, mode, top, left, ch, cw, ph, pw)
 
 
-def check_image(image: object, input_range: Sequence[float] | None, name: str = "image") -> tuple[float, float]:
-    """Validate an image for ``Session.run`` and return its value range (lo, hi).
+class ImageCheck(NamedTuple):
+    """What :func:`check_image` found: the image's value range (lo, hi) and a warning (None when all is well)."""
+
+    value_range: tuple[float, float]
+    warning: str | None
+
+
+def check_image(image: object, input_range: Sequence[float] | None, name: str = "image") -> ImageCheck:
+    """Validate an image for ``Session.run`` → :class:`ImageCheck` (value range, warning).
 
     Accepts an H×W×3 ``numpy.ndarray``: uint8 (range 0–255; ``input_range`` None or (0, 255)), or float16/32/64
     with ``input_range`` (0, 1) or (0, 255) stated, finite, and inside that range (1e-3 tolerance).
-    Raises :class:`InputImageError` naming the argument and what was expected.
+    Raises :class:`InputImageError` naming the argument and what was expected. Warns (it cannot know for sure)
+    when a float image declared 0–255 has every value ≤ 1: most likely a 0–1 image, which would run ~255×
+    too dark.
     """
     if not isinstance(image, np.ndarray):
         raise InputImageError(f"{name}: expected a numpy.ndarray H×W×3 (uint8 RGB), got {type(image).__name__}")
@@ -131,7 +140,7 @@ def check_image(image: object, input_range: Sequence[float] | None, name: str = 
         if rng not in (None, (0.0, 255.0)):
             raise InputImageError(f"input_range={input_range!r} given for a uint8 image; uint8 images are 0–255 "
                                   "(leave input_range out)")
-        return (0.0, 255.0)
+        return ImageCheck((0.0, 255.0), None)
     if image.dtype in (np.float16, np.float32, np.float64):
         if rng is None:
             raise InputImageError(f"{name}: {image.dtype} image needs its value range: pass input_range=(0, 1) or "
@@ -145,7 +154,11 @@ def check_image(image: object, input_range: Sequence[float] | None, name: str = 
         if mn < rng[0] - tol or mx > rng[1] + tol:
             raise InputImageError(f"{name}: values span [{mn:g}, {mx:g}], outside input_range "
                                   f"[{rng[0]:g}, {rng[1]:g}]")
-        return rng
+        warning = None
+        if rng[1] == 255.0 and mx <= 1.0:
+            warning = (f"{name}: every value is in [{mn:g}, {mx:g}] but input_range=(0, 255) was given; if this is "
+                       "a 0–1 image, pass input_range=(0, 1) (as given it reaches the network ~255x too dark)")
+        return ImageCheck(rng, warning)
     raise InputImageError(f"{name}: dtype {image.dtype} not supported; expected uint8 (0–255) or float32/float64 "
                           "with input_range=(0, 1) or (0, 255)")
 

@@ -8,10 +8,9 @@ interval. Torch-free: it needs only the runtime install.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
-from dex_edge.calib.errors import DexError
+from dex_edge.calib.cliutil import (EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, run_cli)
 
 EPILOG = """\
 examples:
@@ -21,23 +20,41 @@ examples:
 
 output: a table per graph (p50/p90/p99 ms, first-inference ms, fps, weight MB, RSS growth, GFLOP, GFLOP/s, share
 of the measured matmul peak) and the paper's Table 4 block (Base memory | DEX memory | Inference +ms, +%).
-exit codes: 0 ok, 2 bad input (bundle without base graphs, unknown backend, ...).
-"""
+bad input (a bundle without base graphs, an unknown backend, an unwritable --json/--plot path) is refused before
+any timing.
+""" + EXIT_CODES_HELP + "\n"
 
 
 def _csv(s: str) -> list[str]:
     return [x.strip().lower() for x in s.split(",") if x.strip()]
 
 
+def _int_at_least(lo: int):
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
+        return v
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dex-profile", description=__doc__, epilog=EPILOG,
+    p = CliParser(prog="dex-profile", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("bundle", help="bundle directory (exported with --with-base)")
     p.add_argument("--backends", type=_csv, help="onnxruntime,openvino (default: every installed one)")
     p.add_argument("--precision", type=_csv, default=["fp32"], help="fp32[,fp16,bf16,int8] (default fp32)")
-    p.add_argument("--runs", type=int, default=50, help="paired runs per backend x precision (default 50)")
-    p.add_argument("--warmup", type=int, default=5, help="warm-up calls per graph (default 5)")
-    p.add_argument("--threads", type=int, help="intra-op threads (default: the backend's own choice)")
+    p.add_argument("--runs", type=_int_at_least(2), default=50,
+                   help="paired runs per backend x precision (default 50, at least 2)")
+    p.add_argument("--max-runs", type=_int_at_least(2), default=None,
+                   help="keep adding batches of --runs pairs while the DEX/base interval is wider than ±5 %% (the "
+                        "machine is noisy), up to this many pairs (default: --runs, no extension)")
+    p.add_argument("--warmup", type=_int_at_least(0), default=5, help="warm-up calls per graph (default 5)")
+    p.add_argument("--threads", type=_int_at_least(1),
+                   help="intra-op threads (default: the backend's own choice; capped at the logical CPUs)")
     p.add_argument("--image", help="input image (resized to the export size); default: seeded noise")
     p.add_argument("--no-peak", action="store_true", help="skip the matmul-peak microbenchmark")
     p.add_argument("--json", metavar="FILE", help="write the full report (with every sample) as JSON; '-' = stdout")
@@ -49,29 +66,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from dex_edge.runtime.overhead import profile_bundle
+    json_stdout = args.json == "-"
 
-    log = (lambda s: None) if args.quiet else (lambda s: print(f"[dex-profile] {s}", file=sys.stderr, flush=True))
-    try:
+    def work() -> int:
+        from dex_edge.runtime.overhead import profile_bundle
+
+        if args.json and not json_stdout:
+            check_writable_file(args.json, "--json")
+        if args.plot:
+            check_writable_file(args.plot, "--plot")
+        quiet = args.quiet or json_stdout
+        log = (lambda s: None) if quiet else (lambda s: print(f"[dex-profile] {s}", file=sys.stderr, flush=True))
         rep = profile_bundle(args.bundle, backends=args.backends, precisions=args.precision, runs=args.runs,
                              warmup=args.warmup, threads=args.threads, image=args.image,
-                             matmul_peak=not args.no_peak, progress=log)
+                             matmul_peak=not args.no_peak, progress=log, max_runs=args.max_runs)
         if args.plot:
             rep.plot(args.plot)
-        if args.json and args.json != "-":
+        if args.json and not json_stdout:
             from dex_edge.calib.atomic import write_text_atomic
 
-            write_text_atomic(args.json, json.dumps(rep.to_dict(), indent=2))
-    except DexError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.json == "-":
-        print(json.dumps(rep.to_dict(), indent=2))
-    elif args.markdown:
-        print(rep.markdown())
-    else:
-        print(rep)
-    return 0
+            write_text_atomic(args.json, dumps(rep.to_dict()))
+        if json_stdout:
+            print(dumps(rep.to_dict()))
+        elif args.markdown:
+            print(rep.markdown())
+        else:
+            print(rep)
+        return EXIT_OK
+
+    return run_cli(work, "dex-profile", json_mode=json_stdout)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -11,9 +11,8 @@ import os
 import platform
 import resource
 import sys
-import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -55,36 +54,56 @@ def latency_stats(samples_ms: Sequence[float] | np.ndarray) -> LatencyStats:
 
 @dataclass(frozen=True)
 class RatioCI:
-    """Ratio of two paired latency series (B / A) with a bootstrap confidence interval."""
+    """Ratio of two paired latency series (B / A) with a bootstrap confidence interval.
 
-    ratio: float          # median(b) / median(a)
+    ``ratio`` is the median of the per-pair ratios b_i / a_i: each pair was timed back to back, so slow changes of
+    the machine's load cancel within a pair, and the median ignores the preemption spikes a loaded machine adds to
+    single calls. ``noisy`` is true when the interval is wider than ±``NOISY_HALF_WIDTH``: the machine was too busy
+    to conclude at this number of pairs (run again on a quieter machine, or with more pairs)."""
+
+    ratio: float            # median over pairs of b_i / a_i
     lo: float
     hi: float
     confidence: float
     pairs: int
     mean_pair_ratio: float  # mean of b_i / a_i
+    median_ratio: float = float("nan")  # median(b) / median(a), the unpaired statistic, for comparison
+    noisy: bool = False
+
+    NOISY_HALF_WIDTH = 0.05
+
+    @property
+    def half_width(self) -> float:
+        """Half the interval's width relative to the ratio."""
+        return (self.hi - self.lo) / (2.0 * self.ratio)
 
     def to_dict(self) -> dict[str, float]:
-        return asdict(self)
+        d = asdict(self)
+        d["half_width"] = self.half_width
+        return d
 
 
 def paired_ratio(a_ms: Sequence[float], b_ms: Sequence[float], confidence: float = 0.95, n_boot: int = 2000,
                  seed: int = 0) -> RatioCI:
-    """Ratio of paired runs ``b / a`` (e.g. DEX / base, timed A B A B …) with a percentile bootstrap interval over
-    the pairs. ``a_ms`` and ``b_ms`` have the same length N ≥ 2; the statistic is median(b)/median(a)."""
+    """Ratio of paired runs ``b / a`` (e.g. DEX / base, timed A B, B A, …) with a percentile bootstrap interval over
+    the pairs. ``a_ms`` and ``b_ms`` have the same length N ≥ 2 and ``a_ms[i]``, ``b_ms[i]`` were timed back to back;
+    the statistic is the median of the per-pair ratios (see :class:`RatioCI`)."""
     a = np.asarray(a_ms, dtype=np.float64).ravel()
     b = np.asarray(b_ms, dtype=np.float64).ravel()
     if a.shape != b.shape or a.size < 2:
         raise ValueError(f"paired_ratio: need two equal-length series of ≥ 2 samples, got {a.size} and {b.size}")
     if (a <= 0).any() or (b <= 0).any():
         raise ValueError("paired_ratio: latencies must be positive")
+    pair = b / a
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, a.size, size=(n_boot, a.size))
-    boot = np.median(b[idx], axis=1) / np.median(a[idx], axis=1)
+    boot = np.median(pair[idx], axis=1)
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(boot, [alpha, 1.0 - alpha])
-    return RatioCI(ratio=float(np.median(b) / np.median(a)), lo=float(lo), hi=float(hi), confidence=confidence,
-                   pairs=int(a.size), mean_pair_ratio=float(np.mean(b / a)))
+    ratio = float(np.median(pair))
+    return RatioCI(ratio=ratio, lo=float(lo), hi=float(hi), confidence=confidence, pairs=int(a.size),
+                   mean_pair_ratio=float(np.mean(pair)), median_ratio=float(np.median(b) / np.median(a)),
+                   noisy=bool((hi - lo) / (2.0 * ratio) > RatioCI.NOISY_HALF_WIDTH))
 
 
 def peak_rss_mb() -> float:
@@ -124,7 +143,44 @@ class CpuInfo:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["flags"] = list(self.flags)
+        d["isa"] = self.isa()
         return d
+
+    def has(self, *flags: str) -> bool:
+        return any(f in self.flags for f in flags)
+
+    def isa(self) -> str:
+        """The vector ISA that decides speed here, e.g. "AVX2+FMA (no AVX-512, no VNNI, no AMX)"."""
+        if self.has("asimd"):
+            extra = [n for f, n in (("asimddp", "dotprod"), ("i8mm", "i8mm"), ("bf16", "bf16"), ("sve", "SVE"))
+                     if self.has(f)]
+            return "NEON" + (f" ({', '.join(extra)})" if extra else "")
+        if self.has("avx512f"):
+            base = "AVX-512"
+        elif self.has("avx2"):
+            base = "AVX2+FMA" if self.has("fma") else "AVX2"
+        else:
+            base = "SSE (no AVX2)"
+        yes = [n for f, n in (("avx512_vnni", "VNNI"), ("avx_vnni", "AVX-VNNI"), ("avx512_bf16", "BF16"),
+                              ("amx_tile", "AMX")) if self.has(f)]
+        no = [n for f, n in (("avx512f", "AVX-512"), ("avx512_vnni", "VNNI"), ("amx_tile", "AMX"))
+              if not self.has(f) and not (n == "VNNI" and self.has("avx_vnni"))]
+        parts = yes + [f"no {n}" for n in no if n != base]
+        return base + (f" ({', '.join(parts)})" if parts else "")
+
+    def precision_support(self) -> dict[str, tuple[bool, str]]:
+        """For each precision: (runs natively here, why). bf16 needs AMX or avx512_bf16 (else OpenVINO emulates it,
+        slowly); INT8 always runs, but only VNNI / AMX-INT8 (x86) or dotprod/i8mm (ARM) make it fast."""
+        bf16 = self.has("amx_bf16", "avx512_bf16") or (self.has("bf16") and self.has("asimd"))
+        int8_fast = self.has("avx512_vnni", "avx_vnni", "amx_int8", "asimddp", "i8mm")
+        return {
+            "fp32": (True, self.isa()),
+            "fp16": (True, "fp16 weights, computed in fp32 on CPUs"),
+            "bf16": (bf16, "amx_bf16/avx512_bf16 present" if bf16 else
+                     "this CPU has neither AMX (amx_bf16) nor avx512_bf16: bf16 would be emulated and slow"),
+            "int8": (True, "VNNI/AMX-INT8 dot products" if int8_fast else
+                     "no VNNI/AMX-INT8: INT8 runs on plain AVX2 multiply-adds, often no faster than fp32"),
+        }
 
 
 _CPU_CACHE: CpuInfo | None = None
@@ -196,18 +252,6 @@ def format_table(rows: Sequence[Sequence[Any]], headers: Sequence[str] | None = 
     return "\n".join(out)
 
 
-def time_calls(fn: Callable[[], Any], runs: int, warmup: int = 0) -> np.ndarray:
-    """Call ``fn`` ``warmup`` times untimed, then ``runs`` times; return each call's wall time (ms)."""
-    for _ in range(warmup):
-        fn()
-    out = np.empty(runs, dtype=np.float64)
-    for i in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        out[i] = (time.perf_counter() - t0) * 1e3
-    return out
-
-
 @dataclass
 class ProfileReport:
     """What ``Session.profile`` measured — the fields ``onnxruntime_perf_test`` and ``benchmark_app`` print
@@ -262,6 +306,7 @@ class ProfileReport:
         d["latency"] = LatencyStats(**d["latency"])
         d["stages"] = {k: LatencyStats(**v) for k, v in d["stages"].items()}
         cpu = dict(d["cpu"])
+        cpu.pop("isa", None)  # derived from the flags (CpuInfo.isa), written for readers of the JSON
         cpu["flags"] = tuple(cpu["flags"])
         d["cpu"] = CpuInfo(**cpu)
         d["export_size"] = tuple(d["export_size"])

@@ -1,9 +1,14 @@
-"""``runtime.Session``: load a bundle, check it, run it on CPU images, return range / depth / points.
+"""``runtime.Session``: load a bundle, run it on CPU images, return range / depth / points.
 
     from dex_edge.runtime import Session
     s = Session("bundles/x", backend="auto", precision="fp32", threads=None, camera=None)
     p = s.run(image)            # H×W×3 uint8 RGB; bgr=True for OpenCV frames; float images need input_range=
     p.range_m, p.depth_m, p.points_m, p.valid, p.affinity, p.timings_ms, p.notes
+
+The data path reads in one direction: image → :class:`~dex_edge.runtime.preprocess.Preprocessor` → backend →
+(first frame: :class:`~dex_edge.runtime.decoder.CameraDecoder`, whose camera the Session sets) →
+:class:`~dex_edge.runtime.postprocess.Postprocessor` (resize, LUT, range ↔ z, lazy points) → Prediction.
+Everything that depends only on the bundle (graph, output plan, notes) is decided at load.
 
 Torch-free: numpy, OpenCV, calib, and onnxruntime / openvino imported when a Session is created.
 ``run`` is thread-safe (see :class:`Session`).
@@ -12,75 +17,30 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from dex_edge.calib.errors import CameraModelError, DexError
-from dex_edge.runtime.backends import BACKENDS, backend_installed, load_backend
-from dex_edge.runtime.errors import BackendUnavailableError, BundleError
-from dex_edge.runtime.manifest import PRECISIONS, VARIANTS, Manifest, read_manifest, verify_files
-from dex_edge.runtime.postprocess import CameraLuts, intrinsics_to_image, points_from_range, range_from_z, resize_map
-from dex_edge.runtime.preprocess import Preprocessor, ResizePlan, check_image
+from dex_edge.calib.errors import DexError, ProbeError
+from dex_edge.runtime.bundle import Bundle
+from dex_edge.runtime.camera import LutCache, SessionCamera
+from dex_edge.runtime.decoder import (STATUS_NO_CAMERA, STATUS_NO_PROBE, STATUS_PENDING, STATUS_UNINFORMATIVE,
+                                      CalibrationState, CameraDecoder, skill_reason)
+from dex_edge.runtime.errors import BundleError
+from dex_edge.runtime.manifest import Manifest
+from dex_edge.runtime.postprocess import Postprocessor
+from dex_edge.runtime.prediction import Prediction
+from dex_edge.runtime.preprocess import Preprocessor, check_image
 from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
-                               process_cpu_seconds)
+                                        process_cpu_seconds)
 
-_FORMAT_OF = {"onnxruntime": "onnx", "openvino": "openvino"}
-_BACKEND_OF = {v: k for k, v in _FORMAT_OF.items()}
+__all__ = ["Session", "Prediction"]
 
-
-@dataclass
-class Prediction:
-    """The result of one image.
-
-    range_m   (H, W) float32: distance along each pixel's ray (m), at the input image size; None when the graph
-              gives no range and no camera converts its output to one (see ``notes``).
-    depth_m   (H, W) float32: z = range · cos θ (m); NaN where θ ≥ 90° or the pixel has no ray; None without camera.
-    points_m  (H, W, 3) float32: range · unit ray, camera frame (x right, y down, z forward); NaN where no ray;
-              None without a camera. A view of a planar (3, H, W) array (``np.ascontiguousarray`` to interleave).
-              Computed from ``range_m`` on first access (≈ 5 ms and 24 MB at 1752×1168), so ``run`` does not pay
-              for points nobody reads; ``timings_ms["points"]`` is added when it is computed.
-    valid     (H, W) bool: the pixel has a ray (always true without a camera) and a finite primary output.
-    affinity  (L, M) float32: mean Extender affinities per layer (DEX graphs), else None.
-    outputs   every graph output: spatial maps resized to the image ((H, W), or (H, W, C) for C > 1), others
-              without their batch axis (``intrinsics`` mapped to image pixels).
-    timings_ms {"pre", "infer", "post"} milliseconds.
-    notes     why something is None, which camera/LUT was used.
-    """
-
-    range_m: np.ndarray | None
-    depth_m: np.ndarray | None
-    points_m: np.ndarray | None
-    valid: np.ndarray
-    affinity: np.ndarray | None
-    outputs: dict[str, np.ndarray]
-    timings_ms: dict[str, float]
-    notes: list[str] = field(default_factory=list)
-    camera_source: str | None = None
-    _lazy_points: Any = field(default=None, repr=False, compare=False)
-
-
-def _points_get(self: Prediction) -> np.ndarray | None:
-    pts = self.__dict__.get("_points_value")
-    lazy = self.__dict__.get("_lazy_points")
-    if pts is None and lazy is not None:
-        t = time.perf_counter()
-        pts = points_from_range(*lazy)
-        self.__dict__["_points_value"] = pts
-        self.__dict__["_lazy_points"] = None
-        self.timings_ms["points"] = (time.perf_counter() - t) * 1e3
-    return pts
-
-
-def _points_set(self: Prediction, value: np.ndarray | None) -> None:
-    self.__dict__["_points_value"] = value
-
-
-# a property over the dataclass field: __init__, repr, eq and dataclasses.asdict all go through it
-Prediction.points_m = property(_points_get, _points_set, doc="(H, W, 3) points (m), computed on first access")  # type: ignore[assignment]
+_OV_INFERENCE_PRECISION = {"fp32": "f32", "bf16": "bf16", "fp16": "f32", "int8": "f32"}
+_NOTE_DECODED = "camera decoded from the Extender affinities of this frame"
 
 
 def _check_threads(threads: Any) -> int | None:
@@ -91,29 +51,6 @@ def _check_threads(threads: Any) -> int | None:
     return int(threads)
 
 
-def _as_camera(camera: Any, width: int | None = None, height: int | None = None
-               ) -> tuple[Any, tuple[int, int] | None, str]:
-    """Normalise a camera argument → (CameraModel, native (w, h) or None, source description)."""
-    if isinstance(camera, (str, os.PathLike)):
-        from dex_edge.calib.io import read_camera
-
-        cf = read_camera(camera)
-        return cf.camera, (int(cf.width), int(cf.height)), f"file {os.fspath(camera)}"
-    if isinstance(camera, tuple) and len(camera) == 2 and hasattr(camera[0], "unproject"):
-        wh = camera[1]
-        return camera[0], (int(wh[0]), int(wh[1])), "user"
-    if hasattr(camera, "camera") and hasattr(camera, "width") and hasattr(camera, "height"):
-        return camera.camera, (int(camera.width), int(camera.height)), str(getattr(camera, "source", "user"))
-    if hasattr(camera, "unproject") and hasattr(camera, "to_dict"):
-        if (width is None) != (height is None):
-            raise CameraModelError("set_camera: give both width and height (the camera's native image size) or "
-                                   "neither")
-        native = None if width is None else (int(width), int(height))  # type: ignore[arg-type]
-        return camera, native, "user"
-    raise CameraModelError(f"camera: expected a calib CameraModel, a (CameraModel, (width, height)) tuple, a "
-                           f"calib.io CameraFile, or a camera file path; got {type(camera).__name__}")
-
-
 class Session:
     """A bundle loaded for inference.
 
@@ -121,153 +58,104 @@ class Session:
     backend:    "auto" (OpenVINO when installed and the bundle has an OpenVINO graph, else ONNX Runtime),
                 "onnxruntime" or "openvino".
     precision:  "fp32" | "fp16" | "bf16" | "int8" — which of the bundle's graphs to run.
-    threads:    intra-op threads (None: the backend's default, one per physical core).
+    threads:    intra-op threads (None: the backend's default, one per physical core; capped at the machine's
+                logical CPUs, with a note in ``info()["notes"]``).
     camera:     None (the bundle's camera, if any), a calib ``CameraModel`` (taken to be calibrated at the size
                 of each image), ``(CameraModel, (w, h))``, a ``calib.io.CameraFile`` or a camera file path.
     variant:    "dex" (Extender graph, predicts range) or "base" (the backbone alone).
     backend_options: extra backend settings (ORT SessionOptions attributes / config entries; OpenVINO compile
                 config, e.g. ``{"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": 2}``, or ``{"CACHE_DIR": dir}``
                 to cache compiled models between start-ups).
-    verify:     check size and sha256 of every file the session uses (default; fail closed, naming the file).
+    verify:     check size and sha256 of every file the session reads (default; fail closed, naming the file).
     intrinsics: a ``calib.probe.IntrinsicsPolicy`` for cameras decoded from the Extenders (default: the
-                bundle's). With a probe in the bundle and no camera, the first frame decodes k (``calibration``,
-                ``calibrate(frames)``; see :mod:`runtime.calibration`) -- unless the probe's recorded held-out
-                skill says it is no better than predicting the mean k: then the session stays range-only and
-                ``calibration.status`` is "uninformative_probe" (``calibrate(frames)`` still decodes).
+                bundle's).
+    auto_decode: with a probe in the bundle and no camera, decode the camera from the first frame's affinities
+                (default True). Refused when the probe's recorded held-out skill says it is no better than
+                predicting the mean k: the session then stays range-only and ``calibration.status`` is
+                "uninformative_probe". ``calibrate(frames)`` decodes in every case.
 
-    Loading: reads and validates ``manifest.json`` (schema version), picks the graph for variant × backend ×
-    precision, verifies its files (+ ``lut.npz`` and the probe), loads it (ONNX Runtime: ORT_ENABLE_ALL,
-    ``threads`` intra-op threads; OpenVINO: LATENCY hint, ``threads``, inference precision f32 for fp32 graphs or
-    the graph entry's ``inference_precision``) and runs one warm-up inference (``first_inference_ms``).
+    Loading: reads and validates ``manifest.json`` (:class:`~dex_edge.runtime.bundle.Bundle`), picks the graph for
+    variant × backend × precision, verifies every file it uses (graph, weights, external data, LUT, probe), loads
+    it (ONNX Runtime: ORT_ENABLE_ALL, ``threads`` intra-op threads; OpenVINO: LATENCY hint, ``threads``, inference
+    precision f32 for fp32 graphs or the graph entry's ``inference_precision``) and runs one warm-up inference
+    (``first_inference_ms``), whose outputs are checked against the bundle's output plan.
 
     Thread safety: ``run`` may be called from several threads at once. Inputs go through per-thread buffers,
-    ONNX Runtime sessions are re-entrant and OpenVINO gets one infer request per thread; the LUT cache is locked.
-    Results do not depend on concurrency. For throughput, run one Session per group of cores (``threads=`` =
-    cores per group, one caller thread each) or, with OpenVINO, one Session with
+    ONNX Runtime sessions are re-entrant and OpenVINO gets one infer request per thread; the LUT cache and the
+    first-frame decode are locked. Results do not depend on concurrency. For throughput, run one Session per group
+    of cores (``threads=`` = cores per group, one caller thread each) or, with OpenVINO, one Session with
     ``backend_options={"PERFORMANCE_HINT": "THROUGHPUT"}`` called from as many threads as it has streams.
+
+    ``bundle_dir`` below is a small DEX bundle (L = 3 layers, M = 4 Extenders, 48×64 export size) that the test
+    suite provides; any bundle works the same way:
+
+    >>> import numpy as np
+    >>> from dex_edge.runtime import Session
+    >>> s = Session(bundle_dir, backend="onnxruntime", threads=1)
+    >>> p = s.run(np.zeros((480, 640, 3), np.uint8))        # any image size; outputs come back at that size
+    >>> p.range_m.shape, p.range_m.dtype, p.valid.shape, p.affinity.shape
+    ((480, 640), dtype('float32'), (480, 640), (3, 4))
+    >>> p.depth_m is None, p.notes[-1].startswith("no camera")   # depth and points need a camera
+    (True, True)
     """
 
     def __init__(self, bundle_dir: str | os.PathLike, backend: str = "auto", precision: str = "fp32",
                  threads: int | None = None, camera: Any = None, variant: str = "dex", *,
                  backend_options: dict[str, Any] | None = None, verify: bool = True,
-                 intrinsics: Any = None) -> None:
+                 intrinsics: Any = None, auto_decode: bool = True) -> None:
         t0 = time.perf_counter()
-        self.bundle_dir = Path(bundle_dir)
-        if backend not in ("auto",) + BACKENDS:
-            raise BackendUnavailableError(f"backend: {backend!r} is unknown; expected 'auto', "
-                                          + ", ".join(repr(b) for b in BACKENDS))
-        if precision not in PRECISIONS:
-            raise BundleError(f"precision: {precision!r} is unknown; expected one of {', '.join(PRECISIONS)}")
-        if variant not in VARIANTS:
-            raise BundleError(f"variant: {variant!r} is unknown; expected one of {', '.join(VARIANTS)}")
         self.threads = _check_threads(threads)
         self.precision = precision
         self.variant = variant
-        self.manifest: Manifest = read_manifest(self.bundle_dir)
-        m = self.manifest
-        self.backend_name, self.graph = self._pick_graph(backend, variant, precision)
-
-        used = [self.graph.file] + ([self.graph.weights] if self.graph.weights else [])
-        if m.lut_file:
-            used.append(m.lut_file)
-        if m.probe:
-            used.append(m.probe["file"])
-        if verify:
-            verify_files(self.bundle_dir, m, only=used)
-
-        weights = self.bundle_dir / self.graph.weights if self.graph.weights else None
+        self.bundle = Bundle.open(bundle_dir, verify=verify)
+        self.bundle_dir: Path = self.bundle.dir
+        self.manifest: Manifest = self.bundle.manifest
+        self.backend_name, self.graph = self.bundle.pick_backend(backend, variant, precision)
         inf_prec = self.graph.inference_precision
         if self.backend_name == "openvino" and inf_prec is None:
-            inf_prec = {"fp32": "f32", "bf16": "bf16", "fp16": "f32", "int8": "f32"}[precision]
+            inf_prec = _OV_INFERENCE_PRECISION[precision]
         self.inference_precision = inf_prec
-        self._backend = load_backend(self.backend_name, self.bundle_dir / self.graph.file, self.threads,
-                                     inf_prec, weights_path=weights, options=backend_options)
-        self._input_name = str(m.input.get("name", "image"))
+        self._backend = self.bundle.load_backend(self.graph, self.backend_name, self.threads, inf_prec,
+                                                 backend_options)
+        self.notes: list[str] = [n for n in (self._backend.threads_note,) if n]
+        self._input_name = self.bundle.input.name
         if self._input_name not in self._backend.input_names:
             raise BundleError(f"{self.bundle_dir / self.graph.file}: graph inputs {self._backend.input_names} lack "
                               f"the manifest's input.name {self._input_name!r}")
-
-        # what the primary output is
-        if variant == "dex":
-            self.primary_output, self.primary_kind = "range", "range"
-        else:
-            bb = m.backbone
-            self.primary_output = str(bb.get("output_name", "depth"))
-            self.primary_kind = str(bb.get("output_kind", "metric_depth"))
-        if self.primary_output not in self._backend.output_names:
+        self.output_plan = self.bundle.output_plan(variant)
+        missing = [n for n in self.output_plan.names() if n not in self._backend.output_names]
+        if missing:
             raise BundleError(f"{self.bundle_dir / self.graph.file}: graph outputs {self._backend.output_names} "
-                              f"lack {self.primary_output!r}, the {variant} graph's primary output")
-
-        self.export_hw = m.input_size
-        self._pre = Preprocessor(self.export_hw, m.input["resize"], self._pad_value(m.input))
-        self._luts = CameraLuts()
-        if camera is not None:
-            self.set_camera(camera)
-        else:
-            self._set_bundle_camera()
-
-        from dex_edge.runtime.calibration import Calibrator
-
-        self._calibrator = Calibrator.for_session(self, policy=intrinsics)
-
-        # warm-up: the first inference (allocations, kernel selection) happens here, not in the user's first run
-        x = np.empty((1, 3) + self.export_hw, dtype=np.float32)
-        x[0] = self._pre.pad_value.reshape(3, 1, 1)
-        t1 = time.perf_counter()
-        self._backend.run({self._input_name: x})
-        self.first_inference_ms = (time.perf_counter() - t1) * 1e3
+                              f"lack {missing}, which the manifest lists for the {variant} graph")
+        self.primary_output, self.primary_kind = self.output_plan.primary.name, self.output_plan.primary.kind
+        self.export_hw = self.bundle.input.size
+        self._pre = Preprocessor(self.export_hw, self.bundle.input.resize, self.bundle.input.pad_value)
+        self._luts = LutCache()
+        self._post = Postprocessor(self.output_plan, self._luts)
+        self._decoder = CameraDecoder.from_bundle(self.bundle, intrinsics) if self.manifest.probe else None
+        self.auto_decode = bool(auto_decode)
+        self._decoded: CalibrationState | None = None
+        self._decode_lock = threading.Lock()
+        if self.manifest.lut_file:  # fail closed at load, not on the first frame that needs it
+            self.bundle.file(self.manifest.lut_file)
+        self.set_camera(camera)
+        self.first_inference_ms = self._warm_up()
         self.load_ms = (time.perf_counter() - t0) * 1e3 - self.first_inference_ms
 
-    # --- loading ------------------------------------------------------------------------------------------
-    def _pick_graph(self, backend: str, variant: str, precision: str):
-        m = self.manifest
-        have = ", ".join(f"{v}/{f}/{p}" for v, f, p in m.available()) or "none"
-        if backend == "auto":
-            for name in ("openvino", "onnxruntime"):
-                g = m.find_graph(variant, _FORMAT_OF[name], precision)
-                if g is not None and backend_installed(name):
-                    return name, g
-            installed = [b for b in BACKENDS if backend_installed(b)]
-            if not installed:
-                raise BackendUnavailableError("no inference backend is installed: pip install onnxruntime "
-                                              "and/or pip install openvino")
-            raise BundleError(f"{self.bundle_dir}: no {variant} graph at precision {precision} for an installed "
-                              f"backend ({', '.join(installed)}); the bundle has (variant/format/precision): {have}")
-        if not backend_installed(backend):
-            from dex_edge.runtime.backends import _unavailable
-
-            raise _unavailable(backend)
-        g = m.find_graph(variant, _FORMAT_OF[backend], precision)
-        if g is None:
-            raise BundleError(f"{self.bundle_dir}: no {variant} graph for backend {backend} ({_FORMAT_OF[backend]} "
-                              f"format) at precision {precision}; the bundle has (variant/format/precision): {have}")
-        return backend, g
-
-    @staticmethod
-    def _pad_value(inp: dict) -> list[float]:
-        if inp.get("pad_value") is not None:
-            return [float(v) for v in inp["pad_value"]]
-        mean = (inp.get("normalization") or {}).get("mean")
-        if mean is not None and len(mean) == 3:
-            hi = float(inp.get("value_range", [0, 255])[1])
-            return [float(v) * 255.0 if max(mean) <= 1.0 and hi == 255 else float(v) for v in mean]
-        return [0.0, 0.0, 0.0]
-
-    def _set_bundle_camera(self) -> None:
-        cam = self.manifest.camera
-        if cam is None:
-            self._luts.set(None, None, None)
-            return
-        from dex_edge.calib.cameras import camera_from_dict
-
-        try:
-            model = camera_from_dict({k: v for k, v in cam.items() if k not in ("width", "height")})
-            wh = (int(cam["width"]), int(cam["height"]))
-        except (DexError, KeyError, TypeError, ValueError) as e:
-            raise BundleError(f"{self.manifest.path}: field 'camera' is not a valid camera "
-                              f"(model + params + width/height): {e}") from None
-        lut = self.bundle_dir / self.manifest.lut_file if self.manifest.lut_file else None
-        self._luts.set(model, wh, "bundle", lut_path=lut)
+    def _warm_up(self) -> float:
+        """The first inference (allocations, kernel selection) happens here, not in the user's first run; its
+        outputs are checked against the output plan once, so ``run`` never has to look at shapes."""
+        x = np.empty((1, 3) + self.export_hw, dtype=np.float32)
+        x[0] = self._pre.pad_value.reshape(3, 1, 1)
+        t = time.perf_counter()
+        outs = self._backend.run({self._input_name: x})
+        ms = (time.perf_counter() - t) * 1e3
+        for spec in self.output_plan.outputs:
+            shape = np.asarray(outs[spec.name]).shape
+            if spec.spatial and (len(shape) != 4 or shape[-2:] != self.export_hw):
+                raise BundleError(f"{self.bundle_dir / self.graph.file}: output {spec.name!r} has shape {shape}, "
+                                  f"but the manifest describes a (B, C, {self.export_hw[0]}, {self.export_hw[1]}) map")
+        return ms
 
     # --- camera -------------------------------------------------------------------------------------------
     def set_camera(self, camera: Any, width: int | None = None, height: int | None = None,
@@ -279,52 +167,126 @@ class Session:
         camera file path, or None (back to the bundle's camera, if any). ``source`` labels it in notes and
         ``info()`` (e.g. "decoded" for a camera decoded from the Extenders)."""
         if camera is None:
-            self._set_bundle_camera()
+            bc = self.bundle.camera
+            cam = None if bc is None else SessionCamera(bc.model, (bc.width, bc.height), "bundle")
+            self._luts.set(cam, self.bundle.lut if (cam is not None and self.manifest.lut_file) else None)
             return
-        model, native, src = _as_camera(camera, width, height)
-        self._luts.set(model, native, source or src)
-
-    def calibrate(self, frames: Sequence[np.ndarray], bgr: bool = False) -> Any:
-        """Decode the camera from the mean Extender affinity of ``frames`` (one size) with the bundle's probe, use
-        it from now on, and return the ``runtime.calibration.CalibrationState``. Raises ProbeError without a probe.
-        Decodes even with an uninformative probe (you asked); the state then has ``informative=False`` and the
-        reason."""
-        return self._calibrator.calibrate(self, frames, bgr=bgr)
-
-    @property
-    def calibration(self) -> Any:
-        """Where the camera came from (``CalibrationState``: k, source decoded / bundle / user / None, frames,
-        status / reason, e.g. status "uninformative_probe" when auto-decoding was refused)."""
-        return self._calibrator.state(self)
+        self._luts.set(SessionCamera.from_arg(camera, width, height, source))
 
     @property
     def camera(self) -> Any:
         """The camera used for depth/points (a calib CameraModel), or None."""
-        return self._luts.camera
+        c = self._luts.camera
+        return None if c is None else c.model
 
     @property
     def camera_source(self) -> str | None:
-        return self._luts.source
+        c = self._luts.camera
+        return None if c is None else c.source
 
     @property
     def camera_size(self) -> tuple[int, int] | None:
         """(width, height) the camera was calibrated for; None when it follows each image's size."""
-        return self._luts.native_wh
+        c = self._luts.camera
+        return None if c is None else c.native_wh
+
+    def _decode_due(self) -> bool:
+        return (self.auto_decode and self._decoder is not None and self._decoder.refusal is None
+                and self._decoded is None and self._luts.camera is None)
+
+    def _use_decoded(self, st: CalibrationState) -> None:
+        self._luts.set(SessionCamera(st.camera, st.size, "decoded"))
+        self._decoded = st
+
+    def _first_frame(self, outs: dict[str, np.ndarray], w: int, h: int, b: int) -> list[str]:
+        """The first frame of a session with a probe and no camera: decode the camera from its affinities and
+        use it (this frame already gets depth). Returns the frame's notes."""
+        if self._decode_due():
+            with self._decode_lock:  # concurrent first frames: one decodes, the others see it done
+                if self._decode_due():
+                    self._use_decoded(self._decoder.decode(np.asarray(outs["affinity"])[b], w, h))
+                    return [_NOTE_DECODED]
+        elif self.auto_decode and self._decoder is not None and self._decoder.refusal and self._luts.camera is None:
+            return [self._decoder.refusal]
+        return []
+
+    def calibrate(self, frames: Sequence[np.ndarray], bgr: bool = False) -> CalibrationState:
+        """Decode the camera from the mean Extender affinity of ``frames`` (one size) with the bundle's probe, use
+        it from now on, and return the :class:`~dex_edge.runtime.decoder.CalibrationState`. Raises ProbeError
+        without a probe. Decodes even with an uninformative probe (you asked); the state then has
+        ``informative=False`` and the reason."""
+        if self._decoder is None:
+            raise ProbeError(f"{self.bundle_dir}: the bundle has no probe (fit one with `dex-calib fit`), so the "
+                             "camera cannot be decoded")
+        frames = list(frames)
+        if not frames:
+            raise DexError("calibrate: no frames given")
+        sizes = {tuple(np.asarray(f).shape[:2]) for f in frames}
+        if len(sizes) != 1:
+            raise DexError(f"calibrate: frames must share one size, got {sorted(sizes)}")
+        affs = np.stack([self.affinity(f, bgr=bgr)[0] for f in frames])
+        h, w = sizes.pop()
+        st = self._decoder.decode(affs, w, h)
+        self._use_decoded(st)
+        return st
+
+    @property
+    def calibration(self) -> CalibrationState:
+        """Where the camera came from (``CalibrationState``: k, source decoded / bundle / user / None, frames,
+        status / reason, e.g. status "uninformative_probe" when auto-decoding was refused)."""
+        cam = self._luts.camera
+        if self._decoded is not None and cam is not None and cam.model is self._decoded.camera:
+            return self._decoded
+        dec = self._decoder
+        sk = dec.skill_fields() if dec is not None else {"informative": None, "skill": None}
+        if cam is None:
+            if dec is None:
+                status, note = STATUS_NO_PROBE, "no camera and no probe in the bundle: range only"
+            elif self.auto_decode and dec.refusal:
+                status, note = STATUS_UNINFORMATIVE, dec.refusal
+            elif self._decode_due():
+                status, note = STATUS_PENDING, "no camera yet: decoding runs on the first frame; " + skill_reason(
+                    dec.skill)
+            else:
+                status, note = STATUS_NO_CAMERA, "no camera"
+            return CalibrationState(k=None, source=None, notes=[note], status=status, reason=note, **sk)
+        k = np.asarray(cam.model.k, dtype=np.float64) if getattr(cam.model, "model", "") == "kannala_brandt" else None
+        source = cam.kind
+        reason = f"camera from {cam.source}" if source != "decoded" else skill_reason(dec.skill if dec else None)
+        return CalibrationState(k=k, source=source, camera=cam.model, size=cam.native_wh,
+                                notes=[] if cam.source in ("bundle", "decoded", "user") else [f"camera from {cam.source}"],
+                                status=source, reason=reason, **(sk if source == "decoded" else {}))
 
     # --- running ------------------------------------------------------------------------------------------
+    def _infer(self, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None):
+        t0 = time.perf_counter()
+        vr, warning = check_image(image, input_range)
+        x, plan = self._pre(image, bgr=bgr, value_range=vr)
+        t1 = time.perf_counter()
+        outs = self._backend.run({self._input_name: x})
+        return outs, plan, warning, t0, t1, time.perf_counter()
+
+    def affinity(self, image: np.ndarray, bgr: bool = False,
+                 input_range: Sequence[float] | None = None) -> tuple[np.ndarray, float]:
+        """The mean Extender affinities of one image, (L, M) float64, and the inference time (ms). Never decodes
+        a camera or post-processes (what probe fitting and ``calibrate`` need)."""
+        if self.output_plan.affinity is None:
+            raise BundleError(f"{self.bundle_dir}: the {self.variant} graph has no 'affinity' output; decoding and "
+                              "probe fitting need a DEX graph")
+        outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range)
+        return np.asarray(outs[self.output_plan.affinity.name][0], dtype=np.float64), (t2 - t1) * 1e3
+
     def run(self, image: np.ndarray, bgr: bool = False, input_range: Sequence[float] | None = None) -> Prediction:
         """One H×W×3 image → :class:`Prediction` at the image's size.
 
         ``image``: uint8 RGB (0–255), or float with ``input_range=(0, 1)`` / ``(0, 255)``; ``bgr=True`` for
         OpenCV (BGR) frames. Raises InputImageError for a bad image, CameraMismatchError when the camera's size
         cannot map onto the image."""
-        t0 = time.perf_counter()
-        vr = check_image(image, input_range)
-        x, plan = self._pre(image, bgr=bgr, value_range=vr)
-        t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: x})
-        t2 = time.perf_counter()
-        pred = self._post(outs, plan, 0)
+        outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range)
+        notes = self._first_frame(outs, plan.src_w, plan.src_h, 0)
+        if warning:
+            notes.append(warning)
+        pred = self._post(outs, plan, 0, notes)
         t3 = time.perf_counter()
         pred.timings_ms = {"pre": (t1 - t0) * 1e3, "infer": (t2 - t1) * 1e3, "post": (t3 - t2) * 1e3}
         return pred
@@ -338,82 +300,28 @@ class Session:
         images = list(images)
         if not images:
             return []
-        same = len({im.shape[:2] for im in images if isinstance(im, np.ndarray)}) == 1 and \
-            all(isinstance(im, np.ndarray) for im in images)
-        if len(images) == 1 or self.manifest.input.get("batch") != "dynamic" or not same:
+        same = all(isinstance(im, np.ndarray) for im in images) and len({im.shape[:2] for im in images}) == 1
+        if len(images) == 1 or self.bundle.input.batch != "dynamic" or not same:
             return [self.run(im, bgr=bgr, input_range=input_range) for im in images]
         t0 = time.perf_counter()
-        xs, plan = [], None
+        xs, warnings, plan = [], [], None
         for im in images:
-            vr = check_image(im, input_range)
+            vr, warning = check_image(im, input_range)
             x, plan = self._pre(im, bgr=bgr, value_range=vr)
             xs.append(x.copy())
-        batch = np.concatenate(xs, axis=0)
+            warnings.append(warning)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: batch})
+        outs = self._backend.run({self._input_name: np.concatenate(xs, axis=0)})
         t2 = time.perf_counter()
-        preds = [self._post(outs, plan, i) for i in range(len(images))]  # type: ignore[arg-type]
+        preds = []
+        for i in range(len(images)):
+            notes = self._first_frame(outs, plan.src_w, plan.src_h, i) + ([warnings[i]] if warnings[i] else [])
+            preds.append(self._post(outs, plan, i, notes))  # type: ignore[arg-type]
         t3 = time.perf_counter()
         n = len(images)
         for p in preds:
             p.timings_ms = {"pre": (t1 - t0) * 1e3 / n, "infer": (t2 - t1) * 1e3 / n, "post": (t3 - t2) * 1e3 / n}
         return preds
-
-    def _post(self, outs: dict[str, np.ndarray], plan: ResizePlan, b: int) -> Prediction:
-        notes: list[str] = []
-        eh, ew = self.export_hw
-        resized: dict[str, np.ndarray] = {}
-        for name, arr in outs.items():
-            a = np.asarray(arr)
-            if a.ndim == 4 and a.shape[-2:] == (eh, ew):
-                resized[name] = resize_map(a[b], plan)
-            elif name == "intrinsics" and a.shape[-2:] == (3, 3):
-                resized[name] = intrinsics_to_image(a[b] if a.ndim == 3 else a, plan)
-            else:
-                resized[name] = np.array(a[b] if a.ndim >= 1 and a.shape[0] > b else a, copy=True)
-        prim = resized[self.primary_output]
-        aff_raw = outs.get("affinity")
-        if aff_raw is not None and self._calibrator.pending(self):  # first frame: decode the camera (issue 7)
-            self._calibrator.maybe_decode(self, np.asarray(aff_raw)[b], plan.src_w, plan.src_h)
-            if self.camera_source == "decoded":
-                notes.append("camera decoded from the Extender affinities of this frame")
-        elif aff_raw is not None and self._calibrator.refused(self):  # uninformative probe: range only
-            notes.append(self._calibrator.refusal)
-        lut = self._luts.get(plan.src_w, plan.src_h)
-        if lut is not None:
-            notes.append(f"camera: {lut.source} ({getattr(lut.camera, 'model', type(lut.camera).__name__)}), "
-                         f"LUT {lut.how}")
-        no_cam = ("no camera: depth_m and points_m are None (give camera=..., call set_camera, or export the "
-                  "bundle with a camera)")
-        rng = depth = lazy = None
-        kind = self.primary_kind
-        if kind == "range":
-            rng = prim
-            if lut is not None:
-                depth = np.multiply(rng, lut.cos_z, dtype=np.float32)
-                lazy = (rng, lut)
-            else:
-                notes.append(no_cam)
-        elif kind == "metric_depth":
-            depth = prim
-            if lut is not None:
-                rng = range_from_z(prim, lut)
-                lazy = (rng, lut)
-            else:
-                notes.append(f"no camera: range_m and points_m are None (the {self.variant} graph predicts z-depth "
-                             f"'{self.primary_output}'; range needs a camera: give camera=... or call set_camera)")
-        else:
-            notes.append(f"the {self.variant} graph's output '{self.primary_output}' is {kind} (not metric): "
-                         f"range_m, depth_m and points_m are None; see outputs['{self.primary_output}']")
-        valid = np.isfinite(prim)
-        if lut is not None:
-            valid &= lut.valid
-        aff = resized.get("affinity")
-        if aff is not None:
-            aff = aff.astype(np.float32, copy=False)
-        return Prediction(range_m=rng, depth_m=depth, points_m=None, valid=valid, affinity=aff, outputs=resized,
-                          timings_ms={}, notes=notes, camera_source=lut.source if lut is not None else None,
-                          _lazy_points=lazy)
 
     # --- introspection & profiling ------------------------------------------------------------------------
     @property
@@ -427,6 +335,7 @@ class Session:
     def info(self) -> dict[str, Any]:
         """What is loaded, JSON-safe."""
         m = self.manifest
+        cam = self._luts.camera
         return {
             "bundle": str(self.bundle_dir),
             "schema_version": m.schema_version,
@@ -440,18 +349,20 @@ class Session:
             "threads": self.threads,
             "threads_effective": self._backend.threads_effective,
             "export_size": {"height": self.export_hw[0], "width": self.export_hw[1]},
-            "resize": m.input["resize"],
+            "resize": self.bundle.input.resize,
             "inputs": list(self._backend.input_names),
             "outputs": list(self._backend.output_names),
             "primary_output": {"name": self.primary_output, "kind": self.primary_kind},
-            "camera": None if self.camera is None else {
-                "source": self.camera_source, "model": getattr(self.camera, "model", None),
-                "width": None if self.camera_size is None else self.camera_size[0],
-                "height": None if self.camera_size is None else self.camera_size[1]},
+            "camera": None if cam is None else {
+                "source": cam.source, "model": getattr(cam.model, "model", None),
+                "width": None if cam.native_wh is None else cam.native_wh[0],
+                "height": None if cam.native_wh is None else cam.native_wh[1]},
             "extenders": m.extenders,
             "probe": m.probe is not None,
+            "auto_decode": self.auto_decode,
             "load_ms": self.load_ms,
             "first_inference_ms": self.first_inference_ms,
+            "notes": list(self.notes),
         }
 
     def profile(self, image: np.ndarray, runs: int = 100, warmup: int = 10, bgr: bool = False,
@@ -506,7 +417,7 @@ class Session:
             throughput_fps=runs / wall if wall > 0 else float("inf"),
             cpu_usage_percent=100.0 * cpu_s / wall / (ci.logical_cores or 1) if wall > 0 else 0.0,
             rss_before_mb=rss0, rss_after_mb=(rss1 := current_rss_mb()), peak_rss_mb=max(peak_rss_mb(), rss1), cpu=ci,
-            versions=versions, notes=[])
+            versions=versions, notes=list(self.notes))
 
     def __repr__(self) -> str:
         return (f"Session({str(self.bundle_dir)!r}, backend={self.backend_name!r}, precision={self.precision!r}, "

@@ -160,12 +160,13 @@ def make_bundle(out_dir: str | os.PathLike, size: tuple[int, int] = (48, 64), L:
                 camera: Any = None, camera_size: tuple[int, int] | None = None, resize: str = "squash",
                 batch: int | str = 1, openvino: bool = True, bf16: bool = False, with_base: bool = False,
                 base_kind: str = "metric_depth", heavy: bool = False, heavy_layers: int = 12,
-                write_lut: bool = True, seed: int = 0) -> Path:
+                write_lut: bool = True, seed: int = 0, external_data: bool = False) -> Path:
     """Write a bundle into ``out_dir`` (created) and return its path.
 
     size: (H, W) export size. camera: a calib CameraModel with ``camera_size`` (w, h) = its native image size;
     its ``lut.npz`` is written with calib.lut when ``write_lut``. bf16: add an OpenVINO graph entry that reuses the
-    fp32 IR with ``inference_precision: "bf16"``."""
+    fp32 IR with ``inference_precision: "bf16"``. external_data: store the ONNX initialisers in a separate
+    ``.onnx.data`` file (how exports above ~2 GB are written), listed in the graph's ``files``."""
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     H, W = size
@@ -176,9 +177,18 @@ def make_bundle(out_dir: str | os.PathLike, size: tuple[int, int] = (48, 64), L:
         onnx_name = f"{prefix}_fp32.onnx"
         build_onnx(d / onnx_name, H, W, L, M, variant=variant, base_kind=base_kind, batch=batch, heavy=heavy,
                    heavy_layers=heavy_layers, seed=seed)
+        graph_files = [onnx_name]
+        if external_data:
+            import onnx
+
+            data_name = onnx_name + ".data"
+            onnx.save_model(onnx.load(d / onnx_name), d / onnx_name, save_as_external_data=True,
+                            all_tensors_to_one_file=True, location=data_name, size_threshold=100)
+            files[data_name] = file_entry(d / data_name)
+            graph_files.append(data_name)
         files[onnx_name] = file_entry(d / onnx_name)
         graphs.append({"id": f"{variant}-onnx-fp32", "variant": variant, "format": "onnx", "precision": "fp32",
-                       "file": onnx_name, "weights": None, "inference_precision": None,
+                       "file": onnx_name, "weights": None, "inference_precision": None, "files": graph_files,
                        "parity": {"max_abs": 0.0, "gate": 1e-4, "passed": True}})
         if openvino:
             xml, binf = f"{prefix}_fp32.xml", f"{prefix}_fp32.bin"

@@ -16,10 +16,13 @@ from dex_edge.calib.cameras import (
     Pinhole,
     WoodScapePoly,
     camera_from_dict,
+    kb_theta_d,
     kb_theta_star,
 )
 from dex_edge.calib.errors import CameraModelError
 from tests.conftest import shared_path
+
+pytestmark = pytest.mark.numerics  # re-run under an AVX2 cap by tests/test_isa_cap.py
 
 # ------------------------------------------------------------------------------------------------ fixtures
 SCANNETPP = dict(fx=789.9080967683176, fy=791.5566599926353, cx=879.203786509326, cy=584.7893145555763,
@@ -288,6 +291,91 @@ def test_kb_theta_star_vectorised_and_pi_without_fold() -> None:
     assert ts[0] == pytest.approx(0.6025929009998029, abs=1e-12)
     assert ts[1] == math.pi and ts[2] == math.pi
     assert kb_theta_star(ks[0]) == pytest.approx(ts[0])
+
+
+def _kb_theta_fold_bisection(k) -> float:
+    """The second fold algorithm the package had until issue 14 (calib/probe.py ``kb_theta_fold`` at main
+    6731494), kept here as a reference: first sign change of dθ_d/dθ (written in θ) on a 1025-point grid over
+    [0, π], then 60 bisection steps."""
+    k1, k2, k3, k4 = (float(x) for x in k)
+
+    def deriv(t):
+        u = t * t
+        return 1.0 + u * (3 * k1 + u * (5 * k2 + u * (7 * k3 + u * 9 * k4)))
+
+    grid = np.linspace(0.0, math.pi, 1025)
+    neg = np.flatnonzero(deriv(grid) <= 0.0)
+    if neg.size == 0:
+        return math.pi
+    lo, hi = float(grid[neg[0] - 1]), float(grid[neg[0]])
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if deriv(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return float(min(0.5 * (lo + hi), math.pi))
+
+
+def test_the_one_fold_angle_agrees_with_the_removed_bisection(kb_fix: dict) -> None:
+    """kb_theta_star (kept: np.roots in t = θ², Newton-polished; ≤ 0.91 ulp from the 40-digit root over 3000 k of
+    the training range and near-identity lenses, vs ≤ 1.32 ulp for the bisection) and the removed bisection both
+    land within about one ulp of the true root, where dθ_d/dθ crosses zero with a slope far from 0 for these k:
+    so they agree to a few ulp. Tolerance 4 ulp of θ* (relative 4·2⁻⁵²), with π exactly when there is no fold."""
+    rng = np.random.default_rng(14)
+    ks = [c["k"] for c in kb_fix["cameras"]]
+    ks += list(sample_kb_ks(rng, 500)) + list(rng.uniform(-0.05, 0.02, (200, 4)))
+    for k in ks:
+        a, b = kb_theta_star(k), _kb_theta_fold_bisection(k)
+        if b == math.pi:
+            assert a == math.pi, k
+        else:
+            assert abs(a - b) <= 4 * np.finfo(float).eps * b, (k, a, b)
+    for c in kb_fix["cameras"]:  # and against the fixture's reference θ*
+        assert kb_theta_star(c["k"]) == pytest.approx(c["theta_star_rad"], rel=2 * np.finfo(float).eps)
+
+
+def sample_kb_ks(rng: np.random.Generator, n: int) -> np.ndarray:
+    """k uniform in the paper's ranges (k1..k3 ∈ [-1.3, -0.005], k4 ∈ [-0.5, 0])."""
+    lo = np.array([-1.3, -1.3, -1.3, -0.5])
+    hi = np.array([-0.005, -0.005, -0.005, 0.0])
+    return lo + (hi - lo) * rng.random((n, 4))
+
+
+def test_the_one_theta_d_is_the_cameras_theta_d() -> None:
+    """kb_theta_d(θ, k) (the probe's former θ_d, now the only one) equals KannalaBrandt.theta_d bit for bit."""
+    rng = np.random.default_rng(3)
+    th = np.linspace(0.0, 2.0, 301)
+    for k in rng.uniform(-1.3, 0.2, (20, 4)):
+        cam = KannalaBrandt(300.0, 300.0, 10.0, 10.0, *k)
+        np.testing.assert_array_equal(kb_theta_d(th, k), cam.theta_d(th))
+        t2 = th * th
+        np.testing.assert_array_equal(kb_theta_d(th, k), th * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))))
+    assert kb_theta_d(0.3, [0.0, 0.0, 0.0, 0.0]).shape == ()
+
+
+def test_pinhole_from_fov_reproduces_every_former_copy() -> None:
+    """Until issue 14 a centred pinhole from a field of view was written out at seven call sites, in three forms;
+    ``Pinhole.from_fov`` gives each one's camera bit for bit."""
+    for w, h in ((640, 480), (126, 84), (84, 126), (57, 31), (1, 1)):
+        for fov in (30.0, 60.0, 70.0, 89.9, 90.0, 100.0, 135.5):
+            f = (w / 2.0) / math.tan(math.radians(fov) / 2.0)      # train/data.py, train/teacher.py
+            assert Pinhole.from_fov(w, h, fov) == Pinhole(fx=f, fy=f, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0)
+            half = fov / 2.0                                      # runtime/calibration.py, make_demo.py
+            fp = 0.5 * min(w, h) / math.tan(math.radians(half))
+            assert Pinhole.from_fov(w, h, 2.0 * half, side="shorter") == Pinhole(fp, fp, (w - 1) / 2.0, (h - 1) / 2.0)
+        fe = 0.5 * w / np.tan(np.deg2rad(45.0))                   # export/parity.py
+        assert Pinhole.from_fov(w, h, 90.0) == Pinhole(fe, fe, (w - 1) / 2, (h - 1) / 2)
+    cam = Pinhole.from_fov(640, 480, 60.0, side="shorter")
+    _, ok = cam.unproject(np.array([[319.5, 0.0]]))
+    ray = cam.unproject(np.array([[319.5, -0.5]]))[0][0]        # the top edge of the image: 30° off axis
+    assert ok.all() and math.degrees(math.acos(ray[2])) == pytest.approx(30.0, abs=1e-12)
+    assert Pinhole.centred(64, 48, 50.0) == Pinhole(50.0, 50.0, 31.5, 23.5)
+    for bad in (dict(fov_deg=0.0), dict(fov_deg=180.0), dict(fov_deg=float("nan")), dict(side="vertical")):
+        with pytest.raises(CameraModelError):
+            Pinhole.from_fov(**{"width": 64, "height": 48, "fov_deg": 90.0, **bad})
+    with pytest.raises(CameraModelError, match="positive integers"):
+        Pinhole.from_fov(0, 48, 90.0)
 
 
 # ================================================================================================= MEI

@@ -188,3 +188,30 @@ def test_nested_state_is_pointed_out(tmp_path, stack):
     torch.save({"format": "dex-train-state", "step": 3, "stack": dict(stack.state_dict())}, tmp_path / "ext.pt.state")
     with pytest.raises(CheckpointError, match=r"sit under 'stack'.*resume state"):
         load_extenders(tmp_path / "ext.pt.state")
+
+
+@pytest.mark.parametrize("suffix", ["pt", "safetensors"])
+def test_per_layer_M_round_trip_and_uniform_format_unchanged(tmp_path, tiny, suffix):
+    st = ExtenderStack.for_adapter(tiny, layers=[0, 1, 3], M={0: 9, 1: 3, 3: 5}, d=4, seed=2)
+    p = tmp_path / f"ext.{suffix}"
+    save_extenders(p, st, ExtenderMeta.for_adapter(tiny, st))
+    ck = load_extenders(p, adapter=tiny)
+    assert ck.meta.num_extenders == 9 and ck.meta.num_extenders_per_layer == {0: 9, 1: 3, 3: 5}
+    assert ck.stack.num_extenders_per_layer == {0: 9, 1: 3, 3: 5}
+    for i in st.layers:
+        assert torch.equal(ck.stack[i].E, st[i].E) and torch.equal(ck.stack[i].W2, st[i].W2)
+    # a bare state dict infers it; the probe's alpha is zero-padded like the affinities
+    torch.save(dict(st.state_dict()), tmp_path / "bare.pt")
+    bare = load_extenders(tmp_path / "bare.pt")
+    assert bare.meta_inferred and bare.meta.num_extenders_per_layer == {0: 9, 1: 3, 3: 5}
+    alpha = _probe(L=3).alpha(st)
+    assert alpha.shape == (3, 9, 4) and not alpha[1, 3:].any() and alpha[1, :3].any()
+    # metadata that claims one M for mixed tensors is refused, naming both
+    torch.save({"format_version": 1, "meta": {"layers": [0, 1, 3], "num_extenders": 9, "rank": 4},
+                "state_dict": dict(st.state_dict())}, tmp_path / "claim.pt")
+    with pytest.raises(CheckpointError, match=r"M = \{0: 9, 1: 3, 3: 5\} per layer, but the metadata gives one M"):
+        load_extenders(tmp_path / "claim.pt")
+    # a uniform stack writes exactly the fields it always wrote (no new key for old readers to trip on)
+    u = ExtenderStack.for_adapter(tiny, layers=[0, 2], M=6, d=4, seed=1)
+    assert "num_extenders_per_layer" not in ExtenderMeta.for_adapter(tiny, u).to_dict()
+    assert "num_extenders_per_layer" in ExtenderMeta.for_adapter(tiny, st).to_dict()

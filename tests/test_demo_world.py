@@ -25,15 +25,15 @@ TEACHER_ABSREL_BOUND = 0.25
 
 
 def _persp_views(n: int, seed: int = 424_242):
-    from dex_edge.calib.render import DEMO_POSE, Scene, random_pose, render, scene_seed
-    from dex_edge.train.teacher import pinhole_for_fov
+    from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
+    from dex_edge.calib.cameras import Pinhole
 
     w, h = DEMO_SIZE[1], DEMO_SIZE[0]
     out = []
     for i in range(n):
         scene = Scene.random(scene_seed(seed, i))
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1, i)), **DEMO_POSE)
-        r = render(scene, pinhole_for_fov(w, h, 90.0), w, h, pose)
+        r = render(scene, Pinhole.from_fov(w, h, 90.0), w, h, pose)
         out.append(r)
     return out
 
@@ -142,7 +142,7 @@ def test_trained_extenders_beat_e0_under_strong_kb_distortion():
     1.292 m vs 1.549 m (-16.6 %; over 60 views -10.2 %), DEX better on 7 of the 8 views."""
     from benchmarks.eval_world import DECODE_SCENE_SEED, SIZE, TorchModels, range_metrics, render_set
     from dex_edge.calib.warp import sample_kb
-    from dex_edge.runtime.calibration import fisheye_camera_for
+    from dex_edge.runtime.probe_fit import fisheye_camera_for
 
     tm = TorchModels()
     cams = [fisheye_camera_for(k, *SIZE) for k in sample_kb(777, 8).k]
@@ -159,16 +159,16 @@ def test_trained_extenders_beat_e0_under_strong_kb_distortion():
 def test_demo_bundle_carries_the_shipped_probe(tmp_path):
     from benchmarks.make_demo import export_demo_bundle
     from dex_edge.runtime import Session
-    from dex_edge.runtime.calibration import bundle_probe
-    from dex_edge.runtime.manifest import read_manifest, verify_files
+    from dex_edge.runtime.bundle import Bundle
+    from dex_edge.runtime.manifest import read_manifest
 
     out = tmp_path / "demo"
     export_demo_bundle(out, quiet=True)                     # ONNX fp32 at the trained size 84x126
     m = read_manifest(out)
     assert m.probe["file"] == "probe.npz"
-    verify_files(out, m)
+    Bundle.open(out).verify_all()
     assert m.input_size == DEMO_SIZE
-    p = bundle_probe(out)
+    p = Bundle.open(out).probe()
     np.testing.assert_allclose(p.alpha, demo_probe().alpha, rtol=1e-12)
     # the shipped probe records its held-out skill (make_demo: 80 of 400 synthetic warps held out) and the
     # bundle keeps it; the Session follows it (auto-decode only from an informative probe)

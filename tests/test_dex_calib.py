@@ -1,4 +1,4 @@
-"""runtime.calibration + dex-calib: Extender reading, probe in a bundle (atomic, hashed), fit → write → Session
+"""runtime.probe_fit / runtime.decoder + dex-calib: Extender reading, probe in a bundle (atomic, hashed), fit → write → Session
 decode round trips, the decode CLI, and a bundle whose affinities really encode the fisheye distortion."""
 from __future__ import annotations
 
@@ -9,43 +9,20 @@ import struct
 import numpy as np
 import pytest
 
-from dex_edge.calib.errors import DexError, ProbeError
+from dex_edge.calib.cameras import Pinhole
+from dex_edge.calib.errors import ProbeError
 from dex_edge.calib.probe import IntrinsicsPolicy, edge_theta_focal, load_probe
 from dex_edge.runtime.calib_cli import main as calib_main
-from dex_edge.runtime.calibration import (Calibrator, builtin_images, bundle_probe, collect_samples, read_extenders,
-                                 read_safetensors, write_probe_to_bundle)
-from dex_edge.runtime.manifest import file_entry, read_manifest, verify_files, write_manifest_atomic
+from dex_edge.runtime.bundle import Bundle
+from dex_edge.runtime.checkpoint_format import read_safetensors
+from dex_edge.runtime.errors import CheckpointError
+from dex_edge.runtime.manifest import file_entry, read_manifest, write_manifest_atomic
+from dex_edge.runtime.probe_fit import builtin_images, collect_samples, read_bundle_extenders, write_probe_to_bundle
 from dex_edge.runtime.session import Session
 from tests.bundle_factory import make_bundle
 
 L, M, D = 3, 4, 8
 H, W = 48, 64
-
-
-# ------------------------------------------------------------------------------------------------------------
-# A Session with the calibration wiring (the lines proposed for runtime/session.py; used until Session has them)
-# ------------------------------------------------------------------------------------------------------------
-class WiredSession(Session):
-    def __init__(self, *args, intrinsics: IntrinsicsPolicy | None = None, **kw):
-        super().__init__(*args, **kw)
-        self._calibrator = Calibrator.for_session(self, policy=intrinsics)
-
-    def _post(self, outs, plan, b):
-        aff = outs.get("affinity")
-        if aff is not None and self._calibrator.pending(self):
-            self._calibrator.maybe_decode(self, aff[b], plan.src_w, plan.src_h)
-        return super()._post(outs, plan, b)
-
-    def calibrate(self, frames, bgr=False):
-        return self._calibrator.calibrate(self, frames, bgr=bgr)
-
-    @property
-    def calibration(self):
-        return self._calibrator.state(self)
-
-
-def _session_cls():
-    return Session if hasattr(Session, "calibrate") else WiredSession
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -88,7 +65,7 @@ def _ring_graph(path) -> None:
 
 def _angle_image(pw: int = 160, ph: int = 120, theta_edge: float = 45.0) -> np.ndarray:
     """Grey level ∝ the ray angle θ of each pixel (so a fisheye warp's rings show θ(r), i.e. the distortion)."""
-    f = 0.5 * min(pw, ph) / math.tan(math.radians(theta_edge))
+    f = Pinhole.from_fov(pw, ph, 2.0 * theta_edge, side="shorter").fx
     ys, xs = np.mgrid[0:ph, 0:pw]
     th = np.arctan(np.hypot(xs - (pw - 1) / 2, ys - (ph - 1) / 2) / f)
     g = np.clip(255 * th / math.radians(60), 0, 255).astype(np.uint8)
@@ -155,38 +132,38 @@ def test_safetensors_reader_bf16_and_errors(tmp_path):
     _write_st(p, {"x": {"dtype": "BF16", "shape": [3], "data_offsets": [0, 6]}}, bf16)
     np.testing.assert_array_equal(read_safetensors(p)[0]["x"], vals)
     _write_st(p, {"x": {"dtype": "F32", "shape": [4], "data_offsets": [0, 16]}}, b"\0" * 8)
-    with pytest.raises(ProbeError, match="outside the file"):
+    with pytest.raises(CheckpointError, match="outside the file"):
         read_safetensors(p)
     _write_st(p, {"x": {"dtype": "F32", "shape": [3], "data_offsets": [0, 8]}}, b"\0" * 8)
-    with pytest.raises(ProbeError, match="expected 12"):
+    with pytest.raises(CheckpointError, match="expected 12"):
         read_safetensors(p)
     p.write_bytes(struct.pack("<Q", 10 ** 6) + b"{}")
-    with pytest.raises(ProbeError, match="header length"):
+    with pytest.raises(CheckpointError, match="header length"):
         read_safetensors(p)
 
 
 def test_read_extenders_sources_and_mismatches(bundle, tmp_path, ext_ckpt):
     with pytest.raises(ProbeError, match="stores no Extenders.*--ckpt"):
-        read_extenders(bundle)
-    src = read_extenders(bundle, ckpt=ext_ckpt)
+        read_bundle_extenders(Bundle.open(bundle))
+    src = read_bundle_extenders(Bundle.open(bundle), ckpt=ext_ckpt)
     assert src.E.shape == (L, M, D) and src.layers == [0, 1, 2] and src.dims == [D] * L
     st = pytest.importorskip("safetensors.numpy")
     E = np.random.default_rng(3).normal(size=(L, M, D)).astype(np.float32)
     p = tmp_path / "ext.safetensors"
     st.save_file({f"extenders.{i}.{n}": (E[i] if n == "E" else np.zeros((2, D), np.float32))
                   for i in range(L) for n in ("E", "W1", "W2")}, str(p))
-    np.testing.assert_array_equal(read_extenders(bundle, ckpt=p).E, E.astype(np.float64))
+    np.testing.assert_array_equal(read_bundle_extenders(Bundle.open(bundle), ckpt=p).E, E.astype(np.float64))
     wrong = tmp_path / "wrong.npz"
     np.savez(wrong, E=np.ones((2, M, D)), layers=np.array([0, 1]))
     with pytest.raises(ProbeError, match=r"layers \[0, 1\], but the bundle's extenders.layers is \[0, 1, 2\]"):
-        read_extenders(bundle, ckpt=wrong)
+        read_bundle_extenders(Bundle.open(bundle), ckpt=wrong)
     np.savez(wrong, E=np.ones((L, M, 5)), layers=np.arange(L))
     with pytest.raises(ProbeError, match=r"widths D per layer are \[5, 5, 5\].*dims is \[8, 8, 8\]"):
-        read_extenders(bundle, ckpt=wrong)
+        read_bundle_extenders(Bundle.open(bundle), ckpt=wrong)
     pt = tmp_path / "ext.pt"
     pt.write_bytes(b"PK")
-    with pytest.raises(ProbeError, match="does not import torch.*safetensors"):
-        read_extenders(bundle, ckpt=pt)
+    with pytest.raises(CheckpointError, match="does not import torch.*safetensors"):
+        read_bundle_extenders(Bundle.open(bundle), ckpt=pt)
 
 
 def test_write_probe_is_hashed_and_toggles_files(bundle, ext_ckpt):
@@ -196,15 +173,15 @@ def test_write_probe_is_hashed_and_toggles_files(bundle, ext_ckpt):
     p1 = Probe(rng.normal(size=(L, M, 4)), rng.normal(size=L), np.arange(L))
     assert write_probe_to_bundle(bundle, p1, {"fit": {"n_train": 3}}) == "probe.npz"
     m = read_manifest(bundle)
-    verify_files(bundle, m)
+    Bundle.open(bundle).verify_all()
     assert m.probe["file"] == "probe.npz" and m.probe["fit"] == {"n_train": 3} and m.probe["layers"] == [0, 1, 2]
-    np.testing.assert_array_equal(bundle_probe(bundle).alpha, p1.alpha)
+    np.testing.assert_array_equal(Bundle.open(bundle).probe().alpha, p1.alpha)
     p2 = Probe(2 * p1.alpha, p1.W_L, p1.layers)
     assert write_probe_to_bundle(bundle, p2) == "probe-b.npz"  # the live file is never overwritten
     m = read_manifest(bundle)
-    verify_files(bundle, m)
+    Bundle.open(bundle).verify_all()
     assert "probe.npz" not in m.files and not (bundle / "probe.npz").exists()
-    np.testing.assert_array_equal(bundle_probe(bundle).alpha, p2.alpha)
+    np.testing.assert_array_equal(Bundle.open(bundle).probe().alpha, p2.alpha)
     assert write_probe_to_bundle(bundle, p1) == "probe.npz" and not (bundle / "probe-b.npz").exists()
     bad = Probe(rng.normal(size=(2, M, 4)), np.ones(2), np.arange(2))
     with pytest.raises(ProbeError, match="L=2 layers"):
@@ -224,7 +201,7 @@ def test_corrupt_probe_in_bundle_fails_closed(bundle):
     raw["files"]["probe.npz"] = file_entry(bundle / "probe.npz")
     write_manifest_atomic(bundle, raw)
     with pytest.raises(ProbeError, match=r"'alpha' must have shape \(L, M, 4\)"):
-        _session_cls()(bundle, backend="onnxruntime")
+        Session(bundle, backend="onnxruntime")
 
 
 def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_path):
@@ -239,7 +216,7 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
     lines = r["table"].splitlines()
     assert lines[0].split()[-5:] == ["k1", "k2", "k3", "k4", "Average"] and "held-out" in r["table"]
     m = read_manifest(fitted)
-    verify_files(fitted, m)
+    Bundle.open(fitted).verify_all()
     assert m.probe["intrinsics"]["rule"] == "edge_theta"
     assert set(m.probe["fit"]["metrics"]) == {"train", "heldout", "mean_k_baseline"}
     probe = load_probe(fitted / "probe.npz", layers=[0, 1, 2], num_extenders=M)
@@ -261,14 +238,14 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
     np.testing.assert_allclose(probe.skill.mae, [sk["mae"][c] for c in ("k1", "k2", "k3", "k4")])
     assert sk["informative"] is False and sk["k1_ratio"] > 0.8
     assert m.probe["keys"] == ["alpha", "W_L", "layers", "skill_mae", "skill_baseline_mae", "skill_n"]
-    S = _session_cls()
+    S = Session
     refused = S(fitted, backend="onnxruntime")
     p0 = refused.run(builtin_images(1, seed=11, size=(W, H))[0])
     assert refused.camera is None and p0.depth_m is None and p0.range_m is not None
     assert refused.calibration.status == "uninformative_probe"
     # the rest exercises the decode mechanism: the same probe with its skill unknown decodes as before
     write_probe_to_bundle(fitted, probe.with_skill(None), {"intrinsics": m.probe["intrinsics"]})
-    assert bundle_probe(fitted).skill is None
+    assert Bundle.open(fitted).probe().skill is None
 
     # Session: no camera, a probe → the first frame decodes k and gets depth with the decoded camera
     sess = S(fitted, backend="onnxruntime")
@@ -293,13 +270,16 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
     np.testing.assert_allclose(st.k, probe.decode(affs), rtol=1e-5, atol=1e-7)
     assert st.frames == 3 and st.per_frame_k.shape == (3, 4) and sess.calibration is st
     # user intrinsics: k decoded, fx.. as given
-    s2 = S(fitted, backend="onnxruntime", intrinsics=IntrinsicsPolicy.user(50.0, 51.0, 30.0, 22.0)) \
-        if S is WiredSession else None
-    if s2 is not None:
-        s2.run(img)
-        c2 = s2.camera
-        assert (c2.fx, c2.fy, c2.cx, c2.cy) == (50.0, 51.0, 30.0, 22.0)
-        np.testing.assert_allclose(s2.calibration.k, cal.k, rtol=1e-6)
+    s2 = S(fitted, backend="onnxruntime", intrinsics=IntrinsicsPolicy.user(50.0, 51.0, 30.0, 22.0))
+    s2.run(img)
+    c2 = s2.camera
+    assert (c2.fx, c2.fy, c2.cx, c2.cy) == (50.0, 51.0, 30.0, 22.0)
+    np.testing.assert_allclose(s2.calibration.k, cal.k, rtol=1e-6)
+    # auto_decode=False: the same bundle stays range-only until calibrate() is called
+    s_off = S(fitted, backend="onnxruntime", auto_decode=False)
+    p_off = s_off.run(img)
+    assert s_off.camera is None and p_off.depth_m is None and s_off.calibration.status == "no_camera"
+    assert s_off.calibrate([img]).source == "decoded" and s_off.camera_source == "decoded"
     # a user camera wins: no decoding
     from dex_edge.calib.cameras import KannalaBrandt
 
@@ -326,9 +306,9 @@ def test_cli_decode_json_and_camera_file(fitted, ext_ckpt, tmp_path, capsys):
     out = capsys.readouterr()
     assert rc == 0, out.err
     r = json.loads(out.out)
-    probe = bundle_probe(fitted)
+    probe = Bundle.open(fitted).probe()
     sess = Session(fitted, backend="onnxruntime")
-    from dex_edge.runtime.calibration import read_image_rgb
+    from dex_edge.runtime.images import read_image_rgb
 
     affs = np.stack([sess.run(read_image_rgb(p)).affinity for p in imgs])
     k = probe.decode(affs)
@@ -368,13 +348,13 @@ def test_real_export_checkpoint_and_import(bundle, tmp_path, capsys):
     W_L = torch.tensor([0.2, 0.5, 0.3])
     pr = ExtenderProbe(W_D, W_L)
     ck = save_extenders(tmp_path / "ext.safetensors", stack, probe=pr)
-    src = read_extenders(bundle, ckpt=ck)
+    src = read_bundle_extenders(Bundle.open(bundle), ckpt=ck)
     np.testing.assert_allclose(src.E, np.stack([stack[i].E.detach().double().numpy() for i in range(L)]),
                                rtol=1e-7)
     assert calib_main(["import", str(bundle), "--ckpt", str(ck), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["probe_file"] == "probe.npz"
-    got = bundle_probe(bundle)
+    got = Bundle.open(bundle).probe()
     want = pr.to_npz_arrays(stack)
     np.testing.assert_allclose(got.alpha, want["alpha"], rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(got.W_L, want["W_L"], rtol=1e-7)
@@ -424,7 +404,7 @@ def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     sess = Session(d, backend="onnxruntime")
     smp = collect_samples(sess, [_angle_image()], 120, seed=0)
     assert smp.affinities.shape == (120, L, M) and smp.size == (W, H)
-    ext = read_extenders(d)  # from the bundle's own extenders file
+    ext = read_bundle_extenders(Bundle.open(d))  # from the bundle's own extenders file
     assert ext.source == "bundle file extenders.npz"
     tr, te = smp.split(0.25, seed=0)
     res = fit_probe(smp.affinities[tr], ext.E, smp.k[tr])
@@ -441,14 +421,11 @@ def test_distortion_is_decoded_from_informative_affinities(tmp_path):
     assert skill.informative and skill.k1_ratio < 0.8
     # round trip through the bundle: decode on the first frame of a Session
     write_probe_to_bundle(d, res.probe.with_skill(skill), {"intrinsics": smp.convention})
-    from dex_edge.calib.cameras import Pinhole
-    from dex_edge.calib.warp import FisheyeWarp
+    from dex_edge.calib.warp import PROBE_FIT_CONVENTION, synthetic_fisheye
 
     k_true = np.array([-0.6, -0.3, -0.2, -0.1])
-    fish = IntrinsicsPolicy.center().camera_for(k_true, W, H)
-    f = 0.5 * 120 / math.tan(math.radians(45))
-    img_f, _ = FisheyeWarp(Pinhole(f, f, 79.5, 59.5), (160, 120), fish, (W, H)).to_fisheye(_angle_image())
-    s = _session_cls()(d, backend="onnxruntime")
+    img_f = synthetic_fisheye(_angle_image(), k_true, (W, H), PROBE_FIT_CONVENTION).image
+    s = Session(d, backend="onnxruntime")
     s.run(img_f)
     assert s.calibration.source == "decoded" and s.calibration.informative is True
     assert abs(s.calibration.k[0] - k_true[0]) < 0.25

@@ -12,7 +12,8 @@ torch = pytest.importorskip("torch")
 from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
 from dex_edge.export.cli import main as cli_main  # noqa: E402
 from dex_edge.export.errors import BackboneError, CheckpointError, ExportError, ParityGateError  # noqa: E402
-from dex_edge.runtime.manifest import read_manifest, sha256_file, verify_files  # noqa: E402
+from dex_edge.runtime.bundle import Bundle  # noqa: E402
+from dex_edge.runtime.manifest import read_manifest, sha256_file  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ def test_demo_bundle_gates_and_manifest(demo_bundle):
             assert pr.primary_metrics.max_rel <= 1e-2
         assert pr.primary_metrics.delta1 is not None and pr.primary_metrics.delta1 >= 0.99
     m = read_manifest(out)
-    verify_files(out, m)  # every listed file present with matching size and sha256
+    Bundle.open(out).verify_all()  # every listed file present with matching size and sha256
     assert m.schema_version == 1
     assert m.input_size == (84, 126)  # the demo's trained size
     assert m.input["value_range"] == [0, 255] and m.input["normalization"]["folded_into_graph"]
@@ -254,7 +255,7 @@ def test_checkpoint_probe_and_extenders_go_into_the_bundle(tmp_path):
     from dex_edge.export.backbones import create_backbone
     from dex_edge.export.checkpoint import ExtenderMeta, save_extenders
     from dex_edge.export.extender import ExtenderStack
-    from dex_edge.runtime.calibration import read_extenders
+    from dex_edge.runtime.probe_fit import read_bundle_extenders
 
     adapter = create_backbone("tiny")
     stack = ExtenderStack.for_adapter(adapter, M=12, d=20, seed=4)
@@ -265,7 +266,7 @@ def test_checkpoint_probe_and_extenders_go_into_the_bundle(tmp_path):
     out = tmp_path / "b"
     export_bundle(ExportOptions(out=out, backbone="tiny", ckpt=str(ck), formats=("onnx",), quiet=True))
     m = read_manifest(out)
-    verify_files(out, m)
+    Bundle.open(out).verify_all()
     assert m.probe["file"] == "probe.npz" and m.probe["source"].startswith("checkpoint")
     p = load_probe(out / "probe.npz", layers=m.extenders["layers"], num_extenders=12)
     want = np.stack([stack[i].E.detach().double().numpy() @ W_D.astype(np.float32).astype(np.float64)
@@ -273,6 +274,6 @@ def test_checkpoint_probe_and_extenders_go_into_the_bundle(tmp_path):
     np.testing.assert_allclose(p.alpha, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(p.W_L, W_L.astype(np.float32), rtol=1e-6)
     assert m.extenders["file"] == "extenders.safetensors"
-    src = read_extenders(out, m)
+    src = read_bundle_extenders(Bundle.open(out))
     assert src.layers == stack.layers and src.E.shape == (6, 12, 192)
     np.testing.assert_array_equal(src.E[0], stack[0].E.detach().numpy())

@@ -10,7 +10,8 @@ from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
 from dex_edge.export.backbones import create_backbone  # noqa: E402
 from dex_edge.export.checkpoint import ExtenderMeta, save_extenders  # noqa: E402
 from dex_edge.export.extender import ExtenderStack  # noqa: E402
-from dex_edge.runtime.manifest import read_manifest, verify_files  # noqa: E402
+from dex_edge.runtime.bundle import Bundle  # noqa: E402
+from dex_edge.runtime.manifest import read_manifest  # noqa: E402
 
 
 def _ckpt(adapter, path, seed=0):
@@ -62,7 +63,7 @@ def test_depthanything_small_random_exports_and_passes(tmp_path):
         for o in g.parity.outputs.values():
             assert o.max_rel <= 1e-4 and o.cosine >= 0.99999
     m = read_manifest(out)
-    verify_files(out, m)
+    Bundle.open(out).verify_all()
     assert m.backbone["family"] == "depthanything" and m.backbone["output_kind"] == "disparity"
     assert list(m.raw["outputs_by_variant"]["base"]) == ["disparity"]
     assert m.extenders["layers"] == [0, 1, 2, 3] and m.extenders["num_extenders"] == 6

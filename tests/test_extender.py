@@ -14,6 +14,8 @@ from dex_edge.export.backbones import create_backbone
 from dex_edge.export.errors import CheckpointError, ExportError
 from dex_edge.export.extender import DistortionExtender, ExtenderStack, FusedExtender
 
+pytestmark = pytest.mark.numerics  # re-run under an AVX2 cap by tests/test_isa_cap.py
+
 
 def _random_extender(D=32, M=5, d=4, layout="tokens", seed=0, scale=1.0):
     g = torch.Generator().manual_seed(seed)
@@ -26,7 +28,7 @@ def _random_extender(D=32, M=5, d=4, layout="tokens", seed=0, scale=1.0):
 
 
 def _reference(X: np.ndarray, E, W1, W2) -> tuple[np.ndarray, np.ndarray]:
-    """DESIGN.md literally, float64: X (B, N, D) -> (X + A E, mean_N A)."""
+    """The design notes (../shared/DESIGN.md) literally, float64: X (B, N, D) -> (X + A E, mean_N A)."""
     D = X.shape[-1]
     S = E @ W1.T @ W2
     logits = X @ S.T / math.sqrt(D)
@@ -380,3 +382,41 @@ def test_extender_cost_counts_match_the_formula(name):
     d = cost.to_dict()
     assert d["size"] == [112, 112] and "flops_ratio" in d and len(d["per_layer"]) == L
     assert "extenders" in cost.table()
+
+
+# --- per-layer M (the paper's VNL: 72/18/9/4/2) ---------------------------------------------------------------
+
+def test_per_layer_M_pads_affinities_with_zeros_and_fuses():
+    dims = {0: 8, 1: 16, 2: 24}
+    st = ExtenderStack.create(dims, M={0: 7, 1: 3, 2: 1}, d=2, seed=2, layout="nchw")
+    assert st.num_extenders_per_layer == {0: 7, 1: 3, 2: 1} and st.num_extenders == 7
+    assert not st.uniform_num_extenders and [st[i].E.shape for i in st.layers] == [(7, 8), (3, 16), (1, 24)]
+    xs = {i: torch.randn(2, dims[i], 5, 6, generator=torch.Generator().manual_seed(i)) for i in st.layers}
+    for i in st.layers:
+        st[i](xs[i])
+    aff = st.affinities()
+    assert aff.shape == (2, 3, 7)
+    for k, i in enumerate(st.layers):
+        M = st.num_extenders_per_layer[i]
+        assert torch.equal(aff[:, k, :M], st[i].last_affinity)
+        assert torch.count_nonzero(aff[:, k, M:]) == 0                   # padding: Extenders that never fire
+    torch.testing.assert_close(aff.sum(-1), torch.ones(2, 3))
+    fs = st.fused()
+    assert fs.num_extenders_per_layer == st.num_extenders_per_layer
+    for i in fs.layers:
+        torch.testing.assert_close(fs[i](xs[i]), st[i](xs[i]), rtol=1e-5, atol=1e-5)
+    # uniform stacks are untouched: same M everywhere, no padding
+    u = ExtenderStack.create(dims, M=4, d=2)
+    assert u.uniform_num_extenders and u.num_extenders_per_layer == {0: 4, 1: 4, 2: 4}
+    with pytest.raises(ExportError, match=r"no number of Extenders given for layers \[2\]"):
+        ExtenderStack.create(dims, M={0: 7, 1: 3}, d=2)
+
+
+def test_for_adapter_takes_the_backbones_default_M():
+    tiny_vit = create_backbone("tiny", depth=2, width=24, heads=2)
+    assert ExtenderStack.for_adapter(tiny_vit).num_extenders_per_layer == {0: 12, 1: 12}   # unchanged default
+    vnl = create_backbone("vnl", variant="tiny", weights="random")
+    st = ExtenderStack.for_adapter(vnl, d=4)
+    assert st.num_extenders_per_layer == {0: 72, 1: 18, 2: 9, 3: 4, 4: 2} and set(st.layouts.values()) == {"nchw"}
+    assert ExtenderStack.for_adapter(vnl, layers=[1, 3], d=4).num_extenders_per_layer == {1: 18, 3: 4}
+    assert ExtenderStack.for_adapter(vnl, M=5, d=4).uniform_num_extenders

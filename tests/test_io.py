@@ -323,7 +323,7 @@ def test_camodocal_kannala_brandt_and_pinhole(tmp_path):
     assert cf.format == "kitti360" and cf.camera == KannalaBrandt(*TUMVI_INTR, *TUMVI_DIST)
     # some writers put k2..k5 in distortion_parameters
     moved = text.replace("projection_parameters:\n", "distortion_parameters:\n", 1).replace(
-        f"   mu:", "projection_parameters:\n   mu:")
+        "   mu:", "projection_parameters:\n   mu:")
     assert read_camera(_write(tmp_path / "cam0_kb2.yaml", moved)).camera == cf.camera
     assert "cam0_kb.yaml: projection_parameters.mv: focal length must be > 0" in _err(
         read_camera, _write(tmp_path / "cam0_kb.yaml", text.replace(f"mv: {TUMVI_INTR[1]!r}", "mv: -1.0")))

@@ -12,6 +12,7 @@ maps each to ``dex_edge.<part>``. Three ways that can silently break, each check
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -68,8 +69,13 @@ def test_console_scripts_point_into_the_namespace():
 @pytest.mark.slow
 def test_wheel_holds_only_the_dex_edge_namespace(tmp_path):
     """Build the wheel exactly as ``pip install .`` does and list its top-level names."""
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "--no-build-isolation",
-                        "--quiet", "-w", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    had_build = (REPO / "build").exists()
+    try:
+        r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(REPO), "--no-deps", "--no-build-isolation",
+                            "--quiet", "-w", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    finally:
+        if not had_build:  # setuptools builds in REPO/build; remove it only if this test made it
+            shutil.rmtree(REPO / "build", ignore_errors=True)
     assert r.returncode == 0, r.stderr[-2000:]
     (whl,) = tmp_path.glob("dex_edge-*.whl")
     names = zipfile.ZipFile(whl).namelist()
@@ -78,5 +84,7 @@ def test_wheel_holds_only_the_dex_edge_namespace(tmp_path):
     assert top - dist_info == {"dex_edge"}, f"wheel top-level entries: {sorted(top)}"
     # the demo assets and package JSON travel with it
     assert any(n.startswith("dex_edge/export/assets/") and n.endswith(".safetensors") for n in names)
+    assert {"dex_edge/runtime/assets/bpe_simple_vocab_16e6.txt.gz", "dex_edge/runtime/assets/LICENSE-openai-clip.txt"} \
+        <= set(names)  # the tokenizer's vocabulary and its licence
     for part in _parts_on_disk():
         assert f"dex_edge/{part}/__init__.py" in names

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from dex_edge.calib.errors import ProbeError
+from dex_edge.calib.cameras import kb_theta_d, kb_theta_star
 from dex_edge.calib.probe import (
-    IntrinsicsPolicy, Probe, edge_theta_focal, fit_probe, select_ridge, format_table, format_tables, kb_theta_d,
-    kb_theta_fold, load_probe, pad_extenders, probe_metrics, save_probe,
+    IntrinsicsPolicy, Probe, edge_theta_focal, fit_probe, select_ridge, format_table, format_tables,
+    load_probe, pad_extenders, probe_metrics, save_probe,
 )
 
 
@@ -237,20 +238,23 @@ def test_unreadable_and_mismatched_probe_files(tmp_path):
 # ------------------------------------------------------------------------------------------------------------
 def test_kb_fold_and_edge_theta_focal():
     k = [-0.3, -0.05, -0.01, -0.001]
-    ts = kb_theta_fold(k)
+    ts = kb_theta_star(k)
     eps = 1e-6
     # derivative of θ_d vanishes at θ* and is positive before
     d = (kb_theta_d(ts + eps, k) - kb_theta_d(ts - eps, k)) / (2 * eps)
     assert abs(d) < 1e-5
     assert np.all(np.diff(kb_theta_d(np.linspace(0, ts, 100), k)) > 0)
-    assert kb_theta_fold([0.0, 0.0, 0.0, 0.0]) == pytest.approx(math.pi)
+    assert kb_theta_star([0.0, 0.0, 0.0, 0.0]) == pytest.approx(math.pi)
     # edge-θ rule: the ray at θ_edge lands on the short side's border
     f = edge_theta_focal(k, 640, 480, theta_edge_deg=40.0)
     assert f * kb_theta_d(math.radians(40.0), k) == pytest.approx(240.0)
     # a strongly folding lens: θ_e is capped at 0.95 θ*
     ks = [-1.3, -1.3, -1.3, -0.5]
     f2 = edge_theta_focal(ks, 100, 100, theta_edge_deg=80.0)
-    assert f2 * kb_theta_d(0.95 * kb_theta_fold(ks), ks) == pytest.approx(50.0)
+    assert f2 * kb_theta_d(0.95 * kb_theta_star(ks), ks) == pytest.approx(50.0)
+    for bad in ([float("nan"), 0.0, 0.0, 0.0], [0.1, 0.2, 0.3]):
+        with pytest.raises(ProbeError, match="k must be 4 finite numbers"):
+            edge_theta_focal(bad, 100, 100)
 
 
 def test_intrinsics_policies():

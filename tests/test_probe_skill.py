@@ -11,7 +11,8 @@ from dex_edge.calib.errors import ProbeError
 from dex_edge.calib.probe import (INFORMATIVE_RATIO, SKILL_KEYS, Probe, ProbeSkill, load_probe, probe_skill,
                          save_probe)
 from dex_edge.runtime.calib_cli import main as calib_main
-from dex_edge.runtime.calibration import bundle_probe, write_probe_to_bundle
+from dex_edge.runtime.bundle import Bundle
+from dex_edge.runtime.probe_fit import write_probe_to_bundle
 from dex_edge.runtime.manifest import read_manifest
 from dex_edge.runtime.session import Session
 from tests.bundle_factory import make_bundle
@@ -162,7 +163,7 @@ def test_skill_dict_round_trip_and_manifest_entry():
 
 def test_uninformative_probe_is_not_auto_decoded(tmp_path, plain):
     d = _bundle_with(tmp_path, "bad", _skill(0.19, 0.2, n=6))   # ratio 0.95 > 0.8
-    assert bundle_probe(d).skill is not None and not bundle_probe(d).skill.informative
+    assert Bundle.open(d).probe().skill is not None and not Bundle.open(d).probe().skill.informative
     assert read_manifest(d).probe["skill"]["informative"] is False       # write_probe_to_bundle records it
     s = Session(d, backend="onnxruntime")
     ref = Session(plain, backend="onnxruntime")                 # the same graph, no probe
@@ -231,7 +232,7 @@ def test_cli_fit_reports_and_stores_skill(plain, ext_ckpt, capsys):
     out = capsys.readouterr()
     assert rc == 0, out.err
     assert "MAE probe vs mean-k baseline" in out.out and "informative: " in out.out
-    probe = bundle_probe(plain)
+    probe = Bundle.open(plain).probe()
     assert probe.skill is not None and probe.skill.n_heldout == 3
     verdict = "yes" if probe.skill.informative else "no"
     assert f"informative: {verdict}" in out.out
@@ -253,7 +254,7 @@ def test_cli_fit_without_heldout_leaves_skill_unknown(plain, ext_ckpt, capsys):
                      "--ridge", "1e-3", "--iters", "20", "--json", "-q"])
     r = json.loads(capsys.readouterr().out)
     assert rc == 0 and r["skill"] is None and r["fit"]["skill"] is None and r["fit"]["n_heldout"] == 0
-    assert bundle_probe(plain).skill is None
+    assert Bundle.open(plain).probe().skill is None
     assert read_manifest(plain).probe["keys"] == ["alpha", "W_L", "layers"]
     assert calib_main(["fit", str(plain), "--synthetic", "8", "--ckpt", str(ext_ckpt), "--heldout", "0",
                        "--ridge", "1e-3", "--iters", "20", "--no-write"]) == 0

@@ -1,4 +1,4 @@
-"""Tests of the procedural renderer (calib/render.py): determinism, exact ground truth, camera consistency."""
+"""Tests of the procedural renderer (synth/): determinism, exact ground truth, camera consistency."""
 from __future__ import annotations
 
 import math
@@ -10,7 +10,7 @@ import pytest
 
 from dex_edge.calib.cameras import MEI, DoubleSphere, KannalaBrandt, Pinhole
 from dex_edge.calib.errors import DexError
-from dex_edge.calib.render import (
+from dex_edge.synth import (
     Pose, Render, RenderError, Scene, look_at, pose_from_euler, random_pose, render, render_batch, render_rays,
     render_views, scene_seed,
 )
@@ -287,15 +287,15 @@ def test_user_errors_raise_render_error(scene, pose):
 
 
 def test_render_does_not_import_torch_or_scipy():
-    code = "import sys, calib.render; assert 'torch' not in sys.modules and 'scipy' not in sys.modules; print('ok')"
+    code = "import sys, dex_edge.synth; assert 'torch' not in sys.modules and 'scipy' not in sys.modules; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
 def test_texture_bank_does_not_depend_on_generation_order():
-    from dex_edge.calib.render import Texture, warm_texture_bank
+    from dex_edge.synth import Texture, warm_texture_bank
 
-    code = ("import hashlib; from calib.render import Texture; "
+    code = ("import hashlib; from dex_edge.synth import Texture; "
             "t = Texture(kind='wood', bank_index=7, period_m=1.0, tint=(1.0, 1.0, 1.0)); "
             "print(hashlib.sha256(t.image(0).tobytes() + t.image(3).tobytes()).hexdigest())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -314,7 +314,7 @@ def test_render_is_identical_in_a_fresh_process():
     """No hidden state (ray cache, texture bank order, chunking) changes a single bit of a render."""
     import hashlib
 
-    code = ("import hashlib, numpy as np; from calib.cameras import KannalaBrandt; from calib.render import *; "
+    code = ("import hashlib, numpy as np; from dex_edge.calib.cameras import KannalaBrandt; from dex_edge.synth import *; "
             "cam = KannalaBrandt(fx=20.0, fy=20.0, cx=23.5, cy=23.5, k1=-0.01, k2=0.0, k3=0.0, k4=0.0); "
             "r = next(render_views(123, cam, 48, 48, 1)); "
             "print(hashlib.sha256(r.rgb.tobytes() + r.range.tobytes() + r.normals.tobytes()).hexdigest())")

@@ -299,9 +299,9 @@ def test_graph_selection_errors(bundle, tmp_path):
 
 @pytest.mark.parametrize("missing", BACKENDS)
 def test_backend_not_installed_names_pip_package(bundle, monkeypatch, missing):
-    import dex_edge.runtime.session as rs
+    import dex_edge.runtime.bundle as rb
 
-    monkeypatch.setattr(rs, "backend_installed", lambda name: name != missing)
+    monkeypatch.setattr(rb, "backend_installed", lambda name: name != missing)
     with pytest.raises(BackendUnavailableError, match=f"pip install {missing}"):
         Session(bundle, backend=missing)
     other = [b for b in BACKENDS if b != missing][0]
@@ -368,7 +368,8 @@ def test_kb_bundle_camera_rescaled_and_cached(kb_bundle):
     lut1 = s._luts.get(CAM_W // 2, CAM_H // 2)
     s.run(_img(CAM_H // 2, CAM_W // 2, 9))
     assert s._luts.get(CAM_W // 2, CAM_H // 2) is lut1  # built once per size
-    assert lut1.rays.shape == (3, CAM_H // 2, CAM_W // 2) and lut1.rays.flags.c_contiguous  # fast planar R·ray
+    rays = lut1.lut.rays_planar
+    assert rays.shape == (3, CAM_H // 2, CAM_W // 2) and rays.flags.c_contiguous  # fast planar R·ray
     with pytest.raises(CameraMismatchError, match=r"128x96.*100x100.*aspect"):
         s.run(_img(100, 100))
 
@@ -490,7 +491,10 @@ def test_profile_report(sessions, backend):
         st = r.stages[k]
         assert st.count == 25 and st.min <= st.p50 <= st.p90 <= st.p99 <= st.max
     assert r.stages["infer"].mean < L.mean
-    assert r.throughput_fps > 0 and abs(r.throughput_fps - 1e3 / L.mean) / r.throughput_fps < 0.5
+    # throughput is runs per wall second, and the wall time holds every timed call (plus loop overhead, which on a
+    # loaded machine can be as large as a 0.2 ms call, so it is bounded from one side only)
+    assert r.throughput_fps == pytest.approx(25 / r.duration_s, rel=1e-9)
+    assert r.duration_s * 1e3 >= L.mean * L.count * (1 - 1e-9)
     assert r.first_inference_ms > 0 and r.load_ms > 0 and r.duration_s > 0
     assert r.peak_rss_mb >= r.rss_after_mb * 0.5 > 0
     assert r.backend == backend and r.backend_version and r.threads == 1 and r.threads_effective == 1

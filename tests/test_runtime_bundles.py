@@ -12,6 +12,8 @@ from dex_edge.calib.lut import build_lut, depth_from_range, points_from_range  #
 from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
 from dex_edge.runtime import Session  # noqa: E402
 
+pytestmark = pytest.mark.numerics  # re-run under an AVX2 cap by tests/test_isa_cap.py
+
 KB = KannalaBrandt(150.0, 150.0, 159.5, 119.5, -0.05, -0.01, 0.002, 0.0)
 
 

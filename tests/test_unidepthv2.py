@@ -11,11 +11,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from dex_edge.export.backbones.weights import fill_fixture_weights
 from dex_edge.export.backbones.unidepthv2 import (
-    HUB_IDS, _image_chw, UniDepthV2Net, bilinear_aa_matrix, build_unidepthv2, camera_rays, fill_fixture_weights,
+    HUB_IDS, _image_chw, UniDepthV2Net, bilinear_aa_matrix, build_unidepthv2, camera_rays,
     load_unidepthv2_state_dict, plan_infer)
 from dex_edge.export.errors import BackboneError
 from tests.conftest import shared_path
+
+pytestmark = pytest.mark.numerics  # re-run under an AVX2 cap by tests/test_isa_cap.py
 
 FIX = ("fixtures", "unidepthv2")
 TOL = dict(rtol=1e-4, atol=1e-4)
@@ -109,8 +112,40 @@ def test_fill_matches_checksums(adapter):
         np.testing.assert_allclose(a.ravel()[:4], r["first4"], rtol=1e-7, atol=1e-9, err_msg=name)
 
 
-def test_fixture_a_raw_forward_every_array(adapter, fixture_a):
-    x = torch.from_numpy(fixture_a["input_image_normalized"])
+# Tolerances, from float32 error analysis (not from the machine they were tuned on):
+# * Encoder blocks, features, decoder stages, outputs (TOL, rtol = atol = 1e-4): values O(0.1..10), each the result of
+#   12 ViT blocks whose reductions run over D = 384 (and over 391 tokens in attention). float32 accumulation error
+#   grows like sqrt(n)·eps per reduction and with the summation order a CPU's kernels choose (AVX-512 vs AVX2 vs
+#   scalar), giving ~1e-6 relative here (observed up to 2e-6 absolute); 1e-4 leaves a 50x margin.
+# * The camera head ([fx, fy, cx, cy], hundreds of pixels) is one more such chain: rtol 1e-5.
+# * The ray embedding is sin(π·s·θ) with bands s up to max(h, w)/2 = 23 and θ = acos(z) of the rays: it amplifies
+#   any change of the camera (a 1e-6 relative change of fx moves it by ~2e-4, which is what an AMD Zen 3 gave) and,
+#   near the optical axis, the rounding of z itself (dθ = dz / sin θ). So it is checked on the *reference* camera,
+#   element by element, against the rounding bound of its argument (:func:`_ray_embedding_bound`); the camera head is
+#   checked on its own above.
+EPS32 = float(np.finfo(np.float32).eps)
+CAM_RTOL = 1e-5
+PERTURB_ULPS = 4
+
+
+def _ray_embedding_bound(net, rays: torch.Tensor, h: int, w: int) -> np.ndarray:
+    """(1, hw, C) bound on |ours - upstream| of the ray embedding for the same rays: per element
+    π·s·δθ + ε·|argument|, with δθ = 8 ε (π + 1 / sin θ) (a few ulps in the normalised ray, amplified by acos and
+    atan2 near the axis) and ε = float32 epsilon."""
+    dl = net.pixel_decoder.depth_layer
+    ang = dl.ray_angles(rays, h, w)[0].double().numpy()                    # (hw, 2)
+    bands = dl.hidden // 2
+    s = 2.0 ** np.linspace(0.0, np.log2(max(h, w) // 2), bands)          # (bands,)
+    sin_t = np.maximum(np.sin(ang[:, 0]), 1e-4)[:, None, None]           # (hw, 1, 1)
+    d_theta = 8 * EPS32 * (np.pi + 1.0 / sin_t)                          # (hw, 1, 1)
+    arg = np.abs(ang)[:, :, None] * s[None, None, :] * np.pi             # (hw, 2, bands)
+    bound = np.pi * s[None, None, :] * d_theta + 4 * EPS32 * (arg + 1.0)
+    return bound.reshape(1, -1, 2 * bands)
+
+
+def _check_fixture_a(adapter, fixture_a, x: torch.Tensor, tag: str) -> None:
+    from dex_edge.export.backbones.unidepthv2_net import rays_from_intrinsics
+
     dbg: dict = {}
     with torch.no_grad():
         out = adapter.model(x, debug=dbg)
@@ -120,8 +155,28 @@ def test_fixture_a_raw_forward_every_array(adapter, fixture_a):
         ours = (out[OUT_KEYS[name]] if name in OUT_KEYS else dbg[name]).numpy()
         ref = fixture_a[name]
         assert ours.shape == ref.shape, name
-        _report("A", name, ours, ref)
-        np.testing.assert_allclose(ours, ref, **TOL, err_msg=name)
+        _report(tag, name, ours, ref)
+        if name == "dec_camera_head_out":
+            np.testing.assert_allclose(ours, ref, rtol=CAM_RTOL, err_msg=name)
+        elif name == "dec_rays_embedding":
+            ref_cam = torch.from_numpy(fixture_a["dec_camera_head_out"])
+            rays = rays_from_intrinsics(ref_cam, 238, 322)
+            with torch.no_grad():
+                emb = adapter.model.pixel_decoder.depth_layer.embed_rays(rays, 17, 23).numpy()
+            err = np.abs(emb.astype(np.float64) - ref)
+            bound = _ray_embedding_bound(adapter.model, rays, 17, 23)
+            _report(tag, name + " (ref. camera)", emb, ref)
+            worst = float((err / bound).max())
+            print(f"{tag} {name:28s} worst error / its rounding bound {worst:.3f} (bound median "
+                  f"{np.median(bound):.1e}, max {bound.max():.1e})")
+            assert worst <= 1.0, f"{name}: an element exceeds its float32 rounding bound ({worst:.2f}x)"
+        else:
+            np.testing.assert_allclose(ours, ref, **TOL, err_msg=name)
+
+
+def test_fixture_a_raw_forward_every_array(adapter, fixture_a):
+    x = torch.from_numpy(fixture_a["input_image_normalized"])
+    _check_fixture_a(adapter, fixture_a, x, "A")
     # the adapter's contract view of the same forward
     with torch.no_grad():
         a = adapter.forward(x)
@@ -129,6 +184,17 @@ def test_fixture_a_raw_forward_every_array(adapter, fixture_a):
     np.testing.assert_allclose(a["range"].numpy(), fixture_a["out_radius"], **TOL)
     # range semantics: points = rays * range, depth = z = range * cos(theta)
     np.testing.assert_allclose(a["points"].norm(dim=1, keepdim=True).numpy(), fixture_a["out_radius"], rtol=1e-5)
+
+
+def test_fixture_a_survives_a_few_ulp_input_perturbation(adapter, fixture_a):
+    """The same checks on the input moved by up to 4 float32 ulps per element: a parity test that passes only on
+    bit-identical inputs would fail on the next CPU, whose kernels round differently."""
+    x = fixture_a["input_image_normalized"]
+    rng = np.random.default_rng(0)
+    ulps = rng.integers(-PERTURB_ULPS, PERTURB_ULPS + 1, size=x.shape)
+    xp = (x + ulps * np.spacing(np.abs(x), dtype=np.float32)).astype(np.float32)
+    assert 0 < np.abs(xp - x).max() <= PERTURB_ULPS * np.spacing(np.abs(x).max(), dtype=np.float32)
+    _check_fixture_a(adapter, fixture_a, torch.from_numpy(xp), "A+ulps")
 
 
 def test_fixture_b_infer_path(adapter):

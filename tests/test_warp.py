@@ -9,14 +9,19 @@ import pytest
 
 from dex_edge.calib.cameras import KannalaBrandt, Pinhole, kb_theta_star
 from dex_edge.calib.errors import CameraModelError
+from dex_edge.calib.probe import IntrinsicsPolicy
 from dex_edge.calib.warp import (
     PAPER_KB_RANGES,
+    PARITY_CONVENTION,
+    PROBE_FIT_CONVENTION,
+    FisheyeConvention,
     FisheyeWarp,
     KBSample,
     fisheye_focal_for_fov,
     kb_camera_for_perspective,
     range_from_z,
     sample_kb,
+    synthetic_fisheye,
 )
 
 PW, PH = 640, 480
@@ -224,3 +229,112 @@ def test_sample_kb_seeded_in_paper_ranges() -> None:
     assert not np.array_equal(a.k, b.k)
     with pytest.raises(CameraModelError):
         sample_kb(0, -1)
+
+
+# ------------------------------------------------------------------------------- the synthetic-fisheye sampler
+# Until issue 14 three callers wrote "sample k -> KB camera -> FisheyeWarp" themselves, with two focal rules. The
+# references below are their code as it stood at main 6731494 (one function each); the sampler must reproduce
+# them bit for bit: the demo probe was fitted on such samples and the parity gates run on them.
+def _images() -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in ((48, 64), (60, 40), (50, 50))]
+
+
+def _collect_samples_reference(img: np.ndarray, k: np.ndarray, size: tuple[int, int], theta_edge_deg: float,
+                               fold_margin: float):
+    """runtime/calibration.py collect_samples: pinhole with half-FOV θ_edge on the shorter side, edge-θ fisheye."""
+    ph, pw = img.shape[:2]
+    fp = 0.5 * min(pw, ph) / math.tan(math.radians(theta_edge_deg))
+    pin = Pinhole(fp, fp, (pw - 1) / 2.0, (ph - 1) / 2.0)
+    fish = IntrinsicsPolicy.center(theta_edge_deg, fold_margin).camera_for(k, size[0], size[1])
+    img_f, valid = FisheyeWarp(pin, (pw, ph), fish, size).to_fisheye(img)
+    return pin, fish, img_f, valid
+
+
+def _parity_reference(img: np.ndarray, k: np.ndarray, size: tuple[int, int]):
+    """export/parity.py fisheye_warp_images: the photo assumed 90° horizontal FOV, the FOV fills the circle."""
+    ph, pw = img.shape[:2]
+    f = 0.5 * pw / np.tan(np.deg2rad(45.0))
+    pin = Pinhole(f, f, (pw - 1) / 2, (ph - 1) / 2)
+    kb = kb_camera_for_perspective(pin, (pw, ph), k, size)
+    warped, valid = FisheyeWarp(pin, (pw, ph), kb, size).to_fisheye(img)
+    return pin, kb, warped, valid
+
+
+def test_synthetic_fisheye_reproduces_dex_calib_fit_samples() -> None:
+    ks = sample_kb(5, 6).k
+    for theta_edge, fold_margin in ((45.0, 0.95), (30.0, 0.9)):
+        conv = FisheyeConvention.edge_theta(theta_edge, fold_margin)
+        for i, k in enumerate(ks):
+            img = _images()[i % 3]
+            pin, fish, img_f, valid = _collect_samples_reference(img, k, (56, 40), theta_edge, fold_margin)
+            s = synthetic_fisheye(img, k, (56, 40), conv)
+            assert s.pinhole == pin and s.camera == fish
+            np.testing.assert_array_equal(s.image, img_f)
+            np.testing.assert_array_equal(s.valid, valid)
+            assert valid.mean() > 0.3
+    assert PROBE_FIT_CONVENTION == FisheyeConvention.edge_theta(45.0, 0.95)
+    assert PROBE_FIT_CONVENTION.to_dict() == {
+        "rule": "edge_theta", "theta_edge_deg": 45.0, "fold_margin": 0.95, "principal_point": "center",
+        "square_pixels": True, "definition": "f * theta_d(min(theta_edge, fold_margin * theta_star)) = min(w, h) / 2"}
+
+
+def test_synthetic_fisheye_reproduces_the_parity_gate_images() -> None:
+    ks = sample_kb(np.random.default_rng(3), 3).k
+    for img, k in zip(_images(), ks):
+        pin, kb, warped, valid = _parity_reference(img, k, (56, 40))
+        s = synthetic_fisheye(img, k, (56, 40), PARITY_CONVENTION)
+        assert s.pinhole == pin and s.camera == kb
+        np.testing.assert_array_equal(s.image, warped)
+        np.testing.assert_array_equal(s.valid, valid)
+
+
+def test_fill_convention_reproduces_dex_train_cameras() -> None:
+    """train/data.py: the image's own pinhole (from --fov-deg or a camera file), fill fraction u drawn per sample."""
+    ks = sample_kb(7, 3).k
+    for k, (w, h, fov, u) in zip(ks, ((56, 42, 60.0, 1.0), (64, 48, 90.0, 0.7), (40, 40, 75.0, 0.85))):
+        f = (w / 2.0) / math.tan(math.radians(fov) / 2.0)
+        cam = Pinhole(fx=f, fy=f, cx=(w - 1) / 2.0, cy=(h - 1) / 2.0)
+        assert Pinhole.from_fov(w, h, fov) == cam
+        ref = kb_camera_for_perspective(cam, (w, h), k, (w, h), margin=u)
+        assert FisheyeConvention.fill(margin=u).camera(k, (w, h), cam, (w, h)) == ref
+        s = synthetic_fisheye(np.zeros((h, w), np.float32), k, (w, h), FisheyeConvention.fill(margin=u), pinhole=cam)
+        assert s.camera == ref and s.pinhole == cam
+        wp = FisheyeWarp(cam, (w, h), ref, (w, h))
+        np.testing.assert_array_equal(s.warp.fisheye_map, wp.fisheye_map)
+        np.testing.assert_array_equal(s.warp.perspective_map, wp.perspective_map)
+
+
+def test_the_conventions_differ_where_they_should() -> None:
+    """The two focal rules are different cameras for the same k: edge-θ maps θ_edge to the short side's border,
+    fill maps the perspective border angle (capped by the fold) to the inscribed circle, times the margin."""
+    k = np.array([-0.2, -0.05, -0.01, -0.002])
+    img = np.zeros((48, 64, 3), np.uint8)
+    e = synthetic_fisheye(img, k, (64, 48), PROBE_FIT_CONVENTION)
+    f = synthetic_fisheye(img, k, (64, 48), PARITY_CONVENTION)
+    half = FisheyeConvention.fill(margin=0.5)
+    assert e.camera.fx * float(e.camera.theta_d(math.radians(45.0))) == pytest.approx(24.0, rel=1e-12)
+    theta_fill = min(math.atan(math.hypot(0.5, 23.5) / f.pinhole.fx), f.camera.theta_star)
+    assert f.camera.fx * float(f.camera.theta_d(theta_fill)) == pytest.approx(24.0, rel=1e-9)
+    assert half.camera(k, (64, 48), f.pinhole, (64, 48)).fx == pytest.approx(0.5 * f.camera.fx, rel=1e-12)
+    assert (e.camera.cx, e.camera.cy) == (f.camera.cx, f.camera.cy) == (31.5, 23.5)
+
+
+def test_synthetic_fisheye_user_errors() -> None:
+    with pytest.raises(CameraModelError, match="kind must be"):
+        FisheyeConvention("mirror")  # type: ignore[arg-type]
+    with pytest.raises(CameraModelError, match="margin must be a positive number"):
+        FisheyeConvention.fill(margin=0.0)
+    with pytest.raises(CameraModelError, match="image must be"):
+        synthetic_fisheye(np.zeros(5), [0, 0, 0, 0], (8, 8), PARITY_CONVENTION)
+    with pytest.raises(CameraModelError, match="convention must be a FisheyeConvention"):
+        synthetic_fisheye(np.zeros((8, 8)), [0, 0, 0, 0], (8, 8), "fill")  # type: ignore[arg-type]
+    with pytest.raises(CameraModelError, match="k must be 4 finite numbers"):
+        synthetic_fisheye(np.zeros((8, 8)), [0, 0, 0], (8, 8), PROBE_FIT_CONVENTION)
+    with pytest.raises(CameraModelError, match="size"):
+        synthetic_fisheye(np.zeros((8, 8)), [0, 0, 0, 0], (0, 8), PARITY_CONVENTION)
+    with pytest.raises(CameraModelError, match="needs the perspective pinhole"):
+        PARITY_CONVENTION.camera([0, 0, 0, 0], (8, 8))
+    k = [-0.2, -0.05, -0.01, -0.002]  # the edge-θ camera needs no perspective camera: dex-calib's fisheye_camera_for
+    assert PROBE_FIT_CONVENTION.camera(k, (64, 48)) == IntrinsicsPolicy.center(45.0, 0.95).camera_for(k, 64, 48)
+

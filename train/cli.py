@@ -19,7 +19,9 @@ what it does:
   from the paper's ranges (k1,k2,k3 in [-1.3,-0.005], k4 in [-0.5,0]); the fisheye focal makes the perspective
   field of view fill the image circle. The frozen backbone's range on I (z times the pinhole ray norm) supervises
   the Extender-augmented backbone on T(I), warped back with T^-1: loss log(|R - T^-1 R_f| + 1) over valid
-  pixels (--objective feature: the same on the last block's image embeddings). Only the Extenders train.
+  pixels. Segmentation backbones (lseg) use the paper's segmentation objective instead, chosen automatically:
+  the same loss on the per-pixel image embeddings (not the logits), log(|f - T^-1 f_theta| + 1) (--objective
+  embedding); --objective feature: on the last block's image embeddings. Only the Extenders train.
 
 files:
   --out ext.pt           Extender checkpoint (export.checkpoint format; training metadata inside)
@@ -83,11 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("model")
     g.add_argument("--backbone", required=True, help="backbone family (tiny, tiny-cnn, depthanything, midas, "
-                                                     "unidepthv2)")
+                                                     "unidepthv2, lseg, vnl)")
     g.add_argument("--variant", help="variant of the family (e.g. vit, cnn, v2-small, vits14)")
     g.add_argument("--weights", help="backbone weights: local directory/file, or a hub id (needs network)")
     g.add_argument("--layers", type=_layers, help="blocks that get Extenders, e.g. 0,2,4 or 0-11 (default: all)")
-    g.add_argument("--num-extenders", "-M", type=int, default=12, help="Extenders per block M (default 12)")
+    g.add_argument("--num-extenders", "-M", type=int, default=None,
+                   help="Extenders per block M (default: the backbone's: 12 per block; lseg 24; vnl 72,18,9,4,2 on "
+                        "its five stages)")
     g.add_argument("--rank", "-d", type=int, default=20, help="rank d of W = W1^T W2 (default 20)")
     g = p.add_argument_group("data")
     g.add_argument("--images", required=True, help="folder of perspective images, or 'builtin[:N]' for N "
@@ -105,9 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--size", type=_size, help="training size HxW (default: the backbone's default size)")
     g.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     g = p.add_argument_group("optimisation")
-    g.add_argument("--objective", choices=("range", "feature"), default="range",
-                   help="range: loss on the output range (depth models, default); feature: on the last "
-                        "image embeddings (segmentation models)")
+    g.add_argument("--objective", choices=("auto", "range", "embedding", "feature"), default="auto",
+                   help="auto (default): range for depth backbones, embedding for segmentation backbones; range: "
+                        "loss on the output range; embedding: on the backbone's output image embeddings (lseg); "
+                        "feature: on the last block's image embeddings")
     g.add_argument("--steps", type=int, help="optimizer steps (overrides --epochs)")
     g.add_argument("--epochs", type=float, help="epochs over the images (default 8 when --steps is not given)")
     g.add_argument("--batch", type=int, default=32, help="batch size (default 32; global under torchrun)")

@@ -9,7 +9,7 @@ and the two sampling grids between them, ready for :func:`torch.nn.functional.gr
 
 with their validity masks. The maps come from :class:`calib.warp.FisheyeWarp` (one per camera pair, cached here
 as torch tensors); the distortion coefficients come from :func:`calib.warp.sample_kb` in the paper's ranges, and
-the fisheye focal from :func:`calib.warp.kb_camera_for_perspective`: the perspective field of view (up to the
+the fisheye camera from :class:`calib.warp.FisheyeConvention` ``fill``: the perspective field of view (up to the
 KB fold) fills the fisheye image's inscribed circle, or with ``fill = (lo, hi)`` a circle of ``u · r`` with ``u``
 drawn per sample in [lo, hi] (a shorter focal: the zoomed-out look of real wide-angle fisheyes, whose centre is
 magnified less than the perspective image's). Fisheye and perspective images have the same size.
@@ -102,13 +102,13 @@ def procedural_image(rng: np.random.Generator | int, height: int, width: int) ->
 # cameras
 # ---------------------------------------------------------------------------------------------------------------
 def pinhole_from_fov(width: int, height: int, fov_deg: float):
-    """A centred square-pixel pinhole whose horizontal field of view is ``fov_deg`` degrees."""
+    """``Pinhole.from_fov`` (centred, square pixels, horizontal field of view ``fov_deg`` degrees), with the
+    error naming ``--fov-deg``."""
     from dex_edge.calib.cameras import Pinhole
 
     if not (0.0 < float(fov_deg) < 180.0):
         raise TrainDataError(f"--fov-deg {fov_deg}: expected a horizontal field of view in (0, 180) degrees")
-    f = (width / 2.0) / math.tan(math.radians(float(fov_deg)) / 2.0)
-    return Pinhole(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
+    return Pinhole.from_fov(width, height, float(fov_deg))
 
 
 def draw_k(seed: int, epoch: int, index: int,
@@ -404,11 +404,11 @@ class PerspectiveDataset(torch.utils.data.Dataset):
         if self.fixed_epoch is not None:
             epoch = int(self.fixed_epoch)
         img, cam, norms = self.image(index)
-        from dex_edge.calib.warp import kb_camera_for_perspective
+        from dex_edge.calib.warp import FisheyeConvention
 
         k, _ = draw_k(self.seed, epoch, index, self.k_ranges)
         u = draw_fill(self.seed, epoch, index, self.fill)
-        fish = kb_camera_for_perspective(cam, self.size, k, self.size, margin=u)
+        fish = FisheyeConvention.fill(margin=u).camera(k, self.size, cam, self.size)
         g = self.cache.get(cam, self.size, fish, self.size)
         return {
             "image": torch.from_numpy(img).permute(2, 0, 1).float().contiguous(),

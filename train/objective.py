@@ -14,9 +14,13 @@ bilinear read touches see the perspective image.
 Backbones whose output is relative disparity (Depth Anything v1/v2 relative) are compared in inverse range:
 target ``disparity / |K⁻¹p|`` (= 1/R when disparity = 1/z), prediction = the fisheye output as is.
 
-Feature objective (segmentation backbones, paper eq. 7): the same loss on the last encoder block's image
-embeddings (patch tokens reshaped to their grid, or the NCHW map), T⁻¹ applied at feature resolution, averaged
-over channels and valid feature cells.
+Embedding objective (segmentation backbones, paper eq. 7; chosen automatically for an adapter whose output kind
+is ``"embedding"``, e.g. LSeg): the same loss on the image embeddings the backbone outputs (LSeg: the per-pixel
+L2-normalised CLIP-space embedding at H/2 x W/2, before any dot product with label features, so the loss never
+sees the logits), T⁻¹ applied at embedding resolution, averaged over channels and valid embedding cells.
+
+Feature objective (any backbone): the same loss on the last encoder block's image embeddings (patch tokens
+reshaped to their grid, or the NCHW map), T⁻¹ applied at feature resolution, averaged over channels and cells.
 """
 from __future__ import annotations
 
@@ -31,8 +35,27 @@ from torch import nn
 from dex_edge.export.attach import attach
 from dex_edge.export.errors import ExportError
 
-ObjectiveKind = Literal["range", "feature"]
+ObjectiveKind = Literal["range", "feature", "embedding"]
+OBJECTIVES = ("range", "feature", "embedding")
 VALID_EPS = 1e-3
+
+
+def resolve_objective(kind: str, adapter) -> ObjectiveKind:
+    """``"auto"`` -> ``"embedding"`` for an embedding backbone, else ``"range"``; an explicit kind is checked
+    against the backbone's output (range needs a depth-like output, embedding an embedding)."""
+    is_emb = getattr(adapter, "output_kind", None) == "embedding"
+    name = f"{getattr(adapter, 'family', '?')}/{getattr(adapter, 'variant', '?')}"
+    if kind == "auto":
+        return "embedding" if is_emb else "range"
+    if kind not in OBJECTIVES:
+        raise ExportError(f"--objective {kind!r}: expected auto, {', '.join(OBJECTIVES)}")
+    if kind == "range" and is_emb:
+        raise ExportError(f"--objective range: {name} outputs an image embedding (segmentation), not depth; use "
+                          "embedding (the paper's segmentation objective) or feature")
+    if kind == "embedding" and not is_emb:
+        raise ExportError(f"--objective embedding: {name} outputs {adapter.output_kind}, not an image embedding; "
+                          "use range or feature")
+    return kind  # type: ignore[return-value]
 
 
 def normalize(adapter, image: torch.Tensor) -> torch.Tensor:
@@ -120,7 +143,8 @@ class FisheyeBranch(nn.Module):
     Only the Extender stack is a registered submodule (so DDP wraps and syncs only Extender parameters); the
     backbone adapter is held as a plain attribute. ``forward(image_norm (B, 3, Hf, Wf))`` attaches the stack,
     runs the backbone, detaches, and returns the primary output (B, 1, Hf, Wf) for the range objective or the
-    last block's image embeddings (B, C, h, w) for the feature objective.
+    last block's image embeddings (B, C, h, w) for the feature objective, or the backbone's output embedding
+    (B, E, h, w) for the embedding objective.
     """
 
     def __init__(self, adapter, stack: nn.Module, kind: ObjectiveKind = "range") -> None:
@@ -202,18 +226,18 @@ class ConsistencyObjective:
     no-grad perspective pass without Extenders.
     """
 
-    def __init__(self, branch: nn.Module, kind: ObjectiveKind = "range") -> None:
-        if kind not in ("range", "feature"):
-            raise ExportError(f"--objective {kind!r}: expected 'range' or 'feature'")
+    def __init__(self, branch: nn.Module, kind: ObjectiveKind | str = "range") -> None:
         self.branch = branch
         self.base: FisheyeBranch = branch.module if hasattr(branch, "module") else branch
+        kind = resolve_objective(kind, self.base.adapter)
         self.kind = kind
         self.base.kind = kind
         self._feat_hw: dict[tuple, tuple[tuple[int, int], tuple[int, int]]] = {}
 
     @torch.no_grad()
     def target(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Perspective supervision (no grad, no Extenders): (B, 1, H, W) range target or (B, C, h, w) features."""
+        """Perspective supervision (no grad, no Extenders): (B, 1, H, W) range target or (B, C, h, w) features
+        or embeddings."""
         ad = self.base.adapter
         out = self.base.run_backbone(normalize(ad, batch["image"]), extenders=False)
         if self.kind == "range":
@@ -245,7 +269,7 @@ class ConsistencyObjective:
 
     @torch.no_grad()
     def valid_count(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Number of valid pixels (range) or feature cells (feature) of this batch, known from the warps alone."""
+        """Number of valid pixels (range) or feature/embedding cells of this batch, known from the warps alone."""
         return self._valid(batch)[0].sum()
 
     def __call__(self, batch: dict[str, torch.Tensor], with_extenders: bool = True) -> LossParts:

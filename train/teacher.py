@@ -1,7 +1,7 @@
 """Supervised "teacher" training of the built-in ``tiny`` ViT on perspective renders (issue 10).
 
 The demo's backbone is a perspective depth model in miniature: the default ``tiny`` ViT (D = 192, 6 blocks,
-patch 14) trained, supervised, on perspective views of :mod:`calib.render`'s procedural rooms (pinhole cameras,
+patch 14) trained, supervised, on perspective views of :mod:`dex_edge.synth`'s procedural rooms (pinhole cameras,
 horizontal field of view drawn in ``fov_range``), with a scale-invariant + L1 loss on log z-depth over valid
 pixels, Adam. It never sees a fisheye image: that is the Extenders' job.
 
@@ -30,20 +30,13 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["render_dataset", "load_dataset", "train_teacher", "evaluate_teacher", "TeacherResult",
-           "pinhole_for_fov", "depth_metrics", "DepthMetrics"]
-
-
-def pinhole_for_fov(width: int, height: int, fov_deg: float):
-    """Centred square-pixel pinhole with horizontal field of view ``fov_deg``."""
-    from dex_edge.calib.cameras import Pinhole
-
-    f = (width / 2.0) / math.tan(math.radians(float(fov_deg)) / 2.0)
-    return Pinhole(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
+           "depth_metrics", "DepthMetrics"]
 
 
 def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     seed, start, stop, width, height, fov_lo, fov_hi, pose_kw = args
-    from dex_edge.calib.render import Scene, random_pose, render, scene_seed
+    from dex_edge.calib.cameras import Pinhole
+    from dex_edge.synth import Scene, random_pose, render, scene_seed
 
     n = stop - start
     rgb = np.zeros((n, height, width, 3), np.uint8)
@@ -54,7 +47,7 @@ def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         f = float(rng.uniform(fov_lo, fov_hi)) if fov_hi > fov_lo else float(fov_lo)
         scene = Scene.random(scene_seed(seed, i))
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **pose_kw)
-        r = render(scene, pinhole_for_fov(width, height, f), width, height, pose)
+        r = render(scene, Pinhole.from_fov(width, height, f), width, height, pose)
         ok = r.valid & np.isfinite(r.depth_z) & (r.depth_z > 0)
         rgb[j] = r.rgb
         dep[j] = np.where(ok, r.depth_z, 0.0).astype(np.float16)
@@ -68,8 +61,8 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
     """Render ``n`` perspective views (``size`` = (W, H)) to the ``.npz`` cache ``path`` (atomic write).
 
     View ``i``: scene ``Scene.random(scene_seed(seed, i))``, its ``random_pose``, horizontal FOV uniform in
-    ``fov_range``; ``pose``: keyword arguments of :func:`calib.render.random_pose` (its prior, e.g.
-    :data:`calib.render.DEMO_POSE`; default: its defaults). Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
+    ``fov_range``; ``pose``: keyword arguments of :func:`dex_edge.synth.random_pose` (its prior, e.g.
+    :data:`dex_edge.synth.DEMO_POSE`; default: its defaults). Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
     from concurrent.futures import ProcessPoolExecutor
 
     from tqdm import tqdm

@@ -15,26 +15,23 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import torch
 
 from dex_edge.calib.errors import DexError
 from dex_edge.train.data import EpochSampler, PerspectiveDataset, collate, k_ranges
-from dex_edge.train.objective import ConsistencyObjective, FisheyeBranch
+from dex_edge.train.objective import ConsistencyObjective, FisheyeBranch, resolve_objective
 
-STATE_SUFFIX = ".state"
-STATE_FORMAT = "dex-train-state"
-STATE_VERSION = 1
-
-
-class TrainError(DexError, ValueError):
-    """Training cannot run as asked (bad option, incompatible resume state, no memory even for one image)."""
+from dex_edge.train.errors import TrainError  # noqa: F401 - re-exported
+from dex_edge.train.resources import (activation_bytes_per_image, available_bytes,  # noqa: F401
+                                      choose_micro_batch, init_distributed, is_oom, resolve_device)
+from dex_edge.train.state import (_RESUME_KEYS, STATE_FORMAT, STATE_VERSION, _atomic_torch_save,  # noqa: F401
+                                  load_state, state_path)
 
 
 @dataclass
@@ -43,7 +40,8 @@ class TrainConfig:
 
     batch is the global batch (split over DDP ranks); micro_batch (None = automatic) is how many images go
     through the backbone at once on a rank; gradients are accumulated to the full batch.
-    steps wins over epochs; with neither, 8 epochs (the paper).
+    steps wins over epochs; with neither, 8 epochs (the paper). objective "auto" is the backbone's (embedding for
+    a segmentation backbone, else range); num_extenders None is the backbone's default M (12; LSeg 24).
     """
 
     backbone: str
@@ -53,7 +51,7 @@ class TrainConfig:
     weights: str | None = None
     backbone_kwargs: dict = field(default_factory=dict)
     layers: list[int] | None = None
-    num_extenders: int = 12
+    num_extenders: int | None = None              # None: the backbone's default (12; LSeg 24; VNL 72/18/9/4/2)
     rank: int = 20
     steps: int | None = None
     epochs: float | None = None
@@ -64,7 +62,7 @@ class TrainConfig:
     fov_deg: float = 60.0
     camera: str | None = None
     size: tuple[int, int] | None = None          # (H, W); None: the backbone's default size
-    objective: str = "range"
+    objective: str = "auto"
     ckpt_every: int = 500
     resume: bool = False
     workers: int = 0
@@ -107,134 +105,6 @@ class TrainResult:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# distributed helpers
-# ---------------------------------------------------------------------------------------------------------------
-@dataclass
-class DistInfo:
-    world_size: int = 1
-    rank: int = 0
-    local_rank: int = 0
-    initialized_here: bool = False
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: str) -> DistInfo:
-    """Initialise torch.distributed from torchrun's environment when WORLD_SIZE > 1 (else a 1-process info)."""
-    ws = int(os.environ.get("WORLD_SIZE", "1"))
-    if ws <= 1:
-        return DistInfo()
-    import torch.distributed as dist
-
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    if dist.is_initialized():
-        return DistInfo(dist.get_world_size(), dist.get_rank(), local, False)
-    backend = "nccl" if device.startswith("cuda") and torch.cuda.is_available() else "gloo"
-    if backend == "nccl":
-        torch.cuda.set_device(local)
-    dist.init_process_group(backend=backend)
-    return DistInfo(ws, rank, local, True)
-
-
-def resolve_device(name: str, dist_info: DistInfo) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise TrainError("--device cuda: no CUDA device is available (use --device cpu)")
-        return torch.device("cuda", dist_info.local_rank)
-    if name.startswith("cuda:") or name == "cpu":
-        return torch.device(name)
-    raise TrainError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# files
-# ---------------------------------------------------------------------------------------------------------------
-def state_path(out: str | os.PathLike) -> Path:
-    """The side file holding optimizer/step state next to the checkpoint: ``<out>.state``."""
-    return Path(str(out) + STATE_SUFFIX)
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    from dex_edge.calib.atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
-
-
-def load_state(path: str | os.PathLike) -> dict:
-    """Read a training state file (weights-only; raises TrainError naming the file)."""
-    p = Path(path)
-    if not p.is_file():
-        raise TrainError(f"--resume: no training state at {p} (it is written next to --out at every checkpoint)")
-    try:
-        st = torch.load(str(p), map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any reader failure means a bad file
-        raise TrainError(f"--resume: {p} is not a readable weights-only training state ({e})") from e
-    if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
-        raise TrainError(f"--resume: {p} is not a dex-train state file (format field missing)")
-    if int(st.get("version", -1)) != STATE_VERSION:
-        raise TrainError(f"--resume: {p} has state version {st.get('version')}, this dex-train reads {STATE_VERSION}")
-    return st
-
-
-# fields that must match between the run that wrote a state and the run resuming it
-_RESUME_KEYS = ("backbone", "variant", "weights", "images", "layers", "num_extenders", "rank", "batch", "lr",
-                "seed", "fov_deg", "camera", "size", "objective", "fill", "k_ranges")
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# memory
-# ---------------------------------------------------------------------------------------------------------------
-def is_oom(e: BaseException) -> bool:
-    """True for CUDA OOM and CPU allocator failures."""
-    if isinstance(e, getattr(torch, "OutOfMemoryError", ())):
-        return True
-    msg = str(e).lower()
-    return isinstance(e, (RuntimeError, MemoryError)) and (
-        "out of memory" in msg or "can't allocate memory" in msg or "not enough memory" in msg
-        or isinstance(e, MemoryError))
-
-
-def activation_bytes_per_image(objective: ConsistencyObjective, sample: dict[str, torch.Tensor]) -> int:
-    """Bytes autograd saves for one image's forward (+ the input tensors), measured with saved-tensor hooks."""
-    total = 0
-
-    def pack(t: torch.Tensor):
-        nonlocal total
-        total += t.numel() * t.element_size()
-        return t
-
-    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-        parts = objective(sample)
-    del parts
-    inputs = sum(v.numel() * v.element_size() for v in sample.values())
-    return int(total * 1.25 + 4 * inputs)
-
-
-def available_bytes(device: torch.device) -> int:
-    if device.type == "cuda":
-        free, _ = torch.cuda.mem_get_info(device)
-        return int(free)
-    import psutil
-
-    return int(psutil.virtual_memory().available)
-
-
-def choose_micro_batch(batch: int, per_image: int, available: int, fraction: float) -> int:
-    """Largest of batch, batch/2, batch/4, ... whose activations fit ``fraction`` of the available memory."""
-    mb = max(1, int(batch))
-    budget = max(1, int(available * fraction))
-    while mb > 1 and mb * per_image > budget:
-        mb = max(1, mb // 2)
-    return mb
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # the trainer
 # ---------------------------------------------------------------------------------------------------------------
 def frozen_backbone_check(adapter) -> None:
@@ -265,10 +135,10 @@ class Trainer:
         from dex_edge.export.extender import ExtenderStack
 
         self.config = c = config
-        if c.objective not in ("range", "feature"):
-            raise TrainError(f"--objective {c.objective!r}: expected 'range' or 'feature'")
+        if c.objective not in ("auto", "range", "feature", "embedding"):
+            raise TrainError(f"--objective {c.objective!r}: expected auto, range, feature or embedding")
         for name in ("batch", "num_extenders", "rank"):
-            if int(getattr(c, name)) <= 0:
+            if getattr(c, name) is not None and int(getattr(c, name)) <= 0:
                 raise TrainError(f"--{name.replace('_', '-')} {getattr(c, name)}: expected a positive integer")
         if c.lr <= 0 or not math.isfinite(c.lr):
             raise TrainError(f"--lr {c.lr}: expected a positive number")
@@ -289,14 +159,17 @@ class Trainer:
         size = tuple(c.size) if c.size is not None else tuple(self.adapter.default_size)
         self.adapter.check_size(int(size[0]), int(size[1]))
         self.size_hw = (int(size[0]), int(size[1]))
-
-        # extenders
+        try:
+            self.objective_kind = resolve_objective(c.objective, self.adapter)
+        except DexError as e:
+            raise TrainError(str(e)) from e
+        # extenders (M: the one given, else the backbone's default, one per site for the paper's CNNs)
         layers = c.layers if c.layers is not None else self.adapter.default_layers()
         self.stack = ExtenderStack.for_adapter(self.adapter, layers, M=c.num_extenders, d=c.rank, seed=c.seed,
                                                zero_E=c.init_zero_E)
         self.stack.to(self.device)
         self.stack.set_record_affinity(False)
-        self.branch_base = FisheyeBranch(self.adapter, self.stack, c.objective)
+        self.branch_base = FisheyeBranch(self.adapter, self.stack, self.objective_kind)
         if self.dist.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -304,7 +177,7 @@ class Trainer:
             self.branch = DDP(self.branch_base, device_ids=ids)
         else:
             self.branch = self.branch_base
-        self.objective = ConsistencyObjective(self.branch, c.objective)
+        self.objective = ConsistencyObjective(self.branch, self.objective_kind)
         self.optimizer = torch.optim.Adam(self.stack.parameters(), lr=c.lr)
 
         # data
@@ -338,10 +211,20 @@ class Trainer:
     def _config_record(self) -> dict:
         c = self.config
         return {"backbone": c.backbone, "variant": self.adapter.variant, "weights": c.weights, "images": c.images,
-                "layers": list(self.stack.layers), "num_extenders": c.num_extenders, "rank": c.rank,
+                "layers": list(self.stack.layers), "num_extenders": self._num_extenders_record(), "rank": c.rank,
                 "batch": c.batch, "lr": float(c.lr), "seed": c.seed, "fov_deg": float(c.fov_deg),
-                "camera": c.camera, "size": list(self.size_hw), "objective": c.objective,
+                "camera": c.camera, "size": list(self.size_hw), "objective": self.objective_kind,
                 "fill": [float(x) for x in c.fill], "k_ranges": k_ranges(c.k_ranges)}
+
+    @property
+    def num_extenders(self) -> int:
+        """M of the Extenders being trained (the largest, when it differs per layer)."""
+        return self.stack.num_extenders
+
+    def _num_extenders_record(self) -> int | list[int]:
+        """M as the state file records it: one int (as always) or, when M differs per layer, one per layer."""
+        st = self.stack
+        return st.num_extenders if st.uniform_num_extenders else [st.num_extenders_per_layer[i] for i in st.layers]
 
     def _resume(self) -> None:
         sp = state_path(self.config.out)
@@ -373,7 +256,7 @@ class Trainer:
     def training_meta(self, final_loss: float | None) -> dict:
         c = self.config
         return {
-            "objective": c.objective, "k_ranges": k_ranges(c.k_ranges), "fill": [float(x) for x in c.fill],
+            "objective": self.objective_kind, "k_ranges": k_ranges(c.k_ranges), "fill": [float(x) for x in c.fill],
             "steps": int(self.step),
             "final_loss": None if final_loss is None else float(final_loss),
             "loss_history_tail": [float(x) for x in self.loss_history[-20:]],
@@ -410,7 +293,7 @@ class Trainer:
     # -- one optimisation step -----------------------------------------------------------------------------
     def _auto_micro_batch(self, sample_batch: dict[str, torch.Tensor]) -> int:
         one = _slice(sample_batch, 0, 1)
-        per = activation_bytes_per_image(ConsistencyObjective(self.branch_base, self.config.objective), one)
+        per = activation_bytes_per_image(ConsistencyObjective(self.branch_base, self.objective_kind), one)
         self.optimizer.zero_grad(set_to_none=True)
         avail = available_bytes(self.device)
         mb = choose_micro_batch(self.local_batch, per, avail, self.config.memory_fraction)
@@ -520,7 +403,7 @@ class Trainer:
             final_loss=final, mean_loss_last=(sum(tail) / len(tail)) if tail else None, images_per_s=rate,
             batch=c.batch, micro_batch=int(self.micro_batch or self.local_batch), world_size=self.dist.world_size,
             device=str(self.device), seconds=time.perf_counter() - t0, layers=list(self.stack.layers),
-            num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=c.objective,
+            num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=self.objective_kind,
             k_ranges=k_ranges(c.k_ranges),
             notes=list(self.notes))
 
@@ -540,12 +423,14 @@ class _null:
 
 
 @torch.no_grad()
-def evaluate(adapter, stack, dataset: PerspectiveDataset, *, objective: str = "range", batch: int = 8,
+def evaluate(adapter, stack, dataset: PerspectiveDataset, *, objective: str = "auto", batch: int = 8,
              with_extenders: bool = True, device: torch.device | str = "cpu") -> float:
     """Mean consistency loss over ``dataset`` (pixel-weighted), with or without the Extenders attached.
 
-    Use a dataset with ``fixed_epoch`` set (and another seed than training) as a held-out set.
+    Use a dataset with ``fixed_epoch`` set (and another seed than training) as a held-out set. ``objective``
+    "auto": the backbone's (embedding for a segmentation backbone, else range).
     """
+    objective = resolve_objective(objective, adapter)
     branch = FisheyeBranch(adapter, stack, objective)
     obj = ConsistencyObjective(branch, objective)
     total, count = 0.0, 0.0

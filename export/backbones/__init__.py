@@ -41,6 +41,8 @@ BACKBONES: dict[str, Builder] = {
     "midas": lazy("dex_edge.export.backbones.hf", "build_midas"),
     # UniDepthV2 (owned by the unidepth engineer) registers itself on the next line:
     "unidepthv2": lazy("dex_edge.export.backbones.unidepthv2", "build_unidepthv2"),
+    "lseg": lazy("dex_edge.export.backbones.lseg", "build_lseg"),
+    "vnl": lazy("dex_edge.export.backbones.vnl", "build_vnl"),
 }
 
 
@@ -52,7 +54,8 @@ def list_backbones() -> list[str]:
 def create_backbone(name: str, variant: str | None = None, weights=None, **kw) -> BackboneAdapter:
     """Build the adapter of family ``name`` (variant: family default when None; weights: local path or hub id).
 
-    Raises :class:`BackboneError` listing the known names for an unknown family.
+    Raises :class:`BackboneError` listing the known names for an unknown family, and naming the first weight
+    tensor that holds NaN or inf (checked once here for every family, before any export or training work).
     """
     builder = BACKBONES.get(name)
     if builder is None:
@@ -61,7 +64,11 @@ def create_backbone(name: str, variant: str | None = None, weights=None, **kw) -
         raise BackboneError(f"--variant {variant!r}: backbone 'tiny-cnn' has only variant 'cnn'")
     if name == "tiny-cnn":
         variant = None
-    return builder(variant=variant, weights=weights, **kw)
+    adapter = builder(variant=variant, weights=weights, **kw)
+    from dex_edge.export.backbones.weights import check_finite
+
+    check_finite(adapter.model, str(weights) if weights is not None else f"{name} (built-in)")
+    return adapter
 
 
 __all__ = ["BACKBONES", "BackboneAdapter", "BlockSite", "IMAGENET_MEAN", "IMAGENET_STD", "lazy",

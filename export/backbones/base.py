@@ -1,4 +1,4 @@
-"""The contract every backbone family implements (DESIGN.md, "Backbones").
+"""The contract every backbone family implements (design notes: ../shared/DESIGN.md, "Backbones").
 
 An adapter wraps a plain ``torch.nn.Module`` and says everything export, attach and training need to know:
 which modules are the encoder blocks (the Extender sites), their layout and width, the export size rule, the
@@ -16,7 +16,7 @@ from torch import nn
 from dex_edge.export.errors import BackboneError
 
 Layout = Literal["tokens", "nchw"]
-OutputKind = Literal["metric_depth", "range", "disparity", "relative_depth"]
+OutputKind = Literal["metric_depth", "range", "disparity", "relative_depth", "embedding"]
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,9 @@ class BackboneAdapter:
     Subclasses fill the fields and implement :meth:`forward`. ``forward`` takes an image already normalised
     with ``mean``/``std`` (float32 (B, 3, H, W), RGB, values ``(x/255 - mean)/std``) and returns a dict whose
     key ``output_name`` holds the primary map (B, 1, H, W) at the input size; other keys are extras
-    (e.g. UniDepthV2 ``confidence`` (B, 1, H, W), ``intrinsics`` (B, 3, 3)).
+    (e.g. UniDepthV2 ``confidence`` (B, 1, H, W), ``intrinsics`` (B, 3, 3)). Output kind ``"embedding"``
+    (segmentation, unit None) is the exception: a per-pixel L2-normalised embedding (B, E, h, w), possibly at a
+    lower resolution (LSeg: H/2 x W/2); the label dot product and the upsample come after the graph.
     """
 
     family: str
@@ -82,11 +84,15 @@ class BackboneAdapter:
     @property
     def output_name(self) -> str:
         return {"metric_depth": "depth", "range": "range", "disparity": "disparity",
-                "relative_depth": "depth"}[self.output_kind]
+                "relative_depth": "depth", "embedding": "embedding"}[self.output_kind]
 
     def default_layers(self) -> list[int]:
         """Every block, the paper's setting."""
         return [s.index for s in self.sites()]
+
+    def default_num_extenders(self) -> int | dict[int, int]:
+        """M when none is given: the paper's 12 per block; a family may give one M per site index instead."""
+        return 12
 
     def site_dims(self) -> dict[int, int]:
         return {s.index: s.dim for s in self.sites()}

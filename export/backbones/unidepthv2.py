@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import re
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,8 @@ from torch import nn
 
 from dex_edge.export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
 from dex_edge.export.backbones.unidepthv2_net import CONFIGS, PATCH, UniDepthV2Net, bilinear_aa_matrix
+from dex_edge.export.backbones.weights import (check_state_dict, expected_tensors, read_state_dict, resolve_weights,
+                                              unwrap_state_dict)
 from dex_edge.export.errors import BackboneError
 
 FAMILY = "unidepthv2"
@@ -54,47 +55,15 @@ LICENSE_NOTE = ("UniDepthV2 official weights (lpiccinelli/unidepth-v2-*) are lic
                 "(non-commercial use only) by their authors")
 
 __all__ = ["FAMILY", "VARIANTS", "HUB_IDS", "UniDepthV2Adapter", "UniDepthV2Prediction", "InferPlan",
-           "build_unidepthv2", "load_unidepthv2_state_dict", "fill_fixture_weights", "plan_infer",
+           "build_unidepthv2", "load_unidepthv2_state_dict", "plan_infer",
            "camera_rays", "UniDepthV2Net", "bilinear_aa_matrix"]
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Deterministic fixture weights
+# Loading official checkpoints (the generic reading and checking is export.backbones.weights)
 # ------------------------------------------------------------------------------------------------------------
-def fixture_tensor(name: str, shape: tuple[int, ...]) -> np.ndarray:
-    """The parity fixtures' weight fill rule for one state-dict entry (float32 array of ``shape``)."""
-    z = np.random.RandomState(zlib.crc32(name.encode("utf-8")) & 0xFFFFFFFF).standard_normal(size=shape)
-    if name.endswith(".bias"):
-        a = 0.02 * z
-    elif name.endswith(".gamma"):
-        a = 0.1 + 0.02 * z
-    elif name.endswith(".weight") and len(shape) == 1:
-        a = 1.0 + 0.1 * z
-    elif name.endswith(".weight"):
-        a = z / math.sqrt(float(np.prod(shape[1:])))
-    else:
-        a = 0.02 * z
-    return a.astype(np.float32)
-
-
-def fill_fixture_weights(model: nn.Module) -> nn.Module:
-    """Fill every state-dict entry of ``model`` (in place, strict) by the fixture rule
-    (``shared/fixtures/unidepthv2/README.md``); returns the model. Works for any module (the rule is by name)."""
-    sd = {n: torch.from_numpy(fixture_tensor(n, tuple(t.shape))) for n, t in model.state_dict().items()}
-    model.load_state_dict(sd, strict=True)
-    return model
-
-
-# ------------------------------------------------------------------------------------------------------------
-# Loading official checkpoints
-# ------------------------------------------------------------------------------------------------------------
-def _expected_shapes(variant: str) -> dict[str, tuple[int, ...]]:
-    with torch.device("meta"):
-        net = UniDepthV2Net(variant)
-    return {k: tuple(v.shape) for k, v in net.state_dict().items()}
-
-
 _V2OLD_KEY = re.compile(r"(^|\.)ups\.\d+\.up\.1\.weight$")
+_FILES = ("model.safetensors", "pytorch_model.bin")
 
 
 def _is_v2old(sd: dict[str, Any]) -> bool:
@@ -107,60 +76,6 @@ def _is_v2old(sd: dict[str, Any]) -> bool:
         "pixel_decoder.depth_layer.prompt_camera.0.layers.0.q.weight" not in sd
 
 
-def _read_file(path: Path) -> dict:
-    name = path.name.lower()
-    try:
-        if name.endswith(".safetensors"):
-            from safetensors.torch import load_file
-            return dict(load_file(str(path), device="cpu"))
-        obj = torch.load(str(path), map_location="cpu", weights_only=True)
-    except BackboneError:
-        raise
-    except Exception as e:  # unsafe pickle, truncated file, not a checkpoint
-        raise BackboneError(f"weights {path}: cannot be read as a safetensors / weights-only torch checkpoint "
-                            f"({type(e).__name__}: {e})") from e
-    if not isinstance(obj, dict):
-        raise BackboneError(f"weights {path}: expected a state dict (mapping of names to tensors), "
-                            f"got {type(obj).__name__}")
-    return obj
-
-
-def _unwrap(obj: dict, source: str) -> dict[str, torch.Tensor]:
-    for key in ("model", "state_dict"):
-        if key in obj and isinstance(obj[key], dict):
-            obj = obj[key]
-            break
-    sd = {k: v for k, v in obj.items() if isinstance(v, torch.Tensor)}
-    if not sd:
-        raise BackboneError(f"weights {source}: holds no tensors (keys: {', '.join(list(obj)[:5])}...)")
-    if all(k.startswith("module.") for k in sd):
-        sd = {k[len("module."):]: v for k, v in sd.items()}
-    return sd
-
-
-def _download(repo_id: str) -> Path:
-    try:
-        from huggingface_hub import hf_hub_download
-        from huggingface_hub.errors import RemoteEntryNotFoundError
-    except ImportError as e:  # pragma: no cover - export extras missing
-        raise BackboneError(f"weights {repo_id!r}: huggingface_hub is needed for hub ids "
-                            "(pip install 'dex-edge[export]'), or pass a local file") from e
-    last: Exception | None = None
-    for fname in ("model.safetensors", "pytorch_model.bin"):
-        try:
-            return Path(hf_hub_download(repo_id, fname))
-        except RemoteEntryNotFoundError as e:
-            last = e
-            continue
-        except Exception as e:  # offline, no such repo, gated, network error
-            raise BackboneError(
-                f"weights {repo_id!r}: cannot fetch from the Hugging Face hub ({type(e).__name__}: "
-                f"{str(e).splitlines()[0] if str(e) else ''}). Offline? Download model.safetensors from "
-                f"https://huggingface.co/{repo_id} and pass the local file or folder") from e
-    raise BackboneError(f"weights {repo_id!r}: the hub repo has neither model.safetensors nor "
-                        f"pytorch_model.bin ({last})")
-
-
 def load_unidepthv2_state_dict(weights: str | Path,
                                variant: str | None = None) -> tuple[dict[str, torch.Tensor], str, str]:
     """Read an official checkpoint -> (state_dict float32, variant, source description).
@@ -170,24 +85,10 @@ def load_unidepthv2_state_dict(weights: str | Path,
     weights (ViT width) and must agree with ``variant`` when given. Raises :class:`BackboneError` for a missing
     file, an unreadable or unsafe file, the 2024 'v2old' release, or any key/shape mismatch (strict).
     """
-    src = str(weights)
-    p = Path(weights).expanduser()
-    if p.is_dir():
-        cands = [p / "model.safetensors", p / "pytorch_model.bin"]
-        found = [c for c in cands if c.is_file()]
-        if not found:
-            raise BackboneError(f"weights {p}: folder holds neither model.safetensors nor pytorch_model.bin")
-        p = found[0]
-    elif not p.exists():
-        if isinstance(weights, str) and weights.count("/") == 1 and not weights.startswith((".", "/", "~")):
-            p = _download(weights)
-            src = f"{weights} ({p})"
-            if variant is None and weights in HUB_IDS:
-                variant = HUB_IDS[weights]
-        else:
-            raise BackboneError(f"weights {weights}: no such file or folder (expected model.safetensors, "
-                                "pytorch_model.bin, or a hub id such as lpiccinelli/unidepth-v2-vits14)")
-    sd = _unwrap(_read_file(p), src)
+    if variant is None and isinstance(weights, str) and weights in HUB_IDS and not Path(weights).exists():
+        variant = HUB_IDS[weights]
+    p, src = resolve_weights(weights, _FILES, example_hub_id="lpiccinelli/unidepth-v2-vits14")
+    sd = unwrap_state_dict(read_state_dict(p), src)
     if _is_v2old(sd):
         raise BackboneError(
             f"weights {src}: this is the 2024 'v2old' UniDepthV2 release ({len(sd)} keys, "
@@ -205,25 +106,9 @@ def load_unidepthv2_state_dict(weights: str | Path,
                             f"({', '.join(f'{v}={c.dim}' for v, c in CONFIGS.items())})")
     if variant is not None and variant != found_variant:
         raise BackboneError(f"--variant {variant}: the weights {src} are UniDepthV2 {found_variant}")
-    variant = found_variant
-    expected = _expected_shapes(variant)
-    missing = [k for k in expected if k not in sd]
-    unexpected = [k for k in sd if k not in expected]
-    wrong = [f"{k} {tuple(sd[k].shape)} (expected {expected[k]})" for k in expected
-             if k in sd and tuple(sd[k].shape) != expected[k]]
-    if missing or unexpected or wrong:
-        parts = []
-        if missing:
-            parts.append(f"{len(missing)} missing (e.g. {', '.join(missing[:3])})")
-        if unexpected:
-            parts.append(f"{len(unexpected)} unexpected (e.g. {', '.join(unexpected[:3])})")
-        if wrong:
-            parts.append(f"{len(wrong)} with wrong shape (e.g. {'; '.join(wrong[:3])})")
-        raise BackboneError(f"weights {src}: not a UniDepthV2 {variant} state dict: {', '.join(parts)}")
-    bad_dtype = [k for k, v in sd.items() if not v.is_floating_point()]
-    if bad_dtype:
-        raise BackboneError(f"weights {src}: non-float tensors {', '.join(bad_dtype[:3])}")
-    return {k: sd[k].to(torch.float32) for k in expected}, variant, src
+    with torch.device("meta"):
+        expected = expected_tensors(UniDepthV2Net(found_variant))
+    return check_state_dict(sd, expected, src, f"UniDepthV2 {found_variant}"), found_variant, src
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -1,0 +1,126 @@
+"""Export recipes: how each (format, precision) graph is made from the gated fp32 ONNX graph.
+
+``RECIPES[(format, precision)]`` is a :class:`Recipe`: a ``build`` function that writes the graph's files into the
+work directory, the OpenVINO inference precision it runs at (None for ONNX Runtime), a CPU requirement, and a
+note for the report. ``export_bundle`` runs every requested recipe, gates what it built against the torch
+reference and hands the results to ``write_bundle``; adding a precision is one entry here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from dex_edge.export import formats as F
+from dex_edge.export.errors import ExportError
+
+
+@dataclass
+class BuildContext:
+    """What a recipe's ``build`` may use: the work directory, the variant, the gated fp32 ONNX graph (file name
+    in ``work``), the adapter's INT8 float patterns, and a lazy INT8 calibration set."""
+
+    work: Path
+    variant: str
+    fp32_onnx: str
+    float_patterns: tuple[str, ...]
+    quiet: bool
+    calibration_inputs: Callable[[], list[np.ndarray]]
+    _cache: dict = field(default_factory=dict)
+
+    def openvino_fp32(self) -> F.GraphFiles:
+        """The fp32 IR (uncompressed), converted once and shared by the fp32, bf16 and int8 recipes."""
+        key = ("openvino_fp32", self.variant)
+        if key not in self._cache:
+            self._cache[key] = F.openvino_from_onnx(self.work / self.fp32_onnx, self.work, f"{self.variant}_fp32",
+                                                    fp16=False)
+        return self._cache[key]
+
+
+Build = Callable[[BuildContext], tuple[F.GraphFiles, str]]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One (format, precision) graph: ``build(ctx) -> (files, note)``; ``inference_precision`` for OpenVINO
+    (f32 / bf16), None for ONNX Runtime; ``requires`` a CPU capability ("bf16") checked before any work."""
+
+    format: str
+    precision: str
+    build: Build
+    inference_precision: str | None
+    requires: str | None = None
+
+
+def _onnx_fp32(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    return F.GraphFiles(main=ctx.fp32_onnx, files=F.onnx_files(ctx.work / ctx.fp32_onnx)), ""
+
+
+def _onnx_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    dst = ctx.work / f"{ctx.variant}_fp16.onnx"
+    F.onnx_to_fp16(ctx.work / ctx.fp32_onnx, dst)
+    return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), "fp16 weights and compute, fp32 I/O"
+
+
+def _onnx_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    dst = ctx.work / f"{ctx.variant}_int8.onnx"
+    note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns))
+    return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
+
+
+def _openvino_fp32(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    return ctx.openvino_fp32(), "uncompressed fp32 IR, inference precision f32"
+
+
+def _openvino_bf16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    return ctx.openvino_fp32(), "fp32 IR run with OpenVINO CPU inference precision bf16"
+
+
+def _openvino_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    return (F.openvino_from_onnx(ctx.work / ctx.fp32_onnx, ctx.work, f"{ctx.variant}_fp16", fp16=True),
+            "fp16-compressed weights IR")
+
+
+def _openvino_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    fp32 = ctx.openvino_fp32()
+    return F.openvino_to_int8(ctx.work / fp32.main, ctx.work, f"{ctx.variant}_int8", ctx.calibration_inputs(),
+                              model_type_transformer=True, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns))
+
+
+RECIPES: dict[tuple[str, str], Recipe] = {
+    ("onnx", "fp32"): Recipe("onnx", "fp32", _onnx_fp32, None),
+    ("onnx", "fp16"): Recipe("onnx", "fp16", _onnx_fp16, None),
+    ("onnx", "int8"): Recipe("onnx", "int8", _onnx_int8, None),
+    ("openvino", "fp32"): Recipe("openvino", "fp32", _openvino_fp32, "f32"),
+    ("openvino", "fp16"): Recipe("openvino", "fp16", _openvino_fp16, "f32"),
+    ("openvino", "bf16"): Recipe("openvino", "bf16", _openvino_bf16, "bf16", requires="bf16"),
+    ("openvino", "int8"): Recipe("openvino", "int8", _openvino_int8, "f32"),
+}
+FORMATS = tuple(sorted({f for f, _ in RECIPES}))
+PRECISIONS = ("fp32", "fp16", "bf16", "int8")
+
+
+def plan(formats: tuple[str, ...], precisions: tuple[str, ...]) -> list[Recipe]:
+    """The recipes for ``formats`` × ``precisions``, in precision order; refuses impossible combinations (and
+    precisions this CPU cannot run) up front, before any work."""
+    for f in formats:
+        if f not in FORMATS:
+            raise ExportError(f"--formats: unknown format {f!r}; expected some of {','.join(FORMATS)}")
+    out = []
+    for p in precisions:
+        if p not in PRECISIONS:
+            raise ExportError(f"--precision: unknown precision {p!r}; expected some of {','.join(PRECISIONS)}")
+        chosen = [RECIPES[(f, p)] for f in formats if (f, p) in RECIPES]
+        if not chosen:
+            raise ExportError(f"--precision {p}: none of --formats {','.join(formats)} offers it "
+                              f"(bf16 is an OpenVINO CPU inference precision; add openvino)")
+        for r in chosen:
+            if r.requires == "bf16":
+                ok, why = F.bf16_supported()
+                if not ok:
+                    raise ExportError(f"--precision bf16: {why}; bf16 would be emulated and slow here. "
+                                      "Use fp32 or fp16 on this CPU")
+        out += chosen
+    return out

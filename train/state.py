@@ -1,0 +1,49 @@
+"""The training-state side file ``<out>.state``: optimizer, step and batching, written atomically, read weights-only."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dex_edge.train.errors import TrainError
+
+STATE_SUFFIX = ".state"
+STATE_FORMAT = "dex-train-state"
+STATE_VERSION = 1
+
+# ---------------------------------------------------------------------------------------------------------------
+# files
+# ---------------------------------------------------------------------------------------------------------------
+def state_path(out: str | os.PathLike) -> Path:
+    """The side file holding optimizer/step state next to the checkpoint: ``<out>.state``."""
+    return Path(str(out) + STATE_SUFFIX)
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    from dex_edge.calib.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def load_state(path: str | os.PathLike) -> dict:
+    """Read a training state file (weights-only; raises TrainError naming the file)."""
+    p = Path(path)
+    if not p.is_file():
+        raise TrainError(f"--resume: no training state at {p} (it is written next to --out at every checkpoint)")
+    try:
+        st = torch.load(str(p), map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any reader failure means a bad file
+        raise TrainError(f"--resume: {p} is not a readable weights-only training state ({e})") from e
+    if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
+        raise TrainError(f"--resume: {p} is not a dex-train state file (format field missing)")
+    if int(st.get("version", -1)) != STATE_VERSION:
+        raise TrainError(f"--resume: {p} has state version {st.get('version')}, this dex-train reads {STATE_VERSION}")
+    return st
+
+
+# fields that must match between the run that wrote a state and the run resuming it
+_RESUME_KEYS = ("backbone", "variant", "weights", "images", "layers", "num_extenders", "rank", "batch", "lr",
+                "seed", "fov_deg", "camera", "size", "objective", "fill", "k_ranges")
