@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dex_edge.calib.errors import DexError
+from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, run_cli
 
 EPILOG = """\
 examples:
@@ -30,8 +30,10 @@ files:
 batching: --batch is the optimisation batch (paper: 32). When the activations of a full batch would not fit
   in free memory (estimated from one image, or an out-of-memory error), the batch runs in micro-batches of
   batch/2, batch/4, ... with accumulated gradients; the log says so.
-exit codes: 0 ok, 2 bad input (message names the argument), 3 internal error, 130 interrupted (checkpoint written).
-"""
+checks before any work: --out must end in .pt or .safetensors and its folder must accept a new file; --steps and
+  --epochs must be positive (0 would write untrained Extenders); on Ctrl-C or SIGTERM the last checkpoint stays
+  and --resume continues from it.
+""" + EXIT_CODES_HELP
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -81,7 +83,7 @@ def _layers(s: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dex-train", description=__doc__, epilog=EPILOG,
+    p = CliParser(prog="dex-train", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("model")
     g.add_argument("--backbone", required=True, help="backbone family (tiny, tiny-cnn, depthanything, midas, "
@@ -133,47 +135,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from dex_edge.train.trainer import TrainConfig, train
 
-    if args.micro_batch is not None and args.micro_batch <= 0:
-        print(f"error: --micro-batch {args.micro_batch}: expected a positive integer", file=sys.stderr)
-        return 2
-    if args.threads is not None:
-        if args.threads <= 0:
-            print(f"error: --threads {args.threads}: expected a positive integer", file=sys.stderr)
-            return 2
-        import torch
+    def work() -> int:
+        from dex_edge.train.trainer import TrainConfig, TrainError, train
 
-        torch.set_num_threads(args.threads)
-    if args.ckpt_every < 0:
-        print(f"error: --ckpt-every {args.ckpt_every}: expected >= 0", file=sys.stderr)
-        return 2
-    cfg = TrainConfig(backbone=args.backbone, variant=args.variant, weights=args.weights, images=args.images,
-                      out=args.out, layers=args.layers, num_extenders=args.num_extenders, rank=args.rank,
-                      steps=args.steps, epochs=args.epochs, batch=args.batch, micro_batch=args.micro_batch,
-                      lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size, fill=args.fill, k_ranges=args.k_ranges,
-                      objective=args.objective, ckpt_every=args.ckpt_every, resume=args.resume,
-                      workers=args.workers, device=args.device, quiet=args.quiet)
-    try:
+        for name in ("micro_batch", "threads"):
+            v = getattr(args, name)
+            if v is not None and v <= 0:
+                raise TrainError(f"--{name.replace('_', '-')} {v}: expected a positive integer")
+        if args.ckpt_every < 0:
+            raise TrainError(f"--ckpt-every {args.ckpt_every}: expected >= 0 (0: only at the end)")
+        if args.threads is not None:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        cfg = TrainConfig(backbone=args.backbone, variant=args.variant, weights=args.weights, images=args.images,
+                          out=args.out, layers=args.layers, num_extenders=args.num_extenders, rank=args.rank,
+                          steps=args.steps, epochs=args.epochs, batch=args.batch, micro_batch=args.micro_batch,
+                          lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size,
+                          fill=args.fill, k_ranges=args.k_ranges, objective=args.objective,
+                          ckpt_every=args.ckpt_every, resume=args.resume, workers=args.workers, device=args.device,
+                          quiet=args.quiet or args.json)
         res = train(cfg)
-    except DexError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted; a checkpoint was written, continue with --resume", file=sys.stderr)
-        return 130
-    except Exception as e:  # noqa: BLE001 - last resort: one line, exit 3
-        print(f"error: internal error: {type(e).__name__}: {e}", file=sys.stderr)
-        return 3
-    if not res.is_main:                                   # torchrun: rank 0 reports
-        return 0
-    if args.json:
-        print(res.to_json())
-    elif not args.quiet:
-        loss = "n/a" if res.final_loss is None else f"{res.final_loss:.4f}"
-        ips = "n/a" if res.images_per_s is None else f"{res.images_per_s:.1f}"
-        print(f"dex-train: {res.steps} steps, final loss {loss}, {ips} images/s -> {res.out}", file=sys.stderr)
-    return 0
+        if not res.is_main:                                   # torchrun: rank 0 reports
+            return EXIT_OK
+        if args.json:
+            print(res.to_json())
+        elif not args.quiet:
+            loss = "n/a" if res.final_loss is None else f"{res.final_loss:.4f}"
+            ips = "n/a" if res.images_per_s is None else f"{res.images_per_s:.1f}"
+            print(f"dex-train: {res.steps} steps, final loss {loss}, {ips} images/s -> {res.out}", file=sys.stderr)
+        return EXIT_OK
+
+    return run_cli(work, "dex-train", json_mode=args.json)
 
 
 if __name__ == "__main__":  # torchrun -m dex_edge.train.cli

@@ -16,6 +16,27 @@ STATE_VERSION = 1
 # ---------------------------------------------------------------------------------------------------------------
 # files
 # ---------------------------------------------------------------------------------------------------------------
+OUT_SUFFIXES = (".pt", ".safetensors")
+
+
+def check_out_path(out: str | os.PathLike) -> Path:
+    """Refuse ``--out`` before any work: it must name a ``.pt`` or ``.safetensors`` file (the checkpoint formats
+    :mod:`export.checkpoint` reads) whose folder accepts a new file, and ``<out>.state`` must be writable too."""
+    from dex_edge.calib.cliutil import check_writable_file
+    from dex_edge.calib.errors import DexError
+
+    p = Path(out)
+    if p.suffix.lower() not in OUT_SUFFIXES:
+        raise TrainError(f"--out {p}: expected a checkpoint path ending in .pt or .safetensors, got "
+                         f"{p.suffix or 'no suffix'!r}")
+    try:
+        check_writable_file(p, "--out")
+        check_writable_file(state_path(p), "--out (its .state side file)")
+    except DexError as e:
+        raise TrainError(str(e)) from e
+    return p
+
+
 def state_path(out: str | os.PathLike) -> Path:
     """The side file holding optimizer/step state next to the checkpoint: ``<out>.state``."""
     return Path(str(out) + STATE_SUFFIX)

@@ -31,7 +31,7 @@ from dex_edge.train.errors import TrainError  # noqa: F401 - re-exported
 from dex_edge.train.resources import (activation_bytes_per_image, available_bytes,  # noqa: F401
                                       choose_micro_batch, init_distributed, is_oom, resolve_device)
 from dex_edge.train.state import (_RESUME_KEYS, STATE_FORMAT, STATE_VERSION, _atomic_torch_save,  # noqa: F401
-                                  load_state, state_path)
+                                  check_out_path, load_state, state_path)
 
 
 @dataclass
@@ -142,8 +142,12 @@ class Trainer:
                 raise TrainError(f"--{name.replace('_', '-')} {getattr(c, name)}: expected a positive integer")
         if c.lr <= 0 or not math.isfinite(c.lr):
             raise TrainError(f"--lr {c.lr}: expected a positive number")
-        if c.steps is not None and c.steps < 0:
-            raise TrainError(f"--steps {c.steps}: expected >= 0")
+        if c.steps is not None and c.steps <= 0:
+            raise TrainError(f"--steps {c.steps}: expected a positive integer (0 steps would write untrained "
+                             "Extenders)")
+        if c.epochs is not None and not (c.epochs > 0 and math.isfinite(c.epochs)):
+            raise TrainError(f"--epochs {c.epochs}: expected a positive number")
+        check_out_path(c.out)
         self.dist = init_distributed(c.device)
         self.device = resolve_device(c.device, self.dist)
         self.notes: list[str] = []
