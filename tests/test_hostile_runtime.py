@@ -107,3 +107,38 @@ def test_truncated_openvino_weights_name_the_bin_file(tmp_path):
     with pytest.raises(BundleError, match=r"dex_fp32\.bin: OpenVINO cannot read this weights file \(.*[Ww]eights") as e:
         load_backend("openvino", d / "dex_fp32.xml", weights_path=binf)
     assert ".cpp" not in str(e.value) and "graph dex_fp32.xml" in str(e.value)
+
+
+@pytest.mark.parametrize("cli, argv_tail, flag", [
+    ("profile", ["--json", "/proc/dex-edge-test/profile.json"], "--json"),
+    ("profile", ["--plot", "/proc/dex-edge-test/profile.png"], "--plot"),
+    ("calib", ["--write-camera", "/proc/dex-edge-test/camera.json"], "--write-camera"),
+])
+def test_unwritable_outputs_are_refused_before_any_inference(ext_bundle, tmp_path, capsys, cli, argv_tail, flag):
+    """/proc accepts no new files, even for root: the CLI says so in one line with rc 2, before running a graph."""
+    import cv2
+
+    if cli == "profile":
+        from dex_edge.runtime.profile_cli import main
+        argv = [str(ext_bundle), "--runs", "2"] + argv_tail
+    else:
+        from dex_edge.runtime.calib_cli import main
+        img = tmp_path / "frame.png"
+        cv2.imwrite(str(img), np.zeros((H, W, 3), np.uint8))
+        argv = ["decode", str(ext_bundle), str(img)] + argv_tail
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.startswith(f"error: {flag} /proc/dex-edge-test/") and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize("value", ["0", "-1"])
+def test_dex_profile_threads_must_be_positive(ext_bundle, capsys, value):
+    from dex_edge.runtime.profile_cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main([str(ext_bundle), f"--threads={value}", "--json", "-"])
+    cap = capsys.readouterr()
+    assert e.value.code == 2 and "--threads" in cap.err
+    doc = json.loads(cap.out)
+    assert doc["ok"] is False and doc["exit_code"] == 2 and "--threads" in doc["error"]

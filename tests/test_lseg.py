@@ -226,7 +226,7 @@ def test_fill_matches_checksums(filled):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("case", ["A", "B"])
+@pytest.mark.parametrize("case", [pytest.param("A", marks=pytest.mark.numerics), "B"])  # A again under the ISA cap
 def test_fixture_parity_every_stage(case, runs):
     d, ours, stats, _ = runs(case)
     stored = {n for n in d.files if not n.endswith("__stats")} - {"__meta__", "labels", "input_sha256",

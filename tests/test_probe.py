@@ -141,8 +141,11 @@ def test_pad_extenders():
     E = pad_extenders([np.ones((3, 2)), 2 * np.ones((3, 4))])
     assert E.shape == (2, 3, 4)
     assert E[0, :, 2:].sum() == 0 and E[1].sum() == 24
-    with pytest.raises(ProbeError, match="same number of Extenders"):
-        pad_extenders([np.ones((3, 2)), np.ones((4, 2))])
+    # per-layer M (the paper's CNNs): fewer Extenders pad with zero rows, whose affinity is always 0
+    E = pad_extenders([np.ones((3, 2)), np.ones((4, 2))])
+    assert E.shape == (2, 4, 2) and E[0, 3].sum() == 0 and E[0, :3].sum() == 6 and E[1].sum() == 8
+    with pytest.raises(ProbeError, match=r"layer 1: expected an \(M, D\) matrix"):
+        pad_extenders([np.ones((3, 2)), np.ones(3)])
 
 
 # ------------------------------------------------------------------------------------------------------------

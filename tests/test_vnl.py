@@ -203,7 +203,7 @@ def test_fill_matches_the_fixture_checksums(nyu):
 # --------------------------------------------------------------------------------------------------------------
 # parity with upstream (see the module docstring for every tolerance)
 # --------------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("case", ["A", "B"])
+@pytest.mark.parametrize("case", [pytest.param("A", marks=pytest.mark.numerics), "B"])  # A again under the ISA cap
 def test_fixture_parity_every_stage(nyu, case):
     f, meta = _fixture(case)
     x = _input(case)
@@ -213,6 +213,7 @@ def test_fixture_parity_every_stage(nyu, case):
     _check_case(_run(nyu, x), case, f"VNL {case}")
 
 
+@pytest.mark.numerics
 def test_parity_survives_a_few_ulp_input_perturbation(nyu):
     """x·(1 ± 4u): the comparison must not depend on the last bits of the input (any CPU rounds differently)."""
     x = _input("A")

@@ -77,6 +77,9 @@ def pad_extenders(E_per_layer: Sequence[np.ndarray]) -> np.ndarray:
     Shapes: list of (M_l, D_l) -> (L, max M_l, max D_l)."""
     if not E_per_layer:
         raise ProbeError("extenders: no layers given")
+    for i, e in enumerate(E_per_layer):
+        if np.ndim(e) != 2:
+            raise ProbeError(f"extenders: layer {i}: expected an (M, D) matrix, got shape {np.shape(e)}")
     M = max(np.asarray(e).shape[0] for e in E_per_layer)
     D = max(np.asarray(e).shape[1] for e in E_per_layer)
     out = np.zeros((len(E_per_layer), M, D))
