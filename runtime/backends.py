@@ -184,6 +184,10 @@ class OpenVinoBackend:
             self.inference_precision = t.to_string() if hasattr(t, "to_string") else str(t)
         except Exception:
             self.inference_precision = prec
+        try:  # parallel infer requests the compiled model runs (1 with LATENCY; THROUGHPUT picks several)
+            self.streams: int | None = int(self._compiled.get_property("NUM_STREAMS"))
+        except Exception:
+            self.streams = None
         self._local = threading.local()
 
     @staticmethod

@@ -203,25 +203,33 @@ class Bundle:
                               f"format) at precision {precision}; the bundle has (variant/format/precision): {have}")
         return g
 
+    @staticmethod
+    def backends_for(backend: str) -> list[str]:
+        """The installed backends a request means, in preference order: ``"auto"`` → OpenVINO then ONNX Runtime
+        (those installed); a name → that one. Raises BackendUnavailableError for unknown or missing ones."""
+        from dex_edge.runtime.errors import BackendUnavailableError
+
+        if backend != "auto":
+            if backend not in BACKENDS:
+                raise BackendUnavailableError(f"backend: {backend!r} is unknown; expected 'auto', "
+                                              + ", ".join(repr(b) for b in BACKENDS))
+            if not backend_installed(backend):
+                raise unavailable(backend)
+            return [backend]
+        installed = [b for b in ("openvino", "onnxruntime") if backend_installed(b)]
+        if not installed:
+            raise BackendUnavailableError("no inference backend is installed: pip install onnxruntime "
+                                          "and/or pip install openvino")
+        return installed
+
     def pick_backend(self, backend: str, variant: str, precision: str) -> tuple[str, GraphEntry]:
         """Resolve ``backend`` ("auto" → OpenVINO when installed and the bundle has the graph, else ONNX Runtime)
         → (backend name, graph). Raises BackendUnavailableError / BundleError with what is available."""
         if backend != "auto":
-            if backend not in BACKENDS:
-                from dex_edge.runtime.errors import BackendUnavailableError
-
-                raise BackendUnavailableError(f"backend: {backend!r} is unknown; expected 'auto', "
-                                              + ", ".join(repr(b) for b in BACKENDS))
             g = self.graph(variant, backend, precision)
-            if not backend_installed(backend):
-                raise unavailable(backend)
+            self.backends_for(backend)
             return backend, g
-        installed = [b for b in ("openvino", "onnxruntime") if backend_installed(b)]
-        if not installed:
-            from dex_edge.runtime.errors import BackendUnavailableError
-
-            raise BackendUnavailableError("no inference backend is installed: pip install onnxruntime "
-                                          "and/or pip install openvino")
+        installed = self.backends_for("auto")
         for name in installed:
             g = self.manifest.find_graph(variant, BACKEND_FORMAT[name], precision)
             if g is not None:

@@ -168,11 +168,15 @@ class CpuInfo:
         parts = yes + [f"no {n}" for n in no if n != base]
         return base + (f" ({', '.join(parts)})" if parts else "")
 
+    def int8_fast(self) -> bool:
+        """VNNI / AMX-INT8 (x86) or dotprod / i8mm (ARM): INT8 dot products in hardware."""
+        return self.has("avx512_vnni", "avx_vnni", "amx_int8", "asimddp", "i8mm")
+
     def precision_support(self) -> dict[str, tuple[bool, str]]:
         """For each precision: (runs natively here, why). bf16 needs AMX or avx512_bf16 (else OpenVINO emulates it,
         slowly); INT8 always runs, but only VNNI / AMX-INT8 (x86) or dotprod/i8mm (ARM) make it fast."""
         bf16 = self.has("amx_bf16", "avx512_bf16") or (self.has("bf16") and self.has("asimd"))
-        int8_fast = self.has("avx512_vnni", "avx_vnni", "amx_int8", "asimddp", "i8mm")
+        int8_fast = self.int8_fast()
         return {
             "fp32": (True, self.isa()),
             "fp16": (True, "fp16 weights, computed in fp32 on CPUs"),

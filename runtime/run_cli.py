@@ -94,8 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--camera", metavar="FILE", help="camera calibration file (default: the bundle's camera)")
     g.add_argument("--backend", default="auto", choices=["auto", "onnxruntime", "openvino"],
                    help="inference backend (default auto: OpenVINO when installed)")
-    g.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8"],
-                   help="which of the bundle's graphs (default fp32)")
+    g.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8", "auto"],
+                   help="which of the bundle's graphs (default fp32); auto: the fastest gated graph on this CPU "
+                        "(a <= 1 s timed probe at start-up, cached; the choice is in the run summary)")
     g.add_argument("--threads", type=_positive_int, default=None,
                    help="intra-op threads (default: the backend's; with --ray 1 per actor)")
     g.add_argument("--variant", default="dex", choices=["dex", "base"], help="dex (range) or base graph")
@@ -167,7 +168,7 @@ def _check_camera(session: Any, options: Any) -> None:
 def _session_info(session: Any) -> dict[str, Any]:
     i = session.info()
     return {k: i[k] for k in ("bundle", "backend", "backend_version", "precision", "variant", "threads",
-                              "threads_effective", "camera", "load_ms", "first_inference_ms")}
+                              "threads_effective", "camera", "load_ms", "first_inference_ms", "precision_choice")}
 
 
 def _run_local(args: argparse.Namespace, options: Any, out: Path) -> Any:

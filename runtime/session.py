@@ -32,6 +32,7 @@ from dex_edge.runtime.decoder import (STATUS_NO_CAMERA, STATUS_NO_PROBE, STATUS_
 from dex_edge.runtime.errors import BundleError
 from dex_edge.runtime.manifest import Manifest
 from dex_edge.runtime.postprocess import Postprocessor
+from dex_edge.runtime.precision import PrecisionChoice, choose_precision, inference_precision
 from dex_edge.runtime.prediction import Prediction
 from dex_edge.runtime.preprocess import Preprocessor, check_image
 from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
@@ -39,7 +40,6 @@ from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb,
 
 __all__ = ["Session", "Prediction"]
 
-_OV_INFERENCE_PRECISION = {"fp32": "f32", "bf16": "bf16", "fp16": "f32", "int8": "f32"}
 _NOTE_DECODED = "camera decoded from the Extender affinities of this frame"
 
 
@@ -57,7 +57,9 @@ class Session:
     bundle_dir: a dex-edge bundle directory (``manifest.json`` + files).
     backend:    "auto" (OpenVINO when installed and the bundle has an OpenVINO graph, else ONNX Runtime),
                 "onnxruntime" or "openvino".
-    precision:  "fp32" | "fp16" | "bf16" | "int8" — which of the bundle's graphs to run.
+    precision:  "fp32" | "fp16" | "bf16" | "int8" — which of the bundle's graphs to run; "auto": the fastest of
+                the bundle's gated graphs on this CPU by a short interleaved timed probe (≤ 1 s, cached; see
+                :mod:`runtime.precision`), reported in ``info()["precision_choice"]``.
     threads:    intra-op threads (None: the backend's default, one per physical core; capped at the machine's
                 logical CPUs, with a note in ``info()["notes"]``).
     camera:     None (the bundle's camera, if any), a calib ``CameraModel`` (taken to be calibrated at the size
@@ -110,13 +112,15 @@ class Session:
         self.bundle = Bundle.open(bundle_dir, verify=verify)
         self.bundle_dir: Path = self.bundle.dir
         self.manifest: Manifest = self.bundle.manifest
-        self.backend_name, self.graph = self.bundle.pick_backend(backend, variant, precision)
-        inf_prec = self.graph.inference_precision
-        if self.backend_name == "openvino" and inf_prec is None:
-            inf_prec = _OV_INFERENCE_PRECISION[precision]
-        self.inference_precision = inf_prec
-        self._backend = self.bundle.load_backend(self.graph, self.backend_name, self.threads, inf_prec,
-                                                 backend_options)
+        self.precision_choice: PrecisionChoice | None = None
+        if precision == "auto":
+            self._backend = self._choose_precision(backend, variant, backend_options)
+        else:
+            self.backend_name, self.graph = self.bundle.pick_backend(backend, variant, precision)
+            self._backend = self.bundle.load_backend(self.graph, self.backend_name, self.threads,
+                                                     inference_precision(self.backend_name, self.graph),
+                                                     backend_options)
+        self.inference_precision = inference_precision(self.backend_name, self.graph)
         self.notes: list[str] = [n for n in (self._backend.threads_note,) if n]
         self._input_name = self.bundle.input.name
         if self._input_name not in self._backend.input_names:
@@ -141,6 +145,21 @@ class Session:
         self.set_camera(camera)
         self.first_inference_ms = self._warm_up()
         self.load_ms = (time.perf_counter() - t0) * 1e3 - self.first_inference_ms
+
+    def _choose_precision(self, backend: str, variant: str, options: dict[str, Any] | None) -> Any:
+        """``precision="auto"``: time the bundle's gated graphs here and keep the fastest (runtime.precision)."""
+        hw = self.bundle.input.size
+        x = np.empty((1, 3) + hw, dtype=np.float32)
+        x[0] = np.asarray(self.bundle.input.pad_value, np.float32).reshape(3, 1, 1)
+
+        def load(g: Any, name: str) -> Any:
+            return self.bundle.load_backend(g, name, self.threads, inference_precision(name, g), options)
+
+        self.precision_choice, self.graph, loaded = choose_precision(
+            self.bundle, variant, self.bundle.backends_for(backend), self.threads, load, self.bundle.input.name, x,
+            request=backend)
+        self.backend_name, self.precision = self.precision_choice.backend, self.graph.precision
+        return loaded
 
     def _warm_up(self) -> float:
         """The first inference (allocations, kernel selection) happens here, not in the user's first run; its
@@ -346,6 +365,7 @@ class Session:
             "backend_version": self._backend.version,
             "precision": self.precision,
             "inference_precision": self.inference_precision,
+            "precision_choice": None if self.precision_choice is None else self.precision_choice.to_dict(),
             "threads": self.threads,
             "threads_effective": self._backend.threads_effective,
             "export_size": {"height": self.export_hw[0], "width": self.export_hw[1]},

@@ -1,0 +1,121 @@
+"""``Session(precision="auto")`` (issue 17): candidates by CPU, an interleaved bounded probe, the accuracy
+tie-break, and the cache. Bundles come from tests/bundle_factory (torch-free)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dex_edge.runtime import precision as P
+from dex_edge.runtime.errors import BundleError
+from dex_edge.runtime.session import Session
+from tests.bundle_factory import make_bundle
+
+H, W = 48, 64
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path:
+    return make_bundle(tmp_path_factory.mktemp("auto") / "b", size=(H, W), openvino=True, bf16=True)
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch) -> Path:
+    d = tmp_path / "cache"
+    monkeypatch.setenv("DEX_EDGE_CACHE_DIR", str(d))
+    return d
+
+
+def _support(bf16: bool, int8_fast: bool):
+    return lambda: {"fp32": (True, "x"), "fp16": (True, "x"),
+                    "bf16": (bf16, "bf16 ok" if bf16 else "this CPU has neither AMX (amx_bf16) nor avx512_bf16"),
+                    "int8": (True, "VNNI" if int8_fast else "no VNNI/AMX-INT8: INT8 runs on plain AVX2")}
+
+
+class _FakeCpu:
+    def __init__(self, real, bf16: bool, int8_fast: bool) -> None:
+        self.model, self.isa = real.model, real.isa
+        self.precision_support = _support(bf16, int8_fast)
+        self.int8_fast = lambda: int8_fast
+
+
+def _cpu(monkeypatch, bf16: bool, int8_fast: bool = True):
+    from dex_edge.runtime import profiling
+
+    real = profiling.cpu_info()
+    monkeypatch.setattr(profiling, "cpu_info", lambda *a, **k: _FakeCpu(real, bf16, int8_fast))
+
+
+def test_auto_times_every_gated_graph_and_reports_why(bundle, monkeypatch, cache):
+    _cpu(monkeypatch, bf16=True)
+    s = Session(bundle, precision="auto")
+    ch = s.info()["precision_choice"]
+    got = {(c["backend"], c["precision"]) for c in ch["candidates"] if c["skipped"] is None}
+    assert got == {("openvino", "fp32"), ("openvino", "bf16"), ("onnxruntime", "fp32")}
+    timed = [c for c in ch["candidates"] if c["skipped"] is None]
+    rounds = {len(c["times_ms"]) for c in timed}
+    assert len(rounds) == 1 and 1 <= rounds.pop() <= P.MAX_ROUNDS       # interleaved: the same count each
+    assert (s.backend_name, s.precision) == (ch["backend"], ch["precision"]) and not ch["cached"]
+    assert s.info()["precision"] == ch["precision"] and s.graph.precision == ch["precision"]
+    assert ch["probe_ms"] <= 1000 + 3 * max(c["median_ms"] for c in timed) * 2   # budget + at most one round
+    assert "rounds" in ch["why"] and "ms" in ch["why"]
+    p = s.run(np.zeros((H, W, 3), np.uint8))
+    ref = Session(bundle, backend=ch["backend"], precision=ch["precision"]).run(np.zeros((H, W, 3), np.uint8))
+    np.testing.assert_array_equal(p.range_m, ref.range_m)             # the chosen graph is the one that runs
+    assert len(list(cache.glob("*.json"))) == 1
+
+
+def test_second_session_uses_the_cache_and_a_corrupt_cache_is_reprobed(bundle, monkeypatch, cache):
+    _cpu(monkeypatch, bf16=True)
+    first = Session(bundle, precision="auto").precision_choice
+    second = Session(bundle, precision="auto").precision_choice
+    assert second.cached and (second.backend, second.precision) == (first.backend, first.precision)
+    assert second.probe_ms == 0.0 and second.why.startswith("cached: ")
+    (f,) = cache.glob("*.json")
+    f.write_text("{not json")
+    third = Session(bundle, precision="auto").precision_choice
+    assert not third.cached
+    f.write_text(json.dumps({"version": P.CACHE_VERSION, "backend": "openvino", "precision": "int8"}))
+    assert not Session(bundle, precision="auto").precision_choice.cached   # names a graph the bundle lacks
+
+
+def test_precisions_this_cpu_lacks_are_skipped_with_the_reason(bundle, monkeypatch):
+    _cpu(monkeypatch, bf16=False)
+    ch = Session(bundle, precision="auto", backend="openvino").precision_choice
+    skipped = {c.precision: c.skipped for c in ch.candidates if c.skipped}
+    assert "neither AMX" in skipped["bf16"] and ch.precision == "fp32" and ch.backend == "openvino"
+
+
+def test_no_runnable_graph_is_a_bundle_error(tmp_path, monkeypatch):
+    _cpu(monkeypatch, bf16=False)
+    b = make_bundle(tmp_path / "b", size=(H, W), openvino=True, bf16=True)
+    m = json.loads((b / "manifest.json").read_text())
+    m["graphs"] = [g for g in m["graphs"] if g["precision"] == "bf16"]
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=r"precision='auto' found no dex graph that runs natively here.*bf16"):
+        Session(b, precision="auto", verify=False)
+
+
+@pytest.mark.parametrize("int8_ms, expect", [(9.8, "fp32"), (7.0, "int8")])
+def test_a_more_accurate_graph_within_five_percent_wins(int8_ms, expect):
+    fp32 = P.Candidate("openvino", "fp32", "a", times_ms=[10.0, 10.2, 10.1])
+    int8 = P.Candidate("openvino", "int8", "b", times_ms=[int8_ms] * 3)
+    best, why = P._pick([int8, fp32], 0.05)
+    assert best.precision == expect
+    assert ("within 5%" in why) == (expect == "fp32")
+
+
+def test_int8_without_fast_dot_products_is_skipped():
+    from types import SimpleNamespace
+
+    from dex_edge.runtime import profiling
+
+    def find_graph(variant, fmt, precision):
+        return SimpleNamespace(id=precision) if precision in ("fp32", "int8") else None
+
+    bundle = SimpleNamespace(manifest=SimpleNamespace(find_graph=find_graph))
+    listed = P.candidates(bundle, "dex", ["onnxruntime"], _FakeCpu(profiling.cpu_info(), False, False))
+    skipped = {c.precision: c.skipped for c, _ in listed}
+    assert skipped["fp32"] is None and skipped["int8"].startswith("no VNNI")
