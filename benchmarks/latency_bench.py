@@ -2,9 +2,15 @@
 
 All engines are loaded side by side and called round-robin (one call each per round, the order rotated every
 round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post.
-Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and δ1 of the range output.
+Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and δ1 of the range output, as the
+export gate measures it (δ1 over the reference's positive pixels; scale-and-shift aligned for relative models).
+Only fp32 is exported through the gate; the other precisions are built with the exporter's own recipes
+(export.recipes.RECIPES) whether or not they would pass, so the table shows what each would cost and give.
 
-    python -m benchmarks.latency_bench [--model tiny|da-small] [--size HxW] [--runs 20] [--threads T]
+    python -m benchmarks.latency_bench [--model tiny|da-small|unidepthv2-vits14] [--size HxW] [--runs 20] [--threads T]
+
+Beside each engine's p50 the table gives its speed-up over the same backend's fp32 graph (the issue-17 goal:
+best gated precision >= 2x fp32 on a CPU that has the instructions) and the gate the export recorded for it.
 """
 from __future__ import annotations
 
@@ -16,12 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import random_extenders, runnable_precisions, small_depthanything_like, write_result
+from benchmarks.common import (random_extenders, runnable_precisions, small_depthanything_like,
+                               unidepthv2_random_weights, write_result)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="tiny", choices=("tiny", "da-small"))
+    ap.add_argument("--model", default="tiny", choices=("tiny", "da-small", "unidepthv2-vits14"))
     ap.add_argument("--size", default=None, help="HxW (default: 224x224 tiny, 518x518 da-small)")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--threads", type=int, default=None)
@@ -31,11 +38,12 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from dex_edge.export.api import ExportOptions, export_bundle
+    from dex_edge.export.api import ExportOptions, calibration_inputs, export_bundle
+    from dex_edge.export.recipes import RECIPES, BuildContext
     from dex_edge.export.backbones import create_backbone
     from dex_edge.export.checkpoint import load_extenders
     from dex_edge.export.graph import reference_form
-    from dex_edge.export.parity import compare_arrays, gate_images, to_nchw_float
+    from dex_edge.export.parity import GATES, RELATIVE_KINDS, compare_arrays, gate_images, to_nchw_float
     from dex_edge.runtime.backends import load_backend
     from dex_edge.runtime.manifest import read_manifest
     from dex_edge.runtime.profiling import latency_stats
@@ -47,8 +55,11 @@ def main(argv: list[str] | None = None) -> int:
         if a.model == "tiny":
             family, variant, weights = "tiny", "vit", None
             size = (224, 224)
-        else:
+        elif a.model == "da-small":
             family, variant, weights = "depthanything", "v2-small", str(small_depthanything_like(td / "w"))
+            size = (518, 518)
+        else:
+            family, variant, weights = "unidepthv2", "vits14", str(unidepthv2_random_weights(td / "w", "vits14"))
             size = (518, 518)
         if a.size:
             size = tuple(int(x) for x in a.size.lower().split("x"))
@@ -57,28 +68,39 @@ def main(argv: list[str] | None = None) -> int:
         stack = load_extenders(ck).stack.eval()
         precs, skipped = runnable_precisions(("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8"))
         t0 = time.perf_counter()
-        export_bundle(ExportOptions(out=td / "b", backbone=family, variant=variant, weights=weights, ckpt=str(ck),
-                                    size=size, precisions=precs, calib_samples=16, quiet=True, threads=a.threads))
+        opts = ExportOptions(out=td / "b", backbone=family, variant=variant, weights=weights, ckpt=str(ck),
+                             size=size, precisions=("fp32",), calib_samples=16, quiet=True, threads=a.threads)
+        export_bundle(opts)                       # the gated fp32 graphs; the others are built below
         export_s = time.perf_counter() - t0
         m = read_manifest(td / "b")
+        fp32_onnx = next(e["file"] for e in m.raw["graphs"] if e["variant"] == "dex" and e["format"] == "onnx")
+        # every other precision through the exporter's own recipes, gate or not, so the table can show what a
+        # failing precision would have cost and given (dex-export would not write it)
+        ctx = BuildContext(td / "b", "dex", fp32_onnx, tuple(adapter.int8_float_patterns), True,
+                           lambda: calibration_inputs(opts, *size))
+        graphs = [(e["format"], e["precision"], td / "b" / e["file"], e.get("inference_precision"))
+                  for e in m.raw["graphs"] if e["variant"] == "dex"]
+        for prec in precs:
+            for fmt in ("onnx", "openvino"):
+                if prec == "fp32" or (fmt, prec) not in RECIPES:
+                    continue
+                files, _ = RECIPES[(fmt, prec)].build(ctx)
+                graphs.append((fmt, prec, td / "b" / files.main, RECIPES[(fmt, prec)].inference_precision))
         engines = {}
         x = np.random.default_rng(0).uniform(0, 255, (1, 3, *size)).astype(np.float32)
         xt = torch.from_numpy(x)
-        ctx = reference_form(adapter, stack, "dex")
-        g = ctx.__enter__()
+        ref_ctx = reference_form(adapter, stack, "dex")
+        g = ref_ctx.__enter__()
 
         def torch_run(inp):
             with torch.inference_mode():
                 return {"range": g(torch.from_numpy(inp))[0].numpy()}
 
         engines["torch eager fp32"] = torch_run
-        for e in m.raw["graphs"]:
-            if e["variant"] != "dex":
-                continue
-            name = {"onnx": "onnxruntime", "openvino": "openvino"}[e["format"]]
-            be = load_backend(name, td / "b" / e["file"], threads=a.threads,
-                              inference_precision=e.get("inference_precision"))
-            engines[f"{name} {e['precision']}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
+        for fmt, prec, path, inf_prec in graphs:
+            name = {"onnx": "onnxruntime", "openvino": "openvino"}[fmt]
+            be = load_backend(name, path, threads=a.threads, inference_precision=inf_prec)
+            engines[f"{name} {prec}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
         for f in engines.values():  # warm-up
             f(x)
             f(x)
@@ -92,18 +114,29 @@ def main(argv: list[str] | None = None) -> int:
                 samples[n].append((time.perf_counter() - t) * 1e3)
         imgs = [to_nchw_float(im) for im in gate_images(*size, n=4)]
         refs = [torch_run(im)["range"] for im in imgs]
+        relative = m.raw["backbone"].get("output_kind") in RELATIVE_KINDS   # scale-and-shift aligned, as the gate
         rows = []
         base = np.median(samples["torch eager fp32"])
         for n in names:
             st = latency_stats(samples[n])
-            agree = [compare_arrays("range", r, engines[n](im)["range"]) for r, im in zip(refs, imgs)]
+            fp32 = n.split()[0] + " fp32"
+            vs_fp32 = np.median(samples[fp32]) / st.p50 if fp32 in samples and not n.startswith("torch") else None
+            agree = [compare_arrays("range", r, engines[n](im)["range"], relative) for r, im in zip(refs, imgs)]
+            d1 = min(p.delta1 or 0 for p in agree)
+            prec = n.split()[-1]
+            need = GATES.get(prec, {}).get("delta1")
+            verdict = "-" if n.startswith("torch") else (
+                "gated at export" if prec == "fp32" else
+                (f"δ1 ≥ {need}: " + ("passes" if d1 >= need else "FAILS (dex-export would not write it)"))
+                if need else "max-rel gate")
             rows.append([n, f"{st.p50:.1f}", f"{st.p90:.1f}", f"{base / st.p50:.2f}x",
-                         f"{max(p.max_rel for p in agree):.1e}", f"{min(p.delta1 or 0 for p in agree):.4f}"])
-        rows += [[f"{b} {prec}", "-", "-", "-", "-", why] for prec, why in skipped for b in ("openvino",)]
-        ctx.__exit__(None, None, None)
+                         "-" if vs_fp32 is None else f"{vs_fp32:.2f}x",
+                         f"{max(p.max_rel for p in agree):.1e}", f"{d1:.4f}", verdict])
+        rows += [[f"{b} {prec}", "-", "-", "-", "-", "-", "-", why] for prec, why in skipped for b in ("openvino",)]
+        ref_ctx.__exit__(None, None, None)
         del xt
-    write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch", "max-rel vs torch",
-                                        "δ1 vs torch"], rows,
+    write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch", "vs same-backend fp32",
+                                        "max-rel vs torch", "δ1 vs torch (4 gate images)", "gate"], rows,
                  {"model": a.model, "size": list(size), "runs": a.runs, "threads": a.threads or "default",
                   "export_s": export_s, "samples_ms": samples,
                   "what": "graph call only, engines round-robin with rotating order; agreement on 4 gate images"},

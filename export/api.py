@@ -212,7 +212,7 @@ def _gate(precision: str, v: "_Variant", fmt: str, path: Path, inputs: list[np.n
     return res
 
 
-def _calibration_inputs(opts: ExportOptions, h: int, w: int) -> list[np.ndarray]:
+def calibration_inputs(opts: ExportOptions, h: int, w: int) -> list[np.ndarray]:
     """INT8 calibration set: fisheye warps of --calib-images (or built-in images) at the export size."""
     from dex_edge.export.parity import fisheye_warp_images, natural_images
 
@@ -394,7 +394,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
 
         def calibration() -> list[np.ndarray]:  # made once, only when an INT8 recipe asks
             if not calib:
-                calib.extend(_calibration_inputs(opts, h, w))
+                calib.extend(calibration_inputs(opts, h, w))
             return calib
 
         entries, meanings, folded = [], {}, False
