@@ -76,13 +76,20 @@ def dumps(obj: Any, indent: int | None = 2) -> str:
     return json.dumps(json_safe(obj), indent=indent, allow_nan=False)
 
 
-def check_writable_file(path: str | os.PathLike, arg: str) -> Path:
+def check_writable_file(path: str | os.PathLike, arg: str, missing_folders_ok: bool = False) -> Path:
     """Refuse an output file path that cannot be written, before any work: its folder must exist and accept a new
-    file, and the path must not be a directory. Raises DexError naming ``arg``."""
+    file, and the path must not be a directory. With ``missing_folders_ok`` the folder may be missing if the
+    nearest existing one above it is a folder that accepts new entries (the writer creates the rest; nothing is
+    created here). Raises DexError naming ``arg``."""
     p = Path(path)
     if p.is_dir():
         raise DexError(f"{arg} {p}: is a directory; expected a file path")
     parent = p.parent if str(p.parent) else Path(".")
+    if missing_folders_ok:
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if parent.exists() and not parent.is_dir():
+            raise DexError(f"{arg} {p}: {parent} is a file, not a folder")
     if not parent.is_dir():
         raise DexError(f"{arg} {p}: folder {parent} does not exist")
     try:

@@ -30,16 +30,17 @@ def _json_failure(capsys) -> dict:
 
 @pytest.mark.parametrize("out_name, message", [
     ("ext.onnx", "expected a checkpoint path ending in .pt or .safetensors"),
-    ("missing_dir/ext.pt", "does not exist"),
+    ("a_file/ext.pt", "is a file, not a folder"),
 ])
 def test_bad_out_is_refused_before_work(tmp_path, capsys, out_name, message):
+    (tmp_path / "a_file").write_text("not a folder")
     out = tmp_path / out_name
     rc = main(TINY + ["--steps", "2", "--out", str(out), "--json"])
     assert rc == 2
     doc = _json_failure(capsys)
     assert doc["error"].startswith("--out") and message in doc["error"]
     assert not out.exists() and not state_path(out).exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == []     # nothing written, not even the .state side file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]   # nothing written, not even the .state file
 
 
 def _read_only_folder(tmp_path):

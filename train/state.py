@@ -21,7 +21,8 @@ OUT_SUFFIXES = (".pt", ".safetensors")
 
 def check_out_path(out: str | os.PathLike) -> Path:
     """Refuse ``--out`` before any work: it must name a ``.pt`` or ``.safetensors`` file (the checkpoint formats
-    :mod:`export.checkpoint` reads) whose folder accepts a new file, and ``<out>.state`` must be writable too."""
+    :mod:`export.checkpoint` reads) whose folder accepts a new file (or can be created: the nearest existing folder
+    above it accepts new entries), and ``<out>.state`` must be writable too. Nothing is created here."""
     from dex_edge.calib.cliutil import check_writable_file
     from dex_edge.calib.errors import DexError
 
@@ -30,8 +31,8 @@ def check_out_path(out: str | os.PathLike) -> Path:
         raise TrainError(f"--out {p}: expected a checkpoint path ending in .pt or .safetensors, got "
                          f"{p.suffix or 'no suffix'!r}")
     try:
-        check_writable_file(p, "--out")
-        check_writable_file(state_path(p), "--out (its .state side file)")
+        check_writable_file(p, "--out", missing_folders_ok=True)
+        check_writable_file(state_path(p), "--out (its .state side file)", missing_folders_ok=True)
     except DexError as e:
         raise TrainError(str(e)) from e
     return p

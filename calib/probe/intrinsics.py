@@ -28,6 +28,13 @@ DEFAULT_THETA_EDGE_DEG = 45.0
 DEFAULT_FOLD_MARGIN = 0.95
 
 
+def edge_theta(k: Sequence[float], theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG,
+               fold_margin: float = DEFAULT_FOLD_MARGIN) -> float:
+    """θ_e (rad) of the edge-θ rule: ``min(theta_edge, fold_margin · θ*(k))``, the ray angle that lands on the
+    border of the shorter image side."""
+    return min(math.radians(theta_edge_deg), fold_margin * float(kb_theta_star(k)))
+
+
 def edge_theta_focal(k: Sequence[float], width: int, height: int, theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG,
                      fold_margin: float = DEFAULT_FOLD_MARGIN) -> float:
     """Focal length (px) of the edge-θ rule: f · θ_d(θ_e) = min(w, h)/2, θ_e = min(θ_edge, fold_margin · θ*).
@@ -43,7 +50,7 @@ def edge_theta_focal(k: Sequence[float], width: int, height: int, theta_edge_deg
         raise ProbeError(f"edge_theta_focal: image size must be positive, got {width}x{height}")
     if not (0 < theta_edge_deg < 180):
         raise ProbeError(f"edge_theta_focal: theta_edge_deg must be in (0, 180), got {theta_edge_deg}")
-    theta_e = min(math.radians(theta_edge_deg), fold_margin * kb_theta_star(k))
+    theta_e = edge_theta(k, theta_edge_deg, fold_margin)
     td = float(kb_theta_d(theta_e, k))
     if not (td > 0 and math.isfinite(td)):
         raise ProbeError(f"edge_theta_focal: θ_d({theta_e:.4f}) = {td} for k={list(map(float, k))}; "
