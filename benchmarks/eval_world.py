@@ -416,6 +416,23 @@ def decode_table(probe, affs: np.ndarray, k_true: np.ndarray) -> dict:
                                                     "k_true_mean": np.asarray(k_true).mean(0).tolist()}
 
 
+def decoded_ray_error(probe, affs: np.ndarray, camera) -> dict:
+    """Ray-angle error (degrees, median and p90 over the image) of the camera decoded from ``affs`` (the mean over
+    the renders, edge-θ intrinsics) against the true ``camera``; what a user of the decoded camera sees."""
+    from dex_edge.calib.curve import ray_angle_error_deg
+    from dex_edge.calib.errors import DexError
+    from dex_edge.calib.probe import IntrinsicsPolicy
+
+    k = probe.decode(affs)
+    out = {"camera": "kb_scannetpp", "decoder": "direct k + edge-θ intrinsics", "k_decoded": k.tolist()}
+    try:
+        est = IntrinsicsPolicy.center().camera_for(k, *SIZE)
+    except DexError as e:
+        return out | {"median": None, "p90": None, "note": f"decoded k is not a valid lens: {e}"}
+    med, p90 = ray_angle_error_deg(camera, est, *SIZE)
+    return out | {"median": med, "p90": p90}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.eval_world", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -469,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         doc["timings_s"]["export"] = time.perf_counter() - t0
         log(f"exported {bdir} in {doc['timings_s']['export']:.0f} s")
     fig_rows = []
+    scannet_ray_error: dict = {"median": None, "p90": None, "note": "no probe"}
     for ci, (cname, cam) in enumerate(cams.items()):
         t0 = time.perf_counter()
         views = render_set(cam, a.views, EVAL_SCENE_SEED + 10_000 * ci)
@@ -494,6 +512,7 @@ def main(argv: list[str] | None = None) -> int:
             k_true = np.tile(np.array([cam.k1, cam.k2, cam.k3, cam.k4]), (len(views), 1))
             doc["results"][cname]["decode_torch"] = decode_table(probe, affs, k_true)
             doc["results"][cname]["decode_bounds"] = decode_bounds(k_true[:1])
+            scannet_ray_error = decoded_ray_error(probe, affs, cam)
         # figure rows + point clouds of the first view
         v0, p0 = views[0], preds[0]
         fig_rows.append({"label": cname, "rgb": v0["rgb"], "gt": v0["range"], "valid": v0["valid"], "preds": p0})
@@ -525,6 +544,7 @@ def main(argv: list[str] | None = None) -> int:
         for bname, bm in bundles.items():
             ba = np.stack([bm.run(v["rgb"], "dex", c)["affinity"] for v, c in zip(dviews, cams_k)])
             doc["decode"][bname] = decode_table(bundle_pr, ba, kb.k)
+        doc["decode"]["ray_error_deg"] = scannet_ray_error
         doc["timings_s"]["decode"] = time.perf_counter() - t0
         # the same renders also score depth: KB cameras like the training warps' (in distribution for DEX)
         t0 = time.perf_counter()
