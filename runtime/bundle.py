@@ -226,7 +226,9 @@ class Bundle:
         """Resolve ``backend`` ("auto" → OpenVINO when installed and the bundle has the graph, else ONNX Runtime)
         → (backend name, graph). Raises BackendUnavailableError / BundleError with what is available."""
         if backend != "auto":
-            g = self.graph(variant, backend, precision)
+            if backend not in BACKENDS:
+                self.backends_for(backend)                   # raises: unknown backend
+            g = self.graph(variant, backend, precision)      # what the bundle lacks comes before what is installed
             self.backends_for(backend)
             return backend, g
         installed = self.backends_for("auto")

@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dex_edge.export.backbones.legacy_torch import (LegacyFormatError, UnsafeGlobal, is_legacy_torch_file,
+                                                  read_legacy_torch)
 from dex_edge.export.errors import BackboneError
 
 PREFIX = "depth_model."
@@ -70,6 +72,15 @@ def read_torch_weights(path: Path) -> Any:
     allowed = _numpy_safe_globals()
     import zipfile
 
+    if not zipfile.is_zipfile(path) and is_legacy_torch_file(path):
+        # pre-1.6 format (upstream's own file): recent torch cannot read it weights-only; our reader allows only
+        # tensor data and refuses any other global by name before anything from the file runs
+        try:
+            return read_legacy_torch(path, {name: obj for obj, name in allowed})
+        except UnsafeGlobal as e:
+            raise _refusal(path, e.names) from None
+        except (LegacyFormatError, OSError) as e:
+            raise BackboneError(f"--weights {path}: not a readable legacy torch checkpoint ({e})") from None
     scan = getattr(torch.serialization, "get_unsafe_globals_in_checkpoint", None)      # torch >= 2.5
     if scan is not None and zipfile.is_zipfile(path):
         try:

@@ -1,0 +1,196 @@
+"""Reading a legacy (pre-1.6, non-zip) ``torch.save`` file without executing any code stored in it.
+
+Official checkpoints of older papers (VNL's, saved with dill under PyTorch 1.x) use the legacy format, which
+recent PyTorch refuses to read with ``weights_only=True`` at all. The format, as ``torch.serialization`` writes it:
+four consecutive pickles — the magic number ``0x1950a86a20f9469cfc6c``, the protocol version 1001, a small
+``sys_info`` dict, then the object whose storages are *persistent ids* ``("storage", StorageType, key, location,
+numel, view_metadata)`` — then a pickled list of storage keys, then for each key its element count (int64,
+little endian) and its raw little-endian bytes.
+
+:func:`read_legacy_torch` reads that with a ``pickle.Unpickler`` whose ``find_class`` allows only the globals that
+describe tensor data (``collections.OrderedDict``, ``torch._utils._rebuild_tensor_v2`` / ``_rebuild_parameter``,
+the ``torch.*Storage`` types, ``_codecs.encode`` for latin-1 only: how protocol 2 stores bytes), rebuilding tensors itself from numpy buffers; any other global (``io.open``, a
+function pickled by dill, ...) is refused by name *before* anything from the file runs: :class:`UnsafeGlobal`.
+"""
+from __future__ import annotations
+
+import collections
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MAGIC_NUMBER = 0x1950A86A20F9469CFC6C
+PROTOCOL_VERSION = 1001
+_STORAGE_DTYPES = {"FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
+                   "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16,
+                   "CharStorage": np.int8, "ByteStorage": np.uint8, "BoolStorage": np.bool_,
+                   "BFloat16Storage": "bfloat16"}
+
+
+class UnsafeGlobal(pickle.UnpicklingError):
+    """The file references a global that is not tensor data; ``names`` lists what was found."""
+
+    def __init__(self, names: list[str]) -> None:
+        super().__init__(", ".join(names))
+        self.names = names
+
+
+class LegacyFormatError(ValueError):
+    """Not a legacy torch file, or a truncated / inconsistent one (the message says which part)."""
+
+
+@dataclass(frozen=True)
+class _StorageType:
+    name: str
+
+
+@dataclass
+class _Storage:
+    key: str
+    dtype: Any
+    numel: int
+    data: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A tensor whose storage bytes come after the object pickle."""
+
+    storage: _Storage
+    offset: int
+    size: tuple[int, ...]
+    stride: tuple[int, ...]
+    requires_grad: bool = False
+
+
+def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None,
+                       metadata=None):
+    return _Pending(storage, int(storage_offset), tuple(size), tuple(stride), bool(requires_grad))
+
+
+def _rebuild_parameter(data, requires_grad=False, backward_hooks=None):
+    return data
+
+
+def _latin1_bytes(text: str, encoding: str = "latin1") -> bytes:
+    """Protocol-2 pickles store ``bytes`` as ``_codecs.encode(text, "latin1")``; only that codec is honoured."""
+    if encoding not in ("latin1", "latin-1") or not isinstance(text, str):
+        raise UnsafeGlobal([f"_codecs.encode(..., {encoding!r})"])
+    return text.encode("latin1")
+
+
+_ALLOWED = {("collections", "OrderedDict"): collections.OrderedDict,
+            ("_codecs", "encode"): _latin1_bytes,
+            ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor_v2,
+            ("torch._utils", "_rebuild_parameter"): _rebuild_parameter}
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, f: Any, storages: dict[str, _Storage], extra: dict[str, Any]) -> None:
+        super().__init__(f)
+        self._storages = storages
+        self._extra = extra
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _ALLOWED:
+            return _ALLOWED[(module, name)]
+        if f"{module}.{name}" in self._extra:
+            return self._extra[f"{module}.{name}"]
+        if module == "torch" and name in _STORAGE_DTYPES:
+            return _StorageType(name)
+        raise UnsafeGlobal([f"{module}.{name}"])
+
+    def persistent_load(self, pid: Any) -> Any:
+        if not (isinstance(pid, tuple) and len(pid) >= 5 and pid[0] == "storage"
+                and isinstance(pid[1], _StorageType)):
+            raise LegacyFormatError(f"unexpected persistent id {type(pid).__name__} (only tensor storages are read)")
+        _, stype, key, _location, numel = pid[:5]
+        st = self._storages.get(str(key))
+        if st is None:
+            st = self._storages[str(key)] = _Storage(str(key), _STORAGE_DTYPES[stype.name], int(numel))
+        return st
+
+
+def _element_size(dtype: Any) -> int:
+    return 2 if dtype == "bfloat16" else np.dtype(dtype).itemsize
+
+
+def _to_tensor(p: _Pending) -> Any:
+    import torch
+
+    st = p.storage
+    if st.data is None:
+        raise LegacyFormatError(f"storage {st.key} is referenced but its bytes are missing")
+    if st.dtype == "bfloat16":
+        base = torch.from_numpy(st.data.view(np.int16).copy()).view(torch.bfloat16)
+    else:
+        base = torch.from_numpy(st.data.copy())
+    if p.size and p.offset + sum((s - 1) * d for s, d in zip(p.size, p.stride)) >= st.numel:
+        raise LegacyFormatError(f"a tensor of size {list(p.size)} reaches past storage {st.key} ({st.numel} elements)")
+    t = torch.as_strided(base, p.size, p.stride, p.offset).clone()
+    return t.requires_grad_(p.requires_grad) if t.is_floating_point() else t
+
+
+def _resolve(obj: Any) -> Any:
+    if isinstance(obj, _Pending):
+        return _to_tensor(obj)
+    if isinstance(obj, collections.OrderedDict):
+        return collections.OrderedDict((k, _resolve(v)) for k, v in obj.items())
+    if isinstance(obj, dict):
+        return {k: _resolve(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_resolve(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(_resolve(v) for v in obj)
+    return obj
+
+
+def is_legacy_torch_file(path: str | Path) -> bool:
+    """True when ``path`` starts with the legacy format's pickled magic number (not a zip archive)."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    return head[:2] == b"\x80\x02" and MAGIC_NUMBER.to_bytes(10, "little") in head
+
+
+def read_legacy_torch(path: str | Path, allowed: dict[str, Any] | None = None) -> Any:
+    """The object stored in a legacy torch file, tensors rebuilt as CPU ``torch.Tensor``; no code from the file runs.
+
+    ``allowed`` adds globals by pickled name (``"numpy.dtype"`` -> object), for data-only reconstructors a format
+    needs (numpy scalars in an optimizer state).
+
+    Raises :class:`UnsafeGlobal` (names the global) for anything but tensor data, :class:`LegacyFormatError` for a
+    file that is not in this format or is truncated."""
+    storages: dict[str, _Storage] = {}
+    extra = dict(allowed or {})
+    with open(path, "rb") as f:
+        try:
+            if _Unpickler(f, storages, extra).load() != MAGIC_NUMBER:
+                raise LegacyFormatError("no legacy torch magic number at the start")
+            version = _Unpickler(f, storages, extra).load()
+            if version != PROTOCOL_VERSION:
+                raise LegacyFormatError(f"protocol version {version!r}, expected {PROTOCOL_VERSION}")
+            _Unpickler(f, storages, extra).load()                       # sys_info: endianness, type sizes
+            obj = _Unpickler(f, storages, extra).load()
+            keys = _Unpickler(f, storages, extra).load()
+        except (EOFError, pickle.UnpicklingError, ValueError, TypeError) as e:
+            if isinstance(e, (UnsafeGlobal, LegacyFormatError)):
+                raise
+            raise LegacyFormatError(f"cannot be parsed as a legacy torch file ({type(e).__name__}: {e})") from None
+        for key in keys:
+            st = storages.get(str(key))
+            if st is None:
+                raise LegacyFormatError(f"storage key {key!r} is listed but no tensor uses it")
+            head = f.read(8)
+            if len(head) != 8:
+                raise LegacyFormatError(f"truncated before storage {key}")
+            numel = int.from_bytes(head, "little", signed=True)
+            nbytes = numel * _element_size(st.dtype)
+            raw = f.read(nbytes)
+            if numel != st.numel or len(raw) != nbytes:
+                raise LegacyFormatError(f"storage {key}: {len(raw)} of {st.numel * _element_size(st.dtype)} bytes")
+            dt = np.dtype(np.int16) if st.dtype == "bfloat16" else np.dtype(st.dtype).newbyteorder("<")
+            st.data = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=False)
+    return _resolve(obj)
