@@ -43,6 +43,7 @@ BACKBONES: dict[str, Builder] = {
     "unidepthv2": lazy("dex_edge.export.backbones.unidepthv2", "build_unidepthv2"),
     "lseg": lazy("dex_edge.export.backbones.lseg", "build_lseg"),
     "vnl": lazy("dex_edge.export.backbones.vnl", "build_vnl"),
+    "sed": lazy("dex_edge.export.backbones.sed", "build_sed"),
 }
 
 
