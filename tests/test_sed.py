@@ -50,7 +50,7 @@ from dex_edge.export.backbones import create_backbone
 from dex_edge.export.backbones.sed import (IMAGENET_TEMPLATES, MEAN, STD, SEDNet, build_sed, fill_fixture_weights,
                                            fixture_tensor, load_sed_state_dict)
 from dex_edge.export.backbones.sed_decoder import top_k_keep
-from dex_edge.export.backbones.sed_text import template_average
+from dex_edge.export.backbones.sed_text import class_features, template_average
 from dex_edge.export.errors import BackboneError
 from dex_edge.export.extender import ExtenderStack
 from tests.conftest import shared_path
@@ -145,16 +145,17 @@ def runs(filled):
         meta = json.loads(str(d["__meta__"]))
         x = _input(case)
         assert hashlib.sha256(x.tobytes()).hexdigest() == meta["input"]["sha256_float32_C_order"]
+        topk = int(d["cer_topk"].reshape(-1)[0])       # stored as (1,) though its meta says full shape ()
         t0 = time.perf_counter()
         prompts, counts = filled.prompts(meta["labels"])
         tokens = filled.tokenize(prompts)
         raw = filled.encode_prompts(tokens)
-        text = filled.encode_text(meta["labels"])
+        text = class_features(raw, counts, len(IMAGENET_TEMPLATES))    # = encode_text(labels), tower run once
         t1 = time.perf_counter()
         full, dense, guidance = _image_run(filled, x, text)
         t2 = time.perf_counter()
         with torch.no_grad():
-            fast = filled.model.decoder.forward_fast(dense, text, guidance, int(d["cer_topk"]))
+            fast = filled.model.decoder.forward_fast(dense, text, guidance, topk)
         h, w = CASES[case][2:]
         probs = torch.sigmoid(torch.from_numpy(full["logits"]))
         full.update(tokens=tokens.numpy(), text_tokens_per_label=np.array(counts), text_raw=raw.numpy(),
@@ -162,7 +163,7 @@ def runs(filled):
                     probs=probs.numpy(), sem_seg=filled.postprocess(probs, h, w)[0].numpy(),
                     cer_probs=fast.probs.numpy(), cer_sem_seg=filled.postprocess(fast.probs, h, w)[0].numpy(),
                     cer_mask_1=fast.scores[1].numpy(), cer_mask_2=fast.scores[2].numpy(),
-                    cer_topk=np.array(int(d["cer_topk"])),
+                    cer_topk=np.array(topk),
                     **{f"cer_valid_{k}": v.numpy() for k, v in enumerate(fast.valid)})
         full["pred"] = full["sem_seg"].argmax(0).astype(np.uint8)
         print(f"\n[sed {case}] text tower {len(prompts)} prompts {t1 - t0:.1f} s, image forward {t2 - t1:.1f} s, "
@@ -268,7 +269,9 @@ def test_fixture_parity_every_stage(case, runs):
     for name in sorted(stored, key=list(arrays).index):
         ref = d[name]
         o = _slice(arrays[name], ours[name])
-        if name in EXACT:
+        if name == "cer_topk":
+            assert int(o) == int(ref.reshape(-1)[0]) == 1
+        elif name in EXACT:
             np.testing.assert_array_equal(o, ref, err_msg=name)
         elif name == "pred":
             top2 = np.sort(ours["sem_seg"], axis=0)[-2:]
