@@ -230,7 +230,7 @@ def test_adapter_contract_and_registry():
         create_backbone("sed", weights="random", colour="red")
     with pytest.raises(BackboneError, match=r"no --weights given.*model_final.pth.*Google Drive.*--weights random"):
         create_backbone("sed")
-    assert create_backbone("sed", variant="tiny").default_size == (128, 128)   # no release: filled by default
+    assert create_backbone("sed", variant="tiny").default_size == (256, 256)   # no release: filled by default
 
 
 def test_top_k_keep_marks_classes_that_win_somewhere():
@@ -334,13 +334,13 @@ def test_public_api_text_ensemble_logits_sigmoid(tiny):
                                    rtol=0, atol=1e-5)
     x = _tiny_x(3, b=2)
     lg = tiny.logits(x, labels)
-    assert lg.shape == (2, 3, 32, 32) and lg.dtype == torch.float32        # stride 4 of the 128² CLIP input
+    assert lg.shape == (2, 3, 64, 64) and lg.dtype == torch.float32        # stride 4 of the 256² CLIP input
     torch.testing.assert_close(tiny.probabilities(x, labels), torch.sigmoid(lg), rtol=0, atol=0)
     torch.testing.assert_close(tiny.logits(x[1:], labels), lg[1:], rtol=1e-5, atol=1e-5)   # batch == singles
     seg = tiny.sem_seg(x, labels)
     assert seg.shape == (2, 3, 96, 160) and float(seg.min()) >= 0 and float(seg.max()) <= 1
     emb = tiny.forward(x)["embedding"]
-    assert emb.shape == (2, 64, 4, 4) and torch.allclose(emb.norm(dim=1), torch.ones(2, 4, 4), atol=1e-5)
+    assert emb.shape == (2, 64, 8, 8) and torch.allclose(emb.norm(dim=1), torch.ones(2, 8, 8), atol=1e-5)
     with pytest.raises(BackboneError, match=r"tokens: expected int64 \(P, 77\)"):
         tiny.encode_prompts(tok.float())
     with pytest.raises(BackboneError, match=r"early_rejection: expected one image"):

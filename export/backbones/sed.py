@@ -1,7 +1,7 @@
 """The ``sed`` backbone family: SED (Xie et al., CVPR 2024) open-vocabulary segmentation, our implementation.
 
 Variants: ``convnext_b_768`` (default; upstream ``configs/convnextB_768.yaml``, CLIP ConvNeXt-B, key-compatible with
-the released ``model_final.pth``) and ``tiny`` (the same structure with a small trunk and text tower and a 128²
+the released ``model_final.pth``) and ``tiny`` (the same structure with a small trunk and text tower and a 256²
 CLIP input, for tests and training demos; not a published model).
 
 What the adapter says:

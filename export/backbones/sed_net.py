@@ -58,7 +58,7 @@ class SEDConfig:
 CONFIGS: dict[str, SEDConfig] = {
     "convnext_b_768": SEDConfig("convnext_b_768", (3, 3, 27, 3), (128, 256, 512, 1024), 640, 640, 12, 10, 768),
     # same structure, small trunk and text tower (the decoder is the real one): tests and training demos only
-    "tiny": SEDConfig("tiny", (1, 1, 2, 1), (16, 32, 64, 128), 64, 64, 1, 2, 128),
+    "tiny": SEDConfig("tiny", (1, 1, 2, 1), (16, 32, 64, 128), 64, 64, 1, 2, 256),
 }
 
 
