@@ -48,7 +48,7 @@ from dex_edge.export.backbones.base import BackboneAdapter, BlockSite
 from dex_edge.export.backbones.sed_decoder import EarlyRejection
 from dex_edge.export.backbones.sed_net import CONFIGS, SEDConfig, SEDNet
 from dex_edge.export.backbones.sed_templates import IMAGENET_TEMPLATES
-from dex_edge.export.backbones.sed_text import build_prompts, class_features
+from dex_edge.export.backbones.sed_text import SEDTextModel, build_prompts, class_features
 from dex_edge.export.backbones.weights import (check_state_dict, expected_tensors, read_state_dict, resolve_weights,
                                               unwrap_state_dict)
 from dex_edge.export.backbones.weights import fill_fixture_weights as _fill
@@ -179,6 +179,10 @@ class SEDAdapter(BackboneAdapter):
             self._text_cache.clear()
         self._text_cache[key] = feats
         return feats
+
+    def text_model(self) -> SEDTextModel:
+        """The text graph as a module: tokens int64 (P, 77) -> per-prompt normalised features (P, E)."""
+        return SEDTextModel(self.model.clip).eval()
 
     # --- image side ------------------------------------------------------------------------------------------
     def forward(self, image: torch.Tensor, debug: dict | None = None) -> dict[str, torch.Tensor]:

@@ -46,9 +46,10 @@ class ChannelsLastLayerNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(dim))
         self.bias = nn.Parameter(torch.zeros(dim))
         self.eps = eps
+        self.normalized_shape = (dim,)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, (x.shape[-1],), self.weight, self.bias, self.eps)
+        return F.layer_norm(x, self.normalized_shape, self.weight, self.bias, self.eps)
 
 
 class ConvNextV1Block(nn.Module):
@@ -108,7 +109,7 @@ class ClassTransformerLayer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, n, h, w = x.shape
         p = self.pool(x.transpose(1, 2).reshape(b * n, c, h, w))           # (B·N, C, h', w')
-        hp, wp = int(p.shape[-2]), int(p.shape[-1])
+        hp, wp = p.shape[-2], p.shape[-1]
         p = p.reshape(b, n, c, hp, wp).permute(0, 3, 4, 1, 2).reshape(b * hp * wp, n, c)
         p = p + self.attention(self.norm1(p))
         p = p + self.MLP(self.norm2(p))
@@ -142,18 +143,17 @@ class UpStage(nn.Module):
         self.cnext = ConvNextV1Block(cin)
         self.attention = ClassTransformerLayer(cin)
 
-    def forward(self, x: torch.Tensor, guidance: torch.Tensor, corr_guidance: torch.Tensor, n: int,
+    def forward(self, x: torch.Tensor, guidance: torch.Tensor, corr_guidance: torch.Tensor,
                 debug: dict | None = None, name: str = "") -> torch.Tensor:
-        """x (B·n, cin, h, w), guidance (B, g, 2h, 2w), corr_guidance (B·n, g', 2h, 2w) -> (B·n, cout, 2h, 2w)."""
+        """x (B·n, cin, h, w), guidance (B, g, 2h, 2w), corr_guidance (B·n, g', 2h, 2w) -> (B·n, cout, 2h, 2w).
+        Shapes are read from the tensors (no Python ints), so a traced graph keeps the class count dynamic."""
         x = self.cnext(x)
         _keep(debug, f"{name}_cnext", x)
-        bn, c, h, w = x.shape
-        x5 = self.attention(x.reshape(bn // n, n, c, h, w).transpose(1, 2))
+        x5 = self.attention(x.reshape(guidance.shape[0], -1, x.shape[1], x.shape[2], x.shape[3]).transpose(1, 2))
         _keep(debug, f"{name}_attn", x5)
-        x = x5.transpose(1, 2).reshape(bn, c, h, w)
-        x = self.up(x)
+        x = self.up(x5.transpose(1, 2).reshape(x.shape))
         _keep(debug, f"{name}_up", x)
-        g = guidance.repeat_interleave(n, dim=0)
+        g = guidance.unsqueeze(1).expand(-1, x5.shape[2], -1, -1, -1).flatten(0, 1)     # repeated per class
         x = torch.cat([x, g, corr_guidance], dim=1)
         _keep(debug, f"{name}_conv_in", x)
         x = self.conv(x)
@@ -214,8 +214,7 @@ class SEDDecoder(nn.Module):
         b = dense.shape[0]
         corr = correlation(dense, text.unsqueeze(0).expand(b, -1, -1, -1))
         _keep(debug, "corr", corr)
-        _, t, n, h, w = corr.shape
-        corr_bn = corr.transpose(1, 2).reshape(b * n, t, h, w)
+        corr_bn = corr.transpose(1, 2).flatten(0, 1)                          # (B·N, T, h, w), class-major
         corr_embed = self.conv1(corr_bn)
         _keep(debug, "corr_embed", corr_embed)
         proj = []
@@ -232,17 +231,17 @@ class SEDDecoder(nn.Module):
     @staticmethod
     def _per_class(x: torch.Tensor, b: int) -> torch.Tensor:
         """(B·N, 1, h, w) head output -> (B, N, h, w)."""
-        return x.reshape(b, -1, int(x.shape[-2]), int(x.shape[-1]))
+        return x.reshape(b, -1, x.shape[-2], x.shape[-1])
 
     def forward(self, dense: torch.Tensor, text: torch.Tensor, guidance: list[torch.Tensor],
                 debug: dict | None = None) -> torch.Tensor:
         """The full path: -> logits (B, N, 4h', 4w') at the stride-4 grid (8x the cost map)."""
-        b, n = dense.shape[0], text.shape[0]
+        b = dense.shape[0]
         x, proj, corr_g = self.prepare(dense, text, guidance, debug)
         if debug is not None:
             _keep(debug, "mask_aux_head0", self._per_class(self.head0(x), b))
         for k, stage in enumerate(self.stages()):
-            x = stage(x, proj[k], corr_g[k], n, debug, f"dec{k + 1}")
+            x = stage(x, proj[k], corr_g[k], debug, f"dec{k + 1}")
             if debug is not None and k < 2:
                 _keep(debug, f"mask_aux_head{k + 1}", self._per_class((self.head1, self.head2)[k](x), b))
         return self._per_class(self.head(x), b)
@@ -263,7 +262,7 @@ class SEDDecoder(nn.Module):
             valid.append(keep)
             scores.append(score)
             alive = alive[keep]
-            x = stage(x[keep], proj[k], corr_g[k][alive], int(alive.numel()))
+            x = stage(x[keep], proj[k], corr_g[k][alive])
         logits = self._per_class(self.head(x), 1)
         probs = logits.new_zeros((1, n) + tuple(logits.shape[-2:]))
         probs[:, alive] = torch.sigmoid(logits)

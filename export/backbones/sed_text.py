@@ -120,3 +120,16 @@ def template_average(features: torch.Tensor) -> torch.Tensor:
     """(N, T, E) class features -> (N, E): mean over the templates, renormalised (the fixtures'
     ``text_features_avg``; not used by the 768 config, whose text guidance dimension is 0)."""
     return F.normalize(features.mean(dim=1), dim=-1)
+
+
+class SEDTextModel(nn.Module):
+    """The text graph: prompt tokens int64 (P, 77) -> per-prompt L2-normalised features (P, E), over the full
+    context (no trimming: a traced graph must not depend on the tokens' values). Shares the CLIP module; the
+    per-label synonym average (:func:`class_features`) is a reshape + mean after it."""
+
+    def __init__(self, clip: nn.Module) -> None:
+        super().__init__()
+        self.clip = clip
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return F.normalize(encode_tokens(self.clip, tokens, trim=False), dim=-1)
