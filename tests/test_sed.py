@@ -1,5 +1,7 @@
-"""SED: state-dict layout, fill checksums, per-stage parity with the upstream fixtures A and B, category early
-rejection (by construction), Extender sites, the public API, and loading (detectron2 wrapper, refusals).
+"""SED: state-dict layout, fill checksums, per-stage parity with the upstream fixtures A and B (the early-rejection
+arrays included), Extender sites, the public API, and loading (detectron2 wrapper, refusals). Early rejection by
+construction: tests/test_sed_rejection.py; the export graphs: tests/test_sed_graphs.py; dex-train:
+tests/test_train_sed.py.
 
 Tolerance (every float stage against the fixtures' float32 arrays), from float32 error analysis
 -------------------------------------------------------------------------------------------------
@@ -49,7 +51,6 @@ from dex_edge.export.attach import attach
 from dex_edge.export.backbones import create_backbone
 from dex_edge.export.backbones.sed import (IMAGENET_TEMPLATES, MEAN, STD, SEDNet, build_sed, fill_fixture_weights,
                                            fixture_tensor, load_sed_state_dict)
-from dex_edge.export.backbones.sed_decoder import top_k_keep
 from dex_edge.export.backbones.sed_text import class_features, template_average
 from dex_edge.export.errors import BackboneError
 from dex_edge.export.extender import ExtenderStack
@@ -233,13 +234,6 @@ def test_adapter_contract_and_registry():
     assert create_backbone("sed", variant="tiny").default_size == (256, 256)   # no release: filled by default
 
 
-def test_top_k_keep_marks_classes_that_win_somewhere():
-    s = torch.tensor([[[[3.0, 0.0]], [[1.0, 2.0]], [[0.0, 1.0]], [[-1.0, -2.0]]]])   # (1, 4, 1, 2)
-    assert top_k_keep(s, 1).tolist() == [True, True, False, False]
-    assert top_k_keep(s, 2).tolist() == [True, True, True, False]
-    assert top_k_keep(s, 9).tolist() == [True] * 4
-
-
 # ------------------------------------------------------------------------------------------------------------
 # fixture parity (the full ConvNeXt-B model)
 # ------------------------------------------------------------------------------------------------------------
@@ -347,43 +341,6 @@ def test_public_api_text_ensemble_logits_sigmoid(tiny):
         tiny.early_rejection(x, labels)
 
 
-@torch.no_grad()
-def test_category_early_rejection_by_construction(tiny):
-    """head0 made to score class C at exactly 0 and classes A, B at +-s(p): C is never a pixel's top-1, so it is
-    rejected at stage 0; the survivors then go through a decoder whose class attention sees only them."""
-    net = tiny.model
-    dec = net.decoder
-    saved = {k: v.clone() for k, v in dec.state_dict().items()}
-    try:
-        dec.conv1.weight.zero_()
-        dec.conv1.weight[0, :, 3, 3] = 1.0 / 80      # corr_embed channel 0 = mean over templates of corr
-        dec.conv1.bias.zero_()
-        dec.head0.weight.zero_()
-        dec.head0.weight[0, 0, 1, 1] = 1.0           # head0 = that channel, pixel by pixel
-        dec.head0.bias.zero_()
-        u = F.normalize(torch.randn(80, 64, generator=torch.Generator().manual_seed(5)), dim=-1)
-        feats = torch.stack([u, -u, torch.zeros_like(u)])          # A, B = -A, C = 0 (normalize(0) = 0)
-        x = _tiny_x(7)
-        r = tiny.early_rejection(x, feats)
-        assert r.valid[0].tolist() == [True, True, False]
-        assert r.scores[0][0, 2].abs().max() == 0 and torch.equal(r.scores[0][0, 1], -r.scores[0][0, 0])
-        assert r.valid[1].tolist() == [True, True] and r.valid[2].tolist() == [True, True]
-        assert r.kept.tolist() == [True, True, False] and float(r.probs[0, 2].abs().max()) == 0.0
-        # the survivors equal the full path run on the survivors alone (same per-class ops; the batch of the
-        # per-class convs differs: 1e-6 covers their summation order on probabilities in [0, 1])
-        alone = torch.sigmoid(tiny.logits(x, feats[:2]))
-        torch.testing.assert_close(r.probs[:, :2], alone, rtol=0, atol=1e-6)
-        # ... and differ from the full path with C present: the class attention really saw the reduced set
-        full = torch.sigmoid(tiny.logits(x, feats))
-        assert float((full[:, :2] - r.probs[:, :2]).abs().max()) > 1e-4
-        # top-2: C is every pixel's second best (0 between -|s| and |s|), so nothing is rejected
-        assert tiny.early_rejection(x, feats, topk=2).valid[0].all()
-        seg = tiny.sem_seg(x, feats, fast=True)
-        assert seg.shape == (1, 3, 96, 160) and float(seg[0, 2].abs().max()) == 0.0
-    finally:
-        dec.load_state_dict(saved)
-
-
 def _strong_stack(adapter, layers=None, seed: int = 0, scale: float = 0.5) -> ExtenderStack:
     st = ExtenderStack.for_adapter(adapter, layers=layers, d=8, seed=seed)
     with torch.no_grad():
@@ -453,6 +410,8 @@ def test_load_detectron2_checkpoint_and_refusals(tiny, tmp_path):
     save_file({k: v.contiguous() for k, v in sd.items()}, str(tmp_path / "w.safetensors"))
     for w in (tmp_path / "plain.pt", tmp_path / "w.safetensors"):
         assert torch.equal(create_backbone("sed", weights=w).model.state_dict()[probe], sd[probe])
+    got, variant, src = load_sed_state_dict(tmp_path / "w.safetensors")
+    assert variant == "tiny" and list(got) == list(sd) and src.endswith("w.safetensors")
     bad = dict(sd)
     bad.pop(probe)
     bad["sem_seg_head.predictor.transformer.head.bias"] = torch.zeros(7)
