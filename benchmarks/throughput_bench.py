@@ -1,7 +1,8 @@
 """Throughput, measured honestly: frames/s of three ways to use all cores on one bundle.
 
 * ``latency x1``: one Session, LATENCY hint, ``threads`` = all logical CPUs, one caller (the latency setting);
-* ``latency x N``: N Sessions with one thread each, one caller thread per Session (one per core);
+* ``latency x N``: N Sessions with one thread each, one caller thread per Session (one per core), with OpenVINO's
+  default CPU pinning and with ``ENABLE_CPU_PINNING: False``;
 * ``openvino THROUGHPUT``: one OpenVINO Session with ``PERFORMANCE_HINT: THROUGHPUT`` (OpenVINO picks the streams),
   called from as many threads as it has streams (its infer requests are per thread).
 
@@ -62,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     modes: dict[str, list] = {                    # mode -> the Session each caller thread uses
         f"latency x1 ({n} threads)": [probe],
         f"latency x{n} (1 thread each)": [Session(a.bundle, backend="openvino", threads=1) for _ in range(n)],
+        f"latency x{n} (1 thread each, no CPU pinning)": [
+            Session(a.bundle, backend="openvino", threads=1, backend_options={"ENABLE_CPU_PINNING": False})
+            for _ in range(n)],
         f"openvino THROUGHPUT ({streams} streams)": [tp] * streams,
     }
     for sessions in modes.values():               # warm-up (not recorded): every caller's infer request allocated

@@ -132,7 +132,8 @@ def _ov_file_blamed(reason: str, graph_path: Path, weights_path: Path | None) ->
 
 
 class OpenVinoBackend:
-    """OpenVINO CPU compiled model: PERFORMANCE_HINT LATENCY, INFERENCE_NUM_THREADS = threads (when given),
+    """OpenVINO CPU compiled model: PERFORMANCE_HINT LATENCY, INFERENCE_NUM_THREADS = threads (when given; fewer
+    threads than logical CPUs also turns CPU pinning off, so Sessions side by side use different cores),
     INFERENCE_PRECISION_HINT = ``inference_precision`` (f32 for fp32 graphs, so a CPU with AMX/bf16 does not
     silently compute in bf16). One infer request per calling thread; ``options`` override the config (e.g.
     ``{"PERFORMANCE_HINT": "THROUGHPUT", "NUM_STREAMS": 2}``)."""
@@ -154,6 +155,11 @@ class OpenVinoBackend:
         config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": prec}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
+            if int(threads) < logical_cpus():
+                # OpenVINO pins a compiled model's threads to cores; several Sessions of fewer threads than cores
+                # (one per core, the throughput setting) were all pinned to the same cores: 0.51x the frames/s
+                # of one 2-thread Session, 1.03x without pinning (benchmarks/throughput_bench.py, Zen 4)
+                config["ENABLE_CPU_PINNING"] = False
         config.update(options or {})
         try:
             model = core.read_model(os.fspath(graph_path), os.fspath(weights_path) if weights_path else None)
