@@ -57,6 +57,7 @@ class ExportOptions:
     seed: int = 0
     threads: int | None = None
     keep_passing: bool = False
+    labels: str | tuple[str, ...] | None = None  # segmentation backbones: default labels (None: the adapter's)
 
 
 @dataclass
@@ -198,13 +199,14 @@ def _gate(precision: str, v: "_Variant", fmt: str, path: Path, inputs: list[np.n
           opts: ExportOptions) -> ParityResult:
     """Gate one graph of variant ``v``; for ``--batch dynamic`` also as one batch of the first two gate inputs."""
     refs = v.refs
-    res = evaluate(precision, v.primary, refs, _run_graph(fmt, path, inputs, ip, opts.threads), primary_kind=v.kind)
+    res = evaluate(precision, v.primary, refs, _run_graph(fmt, path, inputs, ip, opts.threads), primary_kind=v.kind,
+                   **v.gate_kwargs())
     if opts.batch != "dynamic":
         return res
     batched = np.concatenate(inputs[:2], axis=0)
     ref_b = {k: np.concatenate([refs[0][k], refs[1][k]], axis=0) for k in refs[0]}
     rb = evaluate(precision, v.primary, [ref_b], _run_graph(fmt, path, [batched], ip, opts.threads), gate=res.gate,
-                  primary_kind=v.kind)
+                  primary_kind=v.kind, **v.gate_kwargs())
     if not rb.passed:
         res.failures += [f"batch of 2: {f}" for f in rb.failures]
         res.passed = False
@@ -247,6 +249,12 @@ class _Variant:
     fp32_note: str = ""
     fp32_seconds: float = 0.0
     folded: bool = False
+    text: Any = None  # segmentation: export.segmentation.TextSide (default labels' features for the argmax gate)
+
+    def gate_kwargs(self) -> dict:
+        if self.text is None:
+            return {}
+        return {"label_features": self.text.features, "logit_scale": self.text.logit_scale}
 
 
 def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inputs, work: Path,
@@ -261,7 +269,7 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
                                exporter=opts.exporter, dynamic_batch=opts.batch == "dynamic")
         chosen = work / gf.main
         res = evaluate("fp32", v.primary, v.refs, _run_graph("onnx", chosen, inputs, None, opts.threads),
-                       primary_kind=v.kind)
+                       primary_kind=v.kind, **v.gate_kwargs())
         v.fp32_seconds = time.perf_counter() - t0
     note = "onnxsim skipped (--no-simplify)"
     if opts.simplify:
@@ -271,7 +279,7 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
             note = f"onnxsim not applied: {why}"
             if ok:
                 res_sim = evaluate("fp32", v.primary, v.refs, _run_graph("onnx", simp, inputs, None, opts.threads),
-                                   primary_kind=v.kind)
+                                   primary_kind=v.kind, **v.gate_kwargs())
                 if not res_sim.passed:
                     note = "onnxsim output failed the parity gate; unsimplified graph kept"
                 elif simp.stat().st_size > chosen.stat().st_size:
@@ -336,6 +344,7 @@ def _contents(opts: ExportOptions, adapter, stack, ck_meta: dict, probe, camera,
                 "camera": opts.camera, "machine": cpu_info().machine,
                 "cpu": cpu_info().isa(),
                 "keep_passing": opts.keep_passing,
+                "labels": opts.labels if isinstance(opts.labels, (str, type(None))) else list(opts.labels),
                 "failed_graphs": [dict(g.to_dict(), parity=None, failures=g.parity.failures if g.parity else [])
                                   for g in failed]}
     return BundleContents(
@@ -381,6 +390,14 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
     from dex_edge.export.memory import check_export_memory
 
     check_export_memory(adapter, h, w)  # refuse a size that cannot fit, before the reference and the export
+    text = None
+    if adapter.output_kind == "embedding":  # segmentation: labels checked and encoded before any long work
+        from dex_edge.export.segmentation import prepare_text_side
+
+        text = prepare_text_side(adapter, opts.labels)
+    elif opts.labels is not None:
+        raise ExportError(f"--labels: {adapter.family}/{adapter.variant} predicts {adapter.output_kind}, not an "
+                          "embedding; labels apply to segmentation backbones (lseg)")
     names = (["dex"] if stack is not None else []) + (["base"] if opts.with_base or stack is None else [])
 
     clean_stale(Path(__import__("tempfile").gettempdir()), "dex-export-work-")
@@ -404,7 +421,8 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                         for r in run_reference(adapter, stack, name, tensors)]
             spec = graph_spec(adapter, name, False)
             meanings[name] = outputs_meaning(adapter, stack, name, h, w, spec.output_names)
-            v = _Variant(name, refs, spec.primary, "range" if name == "dex" else adapter.output_kind)
+            kind = "range" if name == "dex" and adapter.output_kind != "embedding" else adapter.output_kind
+            v = _Variant(name, refs, spec.primary, kind, text=text)
             _export_fp32(opts, adapter, stack, v, tensors, inputs, work, prog)
             folded = v.folded
             ctx = BuildContext(work, name, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration)
@@ -412,6 +430,11 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
                 row, entry = _build_and_gate(recipe, v, ctx, inputs, opts, prog)
                 report.graphs.append(row)
                 entries.append(entry)
+        if text is not None:
+            from dex_edge.export.segmentation import export_text_side
+
+            with prog.stage("text graph (CLIP text tower)"):
+                export_text_side(text, adapter, opts.formats, work, opts.opset, opts.threads, prog.log)
         failed = [g for g in report.graphs if g.status != "ok"]
         report.stages = prog.stages
         if failed and (not opts.keep_passing or len(failed) == len(report.graphs)):
@@ -425,6 +448,9 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
         kept = [e for e, g in zip(entries, report.graphs) if g.status == "ok"]
         with prog.stage("write bundle"):
             contents = _contents(opts, adapter, stack, ck_meta, probe, camera, (h, w), folded, meanings, failed)
+            if text is not None:
+                contents.segmentation, contents.extra_files = text.section(adapter), text.files
+                report.graphs += text.rows
             report.manifest = write_bundle(out, work, kept, contents, opts.force)
         report.ok = True
         report.stages = prog.stages

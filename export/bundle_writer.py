@@ -143,6 +143,13 @@ def outputs_meaning(adapter: Any, stack: Any, variant: str, h: int, w: int, name
             if not stack.uniform_num_extenders:
                 res[n]["num_extenders_per_layer"] = [stack.num_extenders_per_layer[i] for i in stack.layers]
                 res[n]["meaning"] += "; layer l's columns past its own M are 0 (zero-padded)"
+        elif n == adapter.output_name and adapter.output_kind == "embedding":
+            stride = int(getattr(adapter, "embedding_stride", 2))
+            res[n] = {"shape": ["B", int(adapter.embedding_dim), h // stride, w // stride], "unit": None,
+                      "kind": "embedding", "stride": stride,
+                      "meaning": _KIND_MEANING["embedding"] + f" at 1/{stride} of the input size (CLIP joint "
+                                 "space; logits = logit_scale * dot with the label features, then bilinear x"
+                                 f"{stride}, see 'segmentation')"}
         elif n == adapter.output_name:
             res[n] = {"shape": ["B", 1, h, w], "unit": adapter.output_unit, "kind": adapter.output_kind,
                       "meaning": _KIND_MEANING.get(adapter.output_kind, adapter.output_kind)}
@@ -165,6 +172,8 @@ class BundleContents:
     extender_meta: Any = None   # its ExtenderMeta
     probe: Any = None           # calib.probe.Probe or None
     probe_source: str = ""
+    segmentation: dict | None = None  # the manifest's segmentation section (text graphs, tokenizer, labels)
+    extra_files: tuple[str, ...] = ()  # files in the work directory the segmentation section names
 
 
 def _write_parts(tmp: Path, c: BundleContents) -> dict[str, Any]:
@@ -201,12 +210,13 @@ def write_bundle(out: Path, work: Path, graphs: list[dict], contents: BundleCont
     clean_stale(parent, f".{out.name}.old-")
     tmp = owned_tempdir(f".{out.name}.tmp-", parent)
     try:
-        for fname in sorted({f for g in graphs for f in g["files"]}):
+        for fname in sorted({f for g in graphs for f in g["files"]} | set(contents.extra_files)):
             shutil.copy2(work / fname, tmp / fname)
         parts = _write_parts(tmp, contents)
         ext = dict(contents.extenders, file=parts["extenders_file"]) if contents.extenders else None
         names = [f for g in graphs for f in g["files"]] + [parts["lut"], parts["extenders_file"],
                                                           (parts["probe"] or {}).get("file")]
+        names += list(contents.extra_files)
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "producer": {"package": "dex-edge", "version": PACKAGE_VERSION,
@@ -221,6 +231,8 @@ def write_bundle(out: Path, work: Path, graphs: list[dict], contents: BundleCont
             "toolchain": toolchain_versions(),
             "export": contents.export_settings,
         }
+        if contents.segmentation is not None:
+            manifest["segmentation"] = contents.segmentation
         write_manifest_atomic(tmp, manifest)
         written = Bundle.open(tmp)
         written.verify_all()                       # the bundle as the runtime will read it

@@ -12,6 +12,8 @@ examples:
   dex-export --out bundles/demo                         # built-in tiny demo model + its demo Extenders
   dex-export --backbone unidepthv2 --variant vits14 --weights ./unidepth-v2-vits14 \\
              --ckpt ext.pt --size 420x560 --camera cam.yaml --with-base --out bundles/udv2
+  dex-export --backbone lseg --weights demo_e200.ckpt --ckpt ext.pt --labels "road,car,person,other" \\
+             --out bundles/lseg                       # image graph + CLIP text graph + tokenizer
   dex-export --backbone depthanything --variant v2-small --weights depth-anything/Depth-Anything-V2-Small-hf \\
              --ckpt ext.safetensors --precision fp32,fp16,int8 --out bundles/da2s
 
@@ -83,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-passing", action="store_true",
                    help="when some graphs fail their gate, write the ones that passed (the failed ones are listed "
                         "in the manifest and the report) instead of writing nothing")
+    p.add_argument("--labels", help="segmentation backbones (lseg): the bundle's default labels, comma-separated "
+                                    "(e.g. road,car,person,other; default: the paper's WoodScape list)")
     p.add_argument("--out", required=True, help="bundle directory to write (refused if it exists, see --force)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
@@ -99,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
                          precisions=args.precision, opset=args.opset, exporter=args.exporter,
                          calib_images=args.calib_images, simplify=not args.no_simplify, with_base=args.with_base,
                          batch=args.batch, force=args.force, quiet=args.quiet or args.json,
-                         gate_inputs=args.gate_inputs, threads=args.threads, keep_passing=args.keep_passing)
+                         gate_inputs=args.gate_inputs, threads=args.threads, keep_passing=args.keep_passing,
+                         labels=args.labels)
 
     def work() -> int:
         rep = export_bundle(opts)

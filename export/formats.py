@@ -52,8 +52,10 @@ def onnx_files(path: Path) -> list[str]:
 
 def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, name: str,
                 output_names: tuple[str, ...], opset: int = 17, exporter: str = "torchscript",
-                dynamic_batch: bool = False) -> GraphFiles:
-    """Trace ``module(image)`` to ``out_dir/name``. TorchScript exporter by default (faster graphs here).
+                dynamic_batch: bool = False, input_name: str = INPUT_NAME,
+                batch_axis_name: str = "batch") -> GraphFiles:
+    """Trace ``module(input)`` to ``out_dir/name``. TorchScript exporter by default (faster graphs here).
+    ``dynamic_batch``: axis 0 of the input and every output is dynamic (named ``batch_axis_name``).
 
     Models past 2 GB are written with external data (one ``<name>.data`` file beside the graph).
     """
@@ -62,20 +64,21 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, n
     path = out_dir / name
     dyn = None
     if dynamic_batch:
-        dyn = {INPUT_NAME: {0: "batch"}, **{o: {0: "batch"} for o in output_names}}
+        dyn = {input_name: {0: batch_axis_name}, **{o: {0: batch_axis_name} for o in output_names}}
     nbytes = sum(p.numel() * p.element_size() for p in module.parameters())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             if exporter == "torchscript":
-                torch.onnx.export(module, (example,), str(path), input_names=[INPUT_NAME],
+                torch.onnx.export(module, (example,), str(path), input_names=[input_name],
                                   output_names=list(output_names), opset_version=opset,
                                   dynamic_axes=dyn, dynamo=False, do_constant_folding=True)
             elif exporter == "dynamo":
                 kwargs = {}
                 if dynamic_batch:
-                    kwargs["dynamic_shapes"] = ({0: torch.export.Dim("batch", min=1, max=64)},)
-                prog = torch.onnx.export(module, (example,), input_names=[INPUT_NAME],
+                    top = 64 if batch_axis_name == "batch" else 1024  # images per batch / labels per list
+                    kwargs["dynamic_shapes"] = ({0: torch.export.Dim(batch_axis_name, min=1, max=top)},)
+                prog = torch.onnx.export(module, (example,), input_names=[input_name],
                                          output_names=list(output_names), opset_version=opset,
                                          dynamo=True, external_data=nbytes > TWO_GB * 0.9, **kwargs)
                 prog.save(str(path), external_data=nbytes > TWO_GB * 0.9)

@@ -75,9 +75,9 @@ def extra_output_names(adapter: BackboneAdapter) -> list[str]:
 
 def graph_spec(adapter: BackboneAdapter, variant: str, folded: bool) -> GraphSpec:
     extras = tuple(n for n in extra_output_names(adapter) if n not in ("range", "affinity"))
-    if variant == "dex":
-        names = ("range", "affinity") + extras
-        primary = "range"
+    if variant == "dex":  # DEX graphs predict range; a segmentation backbone keeps its embedding
+        primary = adapter.output_name if adapter.output_kind == "embedding" else "range"
+        names = (primary, "affinity") + extras
     else:
         names = (adapter.output_name,) + extras
         primary = adapter.output_name

@@ -27,6 +27,18 @@ GATES: dict[str, dict[str, float]] = {
 
 RELATIVE_KINDS = ("disparity", "relative_depth")
 
+# Segmentation graphs (primary kind "embedding"): δ1 means nothing for an embedding, so it is replaced by the
+# smallest per-pixel cosine between the graph's and torch's embedding ("pixel_cosine", fp32 only: the issue's
+# 0.99999) and "argmax": the share of pixels where the argmax of the logits for the default labels (the runtime's
+# numpy head applied to both embeddings) agrees -- 0.999 for fp32 as the issue asks; reduced precisions get
+# looser agreement gates (a flipped label at a class boundary is expected there).
+EMBEDDING_GATES: dict[str, dict[str, float]] = {
+    "fp32": {"pixel_cosine": 0.99999, "argmax": 0.999},
+    "fp16": {"argmax": 0.99},
+    "bf16": {"argmax": 0.98},
+    "int8": {"argmax": 0.95},
+}
+
 
 @dataclass
 class OutputParity:
@@ -42,6 +54,8 @@ class OutputParity:
     positive_share: float | None = None
     zero_agreement: float | None = None
     aligned: bool = False
+    pixel_cosine: float | None = None  # embeddings: the smallest per-pixel cosine
+    argmax_agreement: float | None = None  # embeddings: share of pixels with the same label argmax
 
 
 @dataclass
@@ -178,12 +192,32 @@ def compare_arrays(name: str, ref: np.ndarray, got: np.ndarray, relative: bool =
     return OutputParity(name, float(diff.max()), float(diff.max() / scale), cos, d1, pos, zero, relative)
 
 
+def embedding_agreement(ref: np.ndarray, got: np.ndarray, label_features: np.ndarray,
+                        logit_scale: float) -> tuple[float, float]:
+    """(smallest per-pixel cosine, argmax agreement of the default labels' logits) for (1, E, h, w) embeddings;
+    the logits are the runtime's own numpy head (:func:`dex_edge.runtime.segmentation.label_logits`)."""
+    from dex_edge.runtime.segmentation import label_logits
+
+    r = np.asarray(ref, dtype=np.float64)[0]
+    g = np.asarray(got, dtype=np.float64)[0]
+    den = np.linalg.norm(r, axis=0) * np.linalg.norm(g, axis=0)
+    cos = np.where(den > 0, (r * g).sum(axis=0) / np.maximum(den, 1e-300), 1.0)
+    lr = label_logits(np.asarray(ref, np.float32)[0], label_features, logit_scale).argmax(axis=0)
+    lg = label_logits(np.asarray(got, np.float32)[0], label_features, logit_scale).argmax(axis=0)
+    return float(cos.min()), float((lr == lg).mean())
+
+
+def _min_opt(*xs: float | None) -> float | None:
+    v = [x for x in xs if x is not None]
+    return min(v) if v else None
+
+
 def _worst(a: OutputParity, b: OutputParity) -> OutputParity:
-    d = [x for x in (a.delta1, b.delta1) if x is not None]
     pos = [x for x in (a.positive_share, b.positive_share) if x is not None]
-    zero = [x for x in (a.zero_agreement, b.zero_agreement) if x is not None]
     return OutputParity(a.name, max(a.max_abs, b.max_abs), max(a.max_rel, b.max_rel), min(a.cosine, b.cosine),
-                        min(d) if d else None, min(pos) if pos else None, min(zero) if zero else None, a.aligned)
+                        _min_opt(a.delta1, b.delta1), min(pos) if pos else None,
+                        _min_opt(a.zero_agreement, b.zero_agreement), a.aligned,
+                        _min_opt(a.pixel_cosine, b.pixel_cosine), _min_opt(a.argmax_agreement, b.argmax_agreement))
 
 
 def _delta1_failures(primary: str, pm: OutputParity | None, need: float) -> list[str]:
@@ -205,16 +239,27 @@ def _delta1_failures(primary: str, pm: OutputParity | None, need: float) -> list
     return out
 
 
+def _gate_for(precision: str, primary_kind: str) -> dict[str, float]:
+    gate = dict(GATES[precision])
+    if primary_kind == "embedding":
+        gate.pop("delta1", None)
+        gate.update(EMBEDDING_GATES[precision])
+    return gate
+
+
 def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
              outs: list[dict[str, np.ndarray]], gate: dict[str, float] | None = None,
-             primary_kind: str = "range") -> ParityResult:
+             primary_kind: str = "range", label_features: np.ndarray | None = None,
+             logit_scale: float = 1.0) -> ParityResult:
     """Compare graph outputs with the reference over all inputs and apply the precision's gate.
 
     Every output must meet ``max_rel``/``cosine`` where the gate sets them; ``delta1`` applies to the primary
-    output (of kind ``primary_kind``: relative kinds are scale-and-shift aligned first). A failure says what was
-    measured, so a user can tell a broken graph from a gate that does not fit the output.
+    output (of kind ``primary_kind``: relative kinds are scale-and-shift aligned first); an "embedding" primary
+    is gated on ``pixel_cosine`` and ``argmax`` (see :data:`EMBEDDING_GATES`) with ``label_features`` (C, E), the
+    default labels' text features. A failure says what was measured, so a user can tell a broken graph from a
+    gate that does not fit the output.
     """
-    gate = dict(GATES[precision] if gate is None else gate)
+    gate = dict(_gate_for(precision, primary_kind) if gate is None else gate)
     per: dict[str, OutputParity] = {}
     for ref, out in zip(refs, outs):
         for name, rv in ref.items():
@@ -222,6 +267,9 @@ def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
                 per[name] = OutputParity(name, float("inf"), float("inf"), 0.0, 0.0)
                 continue
             p = compare_arrays(name, rv, out[name], relative=name == primary and primary_kind in RELATIVE_KINDS)
+            if name == primary and primary_kind == "embedding" and label_features is not None and \
+                    np.shape(rv) == np.shape(out[name]):
+                p.pixel_cosine, p.argmax_agreement = embedding_agreement(rv, out[name], label_features, logit_scale)
             per[name] = _worst(per[name], p) if name in per else p
     failures = []
     for name, p in per.items():
@@ -232,5 +280,11 @@ def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
     pm = per.get(primary)
     if "delta1" in gate:
         failures += _delta1_failures(primary, pm, gate["delta1"])
+    for key, what in (("pixel_cosine", "smallest per-pixel cosine"), ("argmax", "label argmax agreement")):
+        if key in gate:
+            got = None if pm is None else (pm.pixel_cosine if key == "pixel_cosine" else pm.argmax_agreement)
+            if got is None or not got >= gate[key]:
+                failures.append(f"{primary}: {what} {'not measured' if got is None else f'{got:.7f}'} < "
+                                f"{gate[key]}")
     return ParityResult(precision=precision, num_inputs=len(refs), outputs=per, primary=primary,
                         passed=not failures, failures=failures, gate=gate)

@@ -203,6 +203,17 @@ class Bundle:
                               f"format) at precision {precision}; the bundle has (variant/format/precision): {have}")
         return g
 
+    def text_graph(self, backend: str) -> GraphEntry:
+        """A segmentation bundle's text graph for ``backend`` (fp32: text is encoded once per label list)."""
+        fmt = BACKEND_FORMAT.get(backend)
+        graphs = self.manifest.text_graphs
+        g = next((t for t in graphs if t.format == fmt), None)
+        if g is None:
+            have = ", ".join(f"{t.format}/{t.precision}" for t in graphs) or "none"
+            raise BundleError(f"{self.dir}: no text graph for backend {backend} ({fmt} format); the bundle's "
+                              f"segmentation.text_graphs have (format/precision): {have}")
+        return g
+
     def pick_backend(self, backend: str, variant: str, precision: str) -> tuple[str, GraphEntry]:
         """Resolve ``backend`` ("auto" → OpenVINO when installed and the bundle has the graph, else ONNX Runtime)
         → (backend name, graph). Raises BackendUnavailableError / BundleError with what is available."""
@@ -271,15 +282,17 @@ class Bundle:
         by_variant = m.raw.get("outputs_by_variant") or {}
         described: dict[str, dict] = dict(by_variant.get(variant) or (m.outputs if variant == "dex" else {}))
         bb = m.backbone
-        primary = "range" if variant == "dex" else str(bb.get("output_name", "depth"))
-        primary_kind = "range" if variant == "dex" else str(bb.get("output_kind", "metric_depth"))
+        embedding = bb.get("output_kind") == "embedding"  # segmentation: DEX graphs keep the embedding output
+        primary = "range" if variant == "dex" and not embedding else str(bb.get("output_name", "depth"))
+        primary_kind = "range" if variant == "dex" and not embedding else str(bb.get("output_kind", "metric_depth"))
         described.setdefault(primary, {"unit": bb.get("output_unit", "m"), "shape": ["B", 1, "H", "W"]})
         hw = self.input.size
         specs = []
         for name, meta in described.items():
             meta = meta if isinstance(meta, dict) else {}
             shape = _shape_list(meta.get("shape"))
-            spatial = _is_spatial(shape, hw) or name == primary
+            # an embedding (B, E, H/2, W/2) is not a map at the export size: the segmentation head consumes it
+            spatial = (_is_spatial(shape, hw) or name == primary) and not (name == primary and embedding)
             ch = shape[1] if spatial and len(shape) == 4 and isinstance(shape[1], int) else None
             if name == primary:
                 role, kind = "primary", primary_kind

@@ -130,14 +130,17 @@ class Manifest:
 
     @property
     def graphs(self) -> list[GraphEntry]:
-        out = []
-        for g in self.raw["graphs"]:
-            kw = {k: g.get(k) for k in GraphEntry.__dataclass_fields__ if k in g}
-            names = list(g.get("files") or [])
-            names += [n for n in (g["file"], g.get("weights")) if n and n not in names]
-            kw["files"] = tuple(names)
-            out.append(GraphEntry(**kw))
-        return out
+        return _graph_entries(self.raw["graphs"])
+
+    @property
+    def segmentation(self) -> dict | None:
+        """The segmentation section (text graphs, tokenizer files, default labels, logit scale), or None."""
+        return self.raw.get("segmentation")
+
+    @property
+    def text_graphs(self) -> list[GraphEntry]:
+        """The text graphs of a segmentation bundle (variant "text"; empty for other bundles)."""
+        return _graph_entries((self.segmentation or {}).get("text_graphs") or [])
 
     def find_graph(self, variant: str, fmt: str, precision: str) -> GraphEntry | None:
         for g in self.graphs:
@@ -151,6 +154,17 @@ class Manifest:
 
     def to_json(self) -> str:
         return json.dumps(self.raw, indent=2, sort_keys=False)
+
+
+def _graph_entries(raw_graphs: list[dict]) -> list[GraphEntry]:
+    out = []
+    for g in raw_graphs:
+        kw = {k: g.get(k) for k in GraphEntry.__dataclass_fields__ if k in g}
+        names = list(g.get("files") or [])
+        names += [n for n in (g["file"], g.get("weights")) if n and n not in names]
+        kw["files"] = tuple(names)
+        out.append(GraphEntry(**kw))
+    return out
 
 
 _REQUIRED_TOP = ("schema_version", "producer", "backbone", "input", "outputs", "graphs", "files")
@@ -199,24 +213,9 @@ def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
             raise _fail(where, f"files[{name!r}]", "must be a relative path inside the bundle")
     if not isinstance(raw["graphs"], list) or not raw["graphs"]:
         raise _fail(where, "graphs", "must be a non-empty list")
-    for i, g in enumerate(raw["graphs"]):
-        if not isinstance(g, dict):
-            raise _fail(where, f"graphs[{i}]", f"must be an object, got {type(g).__name__}")
-        for k in ("id", "variant", "format", "precision", "file"):
-            if k not in g:
-                raise _fail(where, f"graphs[{i}].{k}", "is missing")
-        if g["format"] not in FORMATS:
-            raise _fail(where, f"graphs[{i}].format", f"must be one of {FORMATS}, got {g['format']!r}")
-        if g["precision"] not in PRECISIONS:
-            raise _fail(where, f"graphs[{i}].precision", f"must be one of {PRECISIONS}, got {g['precision']!r}")
-        if g["variant"] not in VARIANTS:
-            raise _fail(where, f"graphs[{i}].variant", f"must be one of {VARIANTS}, got {g['variant']!r}")
-        for k in ("file", "weights"):
-            if g.get(k) is not None and g[k] not in raw["files"]:
-                raise _fail(where, f"graphs[{i}].{k}", f"names {g[k]!r}, which 'files' does not list")
-        for f in g.get("files") or []:
-            if f not in raw["files"]:
-                raise _fail(where, f"graphs[{i}].files", f"names {f!r}, which 'files' does not list")
+    _validate_graph_list(raw["graphs"], raw["files"], where, "graphs", VARIANTS)
+    if raw.get("segmentation") is not None:
+        validate_segmentation(raw["segmentation"], raw["files"], where)
     for k in ("lut",):
         if raw.get(k) is not None and raw[k] not in raw["files"]:
             raise _fail(where, k, f"names {raw[k]!r}, which 'files' does not list")
@@ -225,6 +224,62 @@ def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
         if pf is None or pf not in raw["files"]:
             raise _fail(where, "probe.file", "must name a file listed in 'files'")
     return Manifest(raw=raw)
+
+
+def _validate_graph_list(graphs: list, files: dict, where: str, field_: str, variants: tuple[str, ...]) -> None:
+    for i, g in enumerate(graphs):
+        if not isinstance(g, dict):
+            raise _fail(where, f"{field_}[{i}]", f"must be an object, got {type(g).__name__}")
+        for k in ("id", "variant", "format", "precision", "file"):
+            if k not in g:
+                raise _fail(where, f"{field_}[{i}].{k}", "is missing")
+        if g["format"] not in FORMATS:
+            raise _fail(where, f"{field_}[{i}].format", f"must be one of {FORMATS}, got {g['format']!r}")
+        if g["precision"] not in PRECISIONS:
+            raise _fail(where, f"{field_}[{i}].precision", f"must be one of {PRECISIONS}, got {g['precision']!r}")
+        if g["variant"] not in variants:
+            raise _fail(where, f"{field_}[{i}].variant", f"must be one of {variants}, got {g['variant']!r}")
+        for k in ("file", "weights"):
+            if g.get(k) is not None and g[k] not in files:
+                raise _fail(where, f"{field_}[{i}].{k}", f"names {g[k]!r}, which 'files' does not list")
+        for f in g.get("files") or []:
+            if f not in files:
+                raise _fail(where, f"{field_}[{i}].files", f"names {f!r}, which 'files' does not list")
+
+
+def validate_segmentation(seg: Any, files: dict, where: str) -> None:
+    """The ``segmentation`` section of a segmentation (LSeg) bundle::
+
+        {"embedding_output": "embedding", "embedding_stride": 2, "logit_scale": 14.285714,
+         "upsample": {"factor": 2, "mode": "bilinear", "align_corners": true},
+         "default_labels": ["road", ...],
+         "tokenizer": {"kind": "clip-bpe", "vocabulary": "bpe_simple_vocab_16e6.txt.gz",
+                       "license": "LICENSE-openai-clip.txt", "context_length": 77, "long_labels": "refused"},
+         "text_graphs": [graph entries of variant "text": input "tokens" (C, 77) int64,
+                         output "text_features" (C, E) float32 L2-normalised, each with its parity]}
+    """
+    if not isinstance(seg, dict):
+        raise _fail(where, "segmentation", "must be an object")
+    for k in ("embedding_output", "logit_scale", "default_labels", "tokenizer", "text_graphs"):
+        if k not in seg:
+            raise _fail(where, f"segmentation.{k}", "is missing")
+    labels = seg["default_labels"]
+    if not isinstance(labels, list) or not labels or not all(isinstance(x, str) and x.strip() for x in labels):
+        raise _fail(where, "segmentation.default_labels", "must be a non-empty list of non-empty strings")
+    scale = seg["logit_scale"]
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+        raise _fail(where, "segmentation.logit_scale", f"must be a positive number, got {scale!r}")
+    tok = seg["tokenizer"]
+    if not isinstance(tok, dict):
+        raise _fail(where, "segmentation.tokenizer", "must be an object")
+    for k in ("vocabulary", "license"):
+        if tok.get(k) not in files:
+            raise _fail(where, f"segmentation.tokenizer.{k}", f"must name a file listed in 'files', got {tok.get(k)!r}")
+    if not isinstance(tok.get("context_length"), int) or tok["context_length"] < 2:
+        raise _fail(where, "segmentation.tokenizer.context_length", "must be an integer >= 2")
+    if not isinstance(seg["text_graphs"], list) or not seg["text_graphs"]:
+        raise _fail(where, "segmentation.text_graphs", "must be a non-empty list")
+    _validate_graph_list(seg["text_graphs"], files, where, "segmentation.text_graphs", ("text",))
 
 
 def read_manifest(bundle_dir: str | os.PathLike) -> Manifest:

@@ -14,8 +14,10 @@ import numpy as np
 from dex_edge.calib.lut import depth_from_range, range_from_depth
 from dex_edge.runtime.bundle import OutputPlan, OutputSpec
 from dex_edge.runtime.camera import LutCache
+from dex_edge.runtime.errors import TokenizerError
 from dex_edge.runtime.prediction import LazyOutputs, Prediction
 from dex_edge.runtime.preprocess import ResizePlan, interpolation_for
+from dex_edge.runtime.segmentation import LabelFeatures, SegmentationHead, labels_to_image
 
 _MAX_RESIZE_CHANNELS = 512  # OpenCV's resize limit
 
@@ -50,6 +52,18 @@ def intrinsics_to_image(k: np.ndarray, plan: ResizePlan) -> np.ndarray:
     return (a @ np.asarray(k, dtype=np.float64)).astype(np.float32)
 
 
+def resize_channels(m: np.ndarray, plan: ResizePlan) -> np.ndarray:
+    """(C, h, w) at the export size → (C, H, W) float32 on the image, any C (OpenCV's 512-channel limit is
+    worked around in chunks); the export-size array itself when the plan is the identity."""
+    if plan.identity:
+        return m
+    out = np.empty((m.shape[0], plan.src_h, plan.src_w), np.float32)
+    for i in range(0, m.shape[0], _MAX_RESIZE_CHANNELS):
+        part = resize_map(m[i:i + _MAX_RESIZE_CHANNELS], plan)
+        out[i:i + _MAX_RESIZE_CHANNELS] = part.transpose(2, 0, 1) if part.ndim == 3 else part[None]
+    return out
+
+
 def _convert(spec: OutputSpec, raw: np.ndarray, plan: ResizePlan, b: int) -> np.ndarray:
     """One output of batch item ``b`` onto the image, as its spec says (no shape guessing)."""
     a = np.asarray(raw)
@@ -65,12 +79,15 @@ class Postprocessor:
 
     ``plan``: the variant's :class:`~dex_edge.runtime.bundle.OutputPlan`; ``luts``: the Session's camera state.
     The primary output's kind decides what is computed: "range" → range, depth (R·cos θ) and lazy points;
-    "metric_depth" → depth, range (z / cos θ) and lazy points; other kinds → none of them, with a note.
+    "metric_depth" → depth, range (z / cos θ) and lazy points; "embedding" (segmentation) → ``segmentation``
+    (a :class:`~dex_edge.runtime.segmentation.SegmentationHead`) makes labels and lazy logits; other kinds → none
+    of them, with a note.
     """
 
-    def __init__(self, plan: OutputPlan, luts: LutCache) -> None:
+    def __init__(self, plan: OutputPlan, luts: LutCache, segmentation: SegmentationHead | None = None) -> None:
         self.plan = plan
         self.luts = luts
+        self.segmentation = segmentation
         self.primary = plan.primary
         self.affinity = plan.affinity
         self._specs = {o.name: o for o in plan.outputs}
@@ -88,8 +105,20 @@ class Postprocessor:
                                 f"the {variant} graph's output '{name}' is {kind} (not metric): range_m, depth_m and "
                                 f"points_m are None; see outputs['{name}']")
 
+    def prepare(self, labels: object = None) -> LabelFeatures | None:
+        """What a frame needs before its graph runs: the text features of ``labels`` (segmentation; None: the
+        bundle's default labels), so bad labels fail before inference. Refuses labels for other outputs."""
+        if self.segmentation is None:
+            if labels is not None:
+                raise TokenizerError(f"labels: the {self.plan.variant} graph's output '{self.primary.name}' is "
+                                     f"{self.primary.kind}; labels need a segmentation bundle (e.g. backbone lseg)")
+            return None
+        return self.segmentation.prepare(labels)
+
     def __call__(self, outs: dict[str, np.ndarray], plan: ResizePlan, b: int = 0,
-                 notes: list[str] | None = None) -> Prediction:
+                 notes: list[str] | None = None, text: LabelFeatures | None = None) -> Prediction:
+        if self.segmentation is not None:
+            return self._segment(outs, plan, b, list(notes or []), text or self.prepare(None))
         notes = list(notes or [])
         primary = resize_map(np.asarray(outs[self.primary.name])[b], plan)
         ready = {self.primary.name: primary}
@@ -125,4 +154,30 @@ class Postprocessor:
                           _lazy_points=lazy)
 
 
-__all__ = ["Postprocessor", "resize_map", "intrinsics_to_image"]
+    def _segment(self, outs: dict[str, np.ndarray], plan: ResizePlan, b: int, notes: list[str],
+                 text: LabelFeatures) -> Prediction:
+        """Embedding → labels on the image (nearest from the export-size argmax), lazy logits, validity from the
+        camera's LUT (no ray → -1), affinities; range/depth/points are None."""
+        assert self.segmentation is not None
+        emb = np.asarray(outs[self.primary.name])[b]
+        logits, labels_export = self.segmentation.export_logits_and_labels(emb, text)
+        labels = labels_to_image(labels_export, plan)
+        valid = labels >= 0
+        cl = self.luts.get(plan.src_w, plan.src_h)
+        if cl is not None:
+            notes.append(cl.note)
+            valid &= cl.lut.ray_valid
+        labels[~valid] = -1
+        ready: dict[str, np.ndarray] = {}
+        aff = None
+        if self.affinity is not None:
+            aff = ready[self.affinity.name] = np.asarray(outs[self.affinity.name])[b].astype(np.float32, copy=True)
+        if self.note_not_metric:
+            notes.append(self.note_not_metric)
+        lazy_outs = LazyOutputs(self._names, lambda n: _convert(self._specs[n], outs[n], plan, b), ready)
+        return Prediction(range_m=None, depth_m=None, points_m=None, valid=valid, affinity=aff, outputs=lazy_outs,
+                          timings_ms={}, notes=notes, camera_source=cl.camera.source if cl is not None else None,
+                          labels=labels, label_names=text.names, _lazy_logits=lambda: resize_channels(logits, plan))
+
+
+__all__ = ["Postprocessor", "resize_map", "resize_channels", "intrinsics_to_image"]

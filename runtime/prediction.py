@@ -57,6 +57,11 @@ class Prediction:
               (``intrinsics`` mapped to image pixels).
     timings_ms {"pre", "infer", "post"} milliseconds.
     notes     why something is None, which camera/LUT was used.
+    labels    (H, W) int32 (segmentation bundles, else None): index into ``label_names`` per pixel, -1 where
+              ``valid`` is False (outside a fisheye image circle, or a non-finite logit).
+    label_names the labels of this run, in class-index order (segmentation bundles, else None).
+    logits    (C, H, W) float32 on the image (segmentation bundles, else None): ``logit_scale`` · cosine with
+              each label, computed on first access (``timings_ms["logits"]`` is added then).
     """
 
     range_m: np.ndarray | None
@@ -69,6 +74,9 @@ class Prediction:
     notes: list[str] = field(default_factory=list)
     camera_source: str | None = None
     _lazy_points: Any = field(default=None, repr=False, compare=False)
+    labels: np.ndarray | None = None
+    label_names: tuple[str, ...] | None = None
+    _lazy_logits: Callable[[], np.ndarray] | None = field(default=None, repr=False, compare=False)
 
 
 def _points_get(self: Prediction) -> np.ndarray | None:
@@ -91,3 +99,17 @@ def _points_set(self: Prediction, value: np.ndarray | None) -> None:
 
 # a property over the dataclass field: __init__, repr, eq and dataclasses.asdict all go through it
 Prediction.points_m = property(_points_get, _points_set, doc="(H, W, 3) points (m), computed on first access")  # type: ignore[assignment]
+
+
+def _logits_get(self: Prediction) -> np.ndarray | None:
+    value = self.__dict__.get("_logits_value")
+    lazy = self.__dict__.get("_lazy_logits")
+    if value is None and lazy is not None:
+        t = time.perf_counter()
+        value = self.__dict__["_logits_value"] = lazy()
+        self.__dict__["_lazy_logits"] = None
+        self.timings_ms["logits"] = (time.perf_counter() - t) * 1e3
+    return value
+
+
+Prediction.logits = property(_logits_get, doc="(C, H, W) segmentation logits on the image, computed on first access")  # type: ignore[attr-defined]

@@ -34,6 +34,7 @@ from dex_edge.runtime.manifest import Manifest
 from dex_edge.runtime.postprocess import Postprocessor
 from dex_edge.runtime.prediction import Prediction
 from dex_edge.runtime.preprocess import Preprocessor, check_image
+from dex_edge.runtime.segmentation import segmentation_head
 from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
                                         process_cpu_seconds)
 
@@ -131,7 +132,10 @@ class Session:
         self.export_hw = self.bundle.input.size
         self._pre = Preprocessor(self.export_hw, self.bundle.input.resize, self.bundle.input.pad_value)
         self._luts = LutCache()
-        self._post = Postprocessor(self.output_plan, self._luts)
+        # segmentation bundles: tokenizer + text graph (warmed up on the default labels, cached per label list)
+        self._post = Postprocessor(self.output_plan, self._luts,
+                                   segmentation_head(self.bundle, self.output_plan, self.backend_name, self.threads,
+                                                     backend_options))
         self._decoder = CameraDecoder.from_bundle(self.bundle, intrinsics) if self.manifest.probe else None
         self.auto_decode = bool(auto_decode)
         self._decoded: CalibrationState | None = None
@@ -276,33 +280,43 @@ class Session:
         outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range)
         return np.asarray(outs[self.output_plan.affinity.name][0], dtype=np.float64), (t2 - t1) * 1e3
 
-    def run(self, image: np.ndarray, bgr: bool = False, input_range: Sequence[float] | None = None) -> Prediction:
+    def run(self, image: np.ndarray, labels: str | Sequence[str] | None = None, bgr: bool = False,
+            input_range: Sequence[float] | None = None) -> Prediction:
         """One H×W×3 image → :class:`Prediction` at the image's size.
 
         ``image``: uint8 RGB (0–255), or float with ``input_range=(0, 1)`` / ``(0, 255)``; ``bgr=True`` for
-        OpenCV (BGR) frames. Raises InputImageError for a bad image, CameraMismatchError when the camera's size
-        cannot map onto the image."""
+        OpenCV (BGR) frames. ``labels`` (segmentation bundles only): the classes to label, a list of strings or
+        one comma-separated string (None: the bundle's default labels); their text features are cached per label
+        list. Raises InputImageError for a bad image, TokenizerError for bad labels (before inference),
+        CameraMismatchError when the camera's size cannot map onto the image."""
+        tt = time.perf_counter()
+        text = self._post.prepare(labels)
+        tt = (time.perf_counter() - tt) * 1e3
         outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range)
         notes = self._first_frame(outs, plan.src_w, plan.src_h, 0)
         if warning:
             notes.append(warning)
-        pred = self._post(outs, plan, 0, notes)
+        pred = self._post(outs, plan, 0, notes, text)
         t3 = time.perf_counter()
         pred.timings_ms = {"pre": (t1 - t0) * 1e3, "infer": (t2 - t1) * 1e3, "post": (t3 - t2) * 1e3}
+        if text is not None:
+            pred.timings_ms["text"] = tt
         return pred
 
     __call__ = run
 
     def run_batch(self, images: Sequence[np.ndarray], bgr: bool = False,
-                  input_range: Sequence[float] | None = None) -> list[Prediction]:
+                  input_range: Sequence[float] | None = None,
+                  labels: str | Sequence[str] | None = None) -> list[Prediction]:
         """Several images → predictions, in order. With a dynamic-batch graph and images of one size, one
         inference runs the whole batch (timings are then the batch's, split evenly); otherwise one run each."""
         images = list(images)
         if not images:
             return []
+        text = self._post.prepare(labels)
         same = all(isinstance(im, np.ndarray) for im in images) and len({im.shape[:2] for im in images}) == 1
         if len(images) == 1 or self.bundle.input.batch != "dynamic" or not same:
-            return [self.run(im, bgr=bgr, input_range=input_range) for im in images]
+            return [self.run(im, labels, bgr=bgr, input_range=input_range) for im in images]
         t0 = time.perf_counter()
         xs, warnings, plan = [], [], None
         for im in images:
@@ -316,7 +330,7 @@ class Session:
         preds = []
         for i in range(len(images)):
             notes = self._first_frame(outs, plan.src_w, plan.src_h, i) + ([warnings[i]] if warnings[i] else [])
-            preds.append(self._post(outs, plan, i, notes))  # type: ignore[arg-type]
+            preds.append(self._post(outs, plan, i, notes, text))  # type: ignore[arg-type]
         t3 = time.perf_counter()
         n = len(images)
         for p in preds:
@@ -327,6 +341,13 @@ class Session:
     @property
     def backend(self) -> str:
         return self.backend_name
+
+    @property
+    def text_encoder(self) -> Any:
+        """A segmentation bundle's :class:`~dex_edge.runtime.segmentation.TextEncoder` (tokenizer, text graph,
+        per-label-list cache; ``encodes`` counts text-graph runs), else None."""
+        seg = self._post.segmentation
+        return None if seg is None else seg.encoder
 
     @property
     def backend_version(self) -> str:
