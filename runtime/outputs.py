@@ -10,6 +10,9 @@ points   ``NAME.ply``: binary little-endian PLY of the valid pixels' camera-fram
 viz      ``NAME.viz.png``: the colourised range with a colour bar in metres (``--viz side``: beside the input);
          for a video or device the pictures go to one ``GROUP.viz.mp4`` instead (``walk.mp4`` → ``walk.viz.mp4``)
 affinity ``NAME.affinity.npy``: the mean Extender affinities (L, M) float32
+labels   segmentation bundles: ``NAME.labels.png``, the colour-coded labels with a legend (title, a swatch and
+         the name of each label; invalid pixels black), and ``NAME.labels.npy``: int32 class indices, -1 invalid
+         (``viz`` on a segmentation bundle draws the same picture, so videos get a label MP4)
 ======== ============================================================================================
 
 ``--formats png,npy`` (default both) chooses which of the two map files range and depth get. A killed run leaves
@@ -30,11 +33,12 @@ from dex_edge.calib.atomic import atomic_path
 from dex_edge.calib.errors import DexError
 from dex_edge.runtime.ply import cloud_from_prediction, ply_bytes
 from dex_edge.runtime.sources import FrameRef
-from dex_edge.runtime.viz import VIZ_MODES, render_viz
+from dex_edge.runtime.viz import VIZ_MODES, render_labels, render_viz
 
-SAVE_KINDS = ("range", "depth", "points", "viz", "affinity")
+SAVE_KINDS = ("range", "depth", "points", "viz", "affinity", "labels")
 MAP_FORMATS = ("png", "npy")
 DEFAULT_SAVE = ("viz", "range")
+SEGMENTATION_SAVE = ("labels",)  # dex-run's default for a segmentation bundle
 _MM_MAX = 65535
 _DEFAULT_MP4_FPS = 30.0
 
@@ -72,6 +76,7 @@ class OutputOptions:
     viz_range: tuple[float, float] | None = None
     points_stride: int = 1
     every: int = 1
+    labels: tuple[str, ...] | None = None  # segmentation: the labels every frame is run with (None: the bundle's)
 
     def __post_init__(self) -> None:
         parse_save(self.save)
@@ -95,6 +100,8 @@ class OutputOptions:
             files.append(f"{ref.name}.viz.png")
         if "affinity" in self.save:
             files.append(f"{ref.name}.affinity.npy")
+        if "labels" in self.save:
+            files += [f"{ref.name}.labels.{fmt}" for fmt in self.formats]
         return files
 
     def video_file(self, ref: FrameRef) -> str | None:
@@ -203,6 +210,8 @@ class FrameWriter:
     finished_videos: list[str] = field(default_factory=list)
 
     def picture(self, rgb: np.ndarray, pred: Any) -> np.ndarray:
+        if getattr(pred, "labels", None) is not None:
+            return render_labels(rgb, pred.labels, pred.label_names, self.options.viz)
         values, label = viz_values(pred)
         return render_viz(rgb, values, pred.valid, self.options.viz, self.options.viz_range, label)
 
@@ -238,6 +247,8 @@ class FrameWriter:
             rel = f"{ref.name}.affinity.npy"
             _write_npy(out / rel, np.asarray(pred.affinity, dtype=np.float32))
             written.append(rel)
+        if "labels" in o.save:
+            written += self._write_labels(ref, rgb, pred)
         if "viz" not in o.save:
             return written, None
         pic = self.picture(rgb, pred)
@@ -247,6 +258,19 @@ class FrameWriter:
         _write_png(out / rel, pic)
         written.append(rel)
         return written, None
+
+    def _write_labels(self, ref: FrameRef, rgb: np.ndarray, pred: Any) -> list[str]:
+        if getattr(pred, "labels", None) is None:
+            raise FrameFailure("no labels: the bundle is not a segmentation bundle (backbone lseg)")
+        written = []
+        for fmt in self.options.formats:
+            rel = f"{ref.name}.labels.{fmt}"
+            if fmt == "png":
+                _write_png(self.out_dir / rel, render_labels(rgb, pred.labels, pred.label_names, "range"))
+            else:
+                _write_npy(self.out_dir / rel, np.asarray(pred.labels, dtype=np.int32))
+            written.append(rel)
+        return written
 
     def add_video_frame(self, ref: FrameRef, pic: np.ndarray) -> None:
         """Append ``pic`` to the MP4 of ``ref.group`` (call in frame order, from one thread at a time)."""
@@ -303,6 +327,6 @@ def remove_stale_temps(out_dir: Path, rel_paths: Iterable[str]) -> int:
     return removed
 
 
-__all__ = ["SAVE_KINDS", "MAP_FORMATS", "DEFAULT_SAVE", "OutputOptions", "FrameWriter", "FrameFailure", "Mp4Sink",
+__all__ = ["SAVE_KINDS", "MAP_FORMATS", "DEFAULT_SAVE", "SEGMENTATION_SAVE", "OutputOptions", "FrameWriter", "FrameFailure", "Mp4Sink",
            "parse_save", "parse_formats", "millimetres_u16", "as_float32_map", "is_done", "remove_stale_temps",
            "viz_values"]

@@ -252,7 +252,8 @@ class _Pipeline:
             t.start()
         interrupted: BaseException | None = None
         try:
-            _infer_loop(self.session, self.q_in, self.q_out, summary, self.samples, self.lock, self.bar,
+            _infer_loop(self.session, self.writer.options.labels, self.q_in, self.q_out, summary, self.samples,
+                        self.lock, self.bar,
                         self.stop_read, writer_ts)
         except KeyboardInterrupt as e:
             interrupted = e
@@ -297,7 +298,7 @@ def _drain(q: queue.Queue) -> None:
         pass
 
 
-def _infer_loop(session: Any, q_in: queue.Queue, q_out: queue.Queue, summary: RunSummary,
+def _infer_loop(session: Any, labels: tuple[str, ...] | None, q_in: queue.Queue, q_out: queue.Queue, summary: RunSummary,
                 samples: dict[str, list[float]], lock: threading.Lock, bar: Any, stop: threading.Event,
                 writer_ts: list[threading.Thread]) -> None:
     seq = 0
@@ -313,7 +314,7 @@ def _infer_loop(session: Any, q_in: queue.Queue, q_out: queue.Queue, summary: Ru
         ref, rgb, err, read_ms = item
         if err is None:
             try:
-                pred = session.run(rgb)
+                pred = session.run(rgb, labels)
             except DexError as e:  # a bad image, a camera that does not fit this image
                 err = str(e)
         if err is not None:

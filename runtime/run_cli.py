@@ -34,6 +34,9 @@ frame i of walk.mp4 -> walk/frame_00000i.range.png; images found in a folder kee
   viz       NAME.viz.png: colourised range with a colour bar in metres (--viz side: next to the input);
             for a video or device one GROUP.viz.mp4 instead (walk.mp4 -> walk.viz.mp4)
   affinity  NAME.affinity.npy: the mean Extender affinities (L, M)
+  labels    segmentation bundles (the default --save for them): NAME.labels.png, the colour-coded labels with
+            a legend, and NAME.labels.npy (int32 class index, -1 = invalid); --labels road,car,person picks the
+            classes (default: the bundle's); viz then draws the labels too
 Every file is written atomically: a killed run leaves only whole files, and --resume skips frames whose files
 all exist. A frame that cannot be read (corrupt image, truncated video) or processed is reported and skipped.
 
@@ -99,14 +102,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--threads", type=_positive_int, default=None,
                    help="intra-op threads (default: the backend's; with --ray 1 per actor)")
     g.add_argument("--variant", default="dex", choices=["dex", "base"], help="dex (range) or base graph")
+    g.add_argument("--labels", metavar="NAMES",
+                   help="segmentation bundles: comma-separated labels (default: the bundle's default labels)")
     g = p.add_argument_group("frames")
     g.add_argument("--every", type=_positive_int, default=1, metavar="N", help="every N-th frame (default 1)")
     g.add_argument("--start", metavar="POS", help="first frame: a frame number or seconds (4.5s)")
     g.add_argument("--end", metavar="POS", help="stop before this frame / time")
     g.add_argument("--resume", action="store_true", help="skip frames whose output files all exist")
     g = p.add_argument_group("outputs")
-    g.add_argument("--save", default="viz,range", metavar="KINDS",
-                   help="comma-separated: range,depth,points,viz,affinity (default viz,range)")
+    g.add_argument("--save", default=None, metavar="KINDS",
+                   help="comma-separated: range,depth,points,viz,affinity,labels (default viz,range; labels for "
+                        "a segmentation bundle)")
     g.add_argument("--formats", default="png,npy", metavar="FMTS",
                    help="map files for range/depth: png (16-bit mm), npy (float32 m) or both (default)")
     g.add_argument("--viz", default="range", choices=["range", "side"],
@@ -140,15 +146,44 @@ def _check_args(args: argparse.Namespace) -> None:
         raise DexError("--rerun: not available with --ray (log locally, or open the written files)")
     if args.ray is not None and args.device is not None:
         raise DexError("--device: a camera device cannot be read on Ray")
+    if args.ray is not None and args.labels is not None:
+        raise DexError("--labels: not available with --ray (run segmentation bundles locally)")
     if args.ray_cpus is not None and not args.ray_cpus > 0:
         raise DexError(f"--ray-cpus {args.ray_cpus}: expected a positive number")
 
 
 def _options(args: argparse.Namespace) -> Any:
-    from dex_edge.runtime.outputs import OutputOptions, parse_formats, parse_save
+    from dex_edge.runtime.outputs import DEFAULT_SAVE, OutputOptions, parse_formats, parse_save
+    from dex_edge.runtime.segmentation import parse_labels
 
-    return OutputOptions(save=parse_save(args.save), formats=parse_formats(args.formats), viz=args.viz,
-                         viz_range=args.viz_range, points_stride=args.points_stride, every=args.every)
+    labels = None if args.labels is None else parse_labels(args.labels, (), arg="--labels")
+    return OutputOptions(save=parse_save(args.save or DEFAULT_SAVE), formats=parse_formats(args.formats),
+                         viz=args.viz, viz_range=args.viz_range, points_stride=args.points_stride, every=args.every,
+                         labels=labels)
+
+
+def _segmentation_options(session: Any, options: Any, save_given: bool) -> Any:
+    """A segmentation bundle: default --save labels, refuse metric kinds, check --labels (tokens, text graph)
+    before the first frame; another bundle: refuse --labels and --save labels."""
+    import dataclasses
+
+    from dex_edge.runtime.outputs import SEGMENTATION_SAVE
+
+    enc = session.text_encoder
+    if enc is None:
+        if options.labels is not None or "labels" in options.save:
+            what = "--labels" if options.labels is not None else "--save labels"
+            raise DexError(f"{what}: the bundle {session.bundle_dir} is not a segmentation bundle (its graph "
+                           f"predicts {session.primary_kind})")
+        return options
+    if not save_given:
+        options = dataclasses.replace(options, save=SEGMENTATION_SAVE)
+    metric = [k for k in ("range", "depth", "points") if k in options.save]
+    if metric:
+        raise DexError(f"--save {','.join(metric)}: the bundle {session.bundle_dir} is a segmentation bundle (no "
+                       "range); save labels, viz or affinity")
+    enc.features(options.labels)  # a label too long for the tokenizer fails here, before any frame
+    return options
 
 
 def _frame_range(args: argparse.Namespace) -> Any:
@@ -181,6 +216,7 @@ def _run_local(args: argparse.Namespace, options: Any, out: Path) -> Any:
         check_writable_file(args.rerun_save, "--rerun-save")
     session = Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads,
                       camera=args.camera, variant=args.variant)
+    options = _segmentation_options(session, options, args.save is not None)
     _check_camera(session, options)
     logger = None
     if args.rerun or args.rerun_save:
