@@ -26,6 +26,7 @@ from dex_edge.export.errors import ExportError, ParityGateError
 from dex_edge.export.graph import INPUT_NAME, export_form, graph_spec, run_reference
 from dex_edge.export.parity import ParityResult, evaluate, gate_images, to_nchw_float
 from dex_edge.export.recipes import BuildContext, Recipe, plan
+from dex_edge.export.segmentation import text_side_for
 from dex_edge.runtime.profiling import cpu_info
 
 __all__ = ["ExportOptions", "ExportReport", "GraphReport", "export_bundle", "PACKAGE_VERSION"]
@@ -366,6 +367,17 @@ def _read_camera(path: str | None):
         raise ExportError(f"--camera {path}: file not found") from None
 
 
+def _refuse(report: ExportReport, failed: list[GraphReport], keep_passing: bool, t_start: float) -> None:
+    """Raise the ParityGateError of failed gates, with the report attached."""
+    report.total_seconds = time.perf_counter() - t_start
+    report.error = "parity gate failed: " + "; ".join(
+        f"{g.variant}/{g.format}/{g.precision}: {', '.join(g.parity.failures)}" for g in failed)
+    err = ParityGateError(report.error + "; no bundle written"
+                          + ("" if keep_passing else " (--keep-passing writes the graphs that passed)"))
+    err.report = report  # type: ignore[attr-defined]
+    raise err
+
+
 def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None) -> ExportReport:
     """Run the whole export. Raises :class:`ExportError` subclasses for user mistakes and failed gates
     (``ParityGateError`` carries the report in ``.report``); nothing is written unless every gate passes (or,
@@ -390,14 +402,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
     from dex_edge.export.memory import check_export_memory
 
     check_export_memory(adapter, h, w)  # refuse a size that cannot fit, before the reference and the export
-    text = None
-    if adapter.output_kind == "embedding":  # segmentation: labels checked and encoded before any long work
-        from dex_edge.export.segmentation import prepare_text_side
-
-        text = prepare_text_side(adapter, opts.labels)
-    elif opts.labels is not None:
-        raise ExportError(f"--labels: {adapter.family}/{adapter.variant} predicts {adapter.output_kind}, not an "
-                          "embedding; labels apply to segmentation backbones (lseg)")
+    text = text_side_for(adapter, opts.labels)  # segmentation: labels checked and encoded before any long work
     names = (["dex"] if stack is not None else []) + (["base"] if opts.with_base or stack is None else [])
 
     clean_stale(Path(__import__("tempfile").gettempdir()), "dex-export-work-")
@@ -438,13 +443,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
         failed = [g for g in report.graphs if g.status != "ok"]
         report.stages = prog.stages
         if failed and (not opts.keep_passing or len(failed) == len(report.graphs)):
-            report.total_seconds = time.perf_counter() - t_start
-            report.error = "parity gate failed: " + "; ".join(
-                f"{g.variant}/{g.format}/{g.precision}: {', '.join(g.parity.failures)}" for g in failed)
-            err = ParityGateError(report.error + "; no bundle written"
-                                  + ("" if opts.keep_passing else " (--keep-passing writes the graphs that passed)"))
-            err.report = report  # type: ignore[attr-defined]
-            raise err
+            _refuse(report, failed, opts.keep_passing, t_start)
         kept = [e for e, g in zip(entries, report.graphs) if g.status == "ok"]
         with prog.stage("write bundle"):
             contents = _contents(opts, adapter, stack, ck_meta, probe, camera, (h, w), folded, meanings, failed)

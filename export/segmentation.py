@@ -80,6 +80,16 @@ def prepare_text_side(adapter: Any, labels: str | Sequence[str] | None) -> TextS
     return TextSide(names, tokens, feats, float(adapter.logit_scale))
 
 
+def text_side_for(adapter: Any, labels: str | Sequence[str] | None) -> TextSide | None:
+    """The text side of a segmentation backbone (None for others, which refuse ``--labels``)."""
+    if adapter.output_kind == "embedding":
+        return prepare_text_side(adapter, labels)
+    if labels is not None:
+        raise ExportError(f"--labels: {adapter.family}/{adapter.variant} predicts {adapter.output_kind}, not an "
+                          "embedding; labels apply to segmentation backbones (lseg)")
+    return None
+
+
 def gate_token_sets(adapter: Any, side: TextSide) -> list[np.ndarray]:
     """Token batches the text graphs are gated on: the default labels, the WoodScape list, five ADE20K labels and
     one label near the context length (C = 1: the dynamic axis at its smallest)."""
@@ -145,4 +155,4 @@ def export_text_side(side: TextSide, adapter: Any, formats: Sequence[str], work:
     side.files = tuple(f for g in side.graphs for f in g["files"]) + (VOCAB_FILE, VOCAB_LICENSE_FILE)
 
 
-__all__ = ["TextSide", "TEXT_GATE", "resolve_labels", "prepare_text_side", "gate_token_sets", "export_text_side"]
+__all__ = ["TextSide", "TEXT_GATE", "resolve_labels", "prepare_text_side", "text_side_for", "gate_token_sets", "export_text_side"]

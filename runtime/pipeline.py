@@ -314,7 +314,7 @@ def _infer_loop(session: Any, labels: tuple[str, ...] | None, q_in: queue.Queue,
         ref, rgb, err, read_ms = item
         if err is None:
             try:
-                pred = session.run(rgb, labels)
+                pred = session.run(rgb) if labels is None else session.run(rgb, labels=labels)
             except DexError as e:  # a bad image, a camera that does not fit this image
                 err = str(e)
         if err is not None:
