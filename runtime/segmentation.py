@@ -89,12 +89,35 @@ def _lerp_table(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def upsample2_align_corners(x: np.ndarray) -> np.ndarray:
-    """(C, h, w) float32 → (C, 2h, 2w): bilinear, align_corners=True (separable: rows, then columns)."""
-    c, h, w = x.shape
+    """(C, h, w) float32 → (C, 2h, 2w): bilinear, align_corners=True (separable: rows, then columns), each step
+    ``a + f · (b - a)`` in place (the two gathers are the only temporaries)."""
+    _, h, w = x.shape
     r0, r1, fr = _lerp_table(h)
     c0, c1, fc = _lerp_table(w)
-    rows = x[:, r0, :] * (1.0 - fr)[None, :, None] + x[:, r1, :] * fr[None, :, None]
-    return (rows[:, :, c0] * (1.0 - fc) + rows[:, :, c1] * fc).astype(np.float32, copy=False)
+    rows = x[:, r0, :]
+    d = x[:, r1, :]
+    d -= rows
+    d *= fr[None, :, None]
+    rows += d
+    out = rows[:, :, c0]
+    d = rows[:, :, c1]
+    d -= out
+    d *= fc
+    out += d
+    return out
+
+
+def argmax_channels(x: np.ndarray) -> np.ndarray:
+    """(C, H, W) → (H, W) int32 index of the largest channel, the first on ties (as ``np.argmax``), with one
+    running maximum: C passes over one plane instead of numpy's strided reduction over the channel axis."""
+    best = x[0].copy()
+    idx = np.zeros(best.shape, np.int32)
+    better = np.empty(best.shape, bool)
+    for c in range(1, x.shape[0]):
+        np.greater(x[c], best, out=better)
+        np.copyto(idx, c, where=better)
+        np.maximum(best, x[c], out=best)
+    return idx
 
 
 def label_logits(embedding: np.ndarray, features: np.ndarray, logit_scale: float) -> np.ndarray:
@@ -191,7 +214,7 @@ class SegmentationHead:
                                  text: LabelFeatures) -> tuple[np.ndarray, np.ndarray]:
         """(logits (C, H, W) at the export size, labels (H, W) int32 with -1 where a logit is not finite)."""
         logits = label_logits(embedding, text.features, self.logit_scale)
-        labels = logits.argmax(axis=0).astype(np.int32)
+        labels = argmax_channels(logits)
         finite = np.isfinite(logits).all(axis=0)
         if not finite.all():
             labels[~finite] = -1
@@ -211,4 +234,4 @@ def segmentation_head(bundle: Any, plan: Any, backend: str, threads: int | None 
 
 
 __all__ = ["LabelFeatures", "TextEncoder", "SegmentationHead", "segmentation_head", "parse_labels", "label_logits",
-           "upsample2_align_corners", "labels_to_image", "MAX_LABELS", "TEXT_INPUT", "TEXT_OUTPUT"]
+           "upsample2_align_corners", "argmax_channels", "labels_to_image", "MAX_LABELS", "TEXT_INPUT", "TEXT_OUTPUT"]

@@ -35,7 +35,7 @@ from dex_edge.export.extender import ExtenderStack
 from dex_edge.export.graph import run_reference
 from dex_edge.export.parity import gate_images, to_nchw_float
 from dex_edge.runtime.errors import BundleError, TokenizerError
-from dex_edge.runtime.segmentation import label_logits, labels_to_image, upsample2_align_corners
+from dex_edge.runtime.segmentation import argmax_channels, label_logits, labels_to_image, upsample2_align_corners
 
 SIZE = (64, 64)
 LABELS = ("road", "car", "person", "other")
@@ -255,6 +255,8 @@ def test_numpy_head_matches_torch():
     up = torch.nn.functional.interpolate(torch.from_numpy(x)[None], size=(10, 2), mode="bilinear",
                                          align_corners=True)[0].numpy()
     assert np.abs(upsample2_align_corners(x) - up).max() <= 4 * U * np.abs(x).max()
+    q = np.round(rng.normal(size=(6, 20, 30)), 1).astype(np.float32)   # rounded: many exact ties
+    assert np.array_equal(argmax_channels(q), q.argmax(axis=0))          # first maximum wins, as numpy
 
     class Plan:  # a letterbox: content rows 2..5 of an 8x4 export map, image 8x4
         top, left, content_h, content_w, src_h, src_w = 2, 0, 4, 4, 8, 4
