@@ -14,7 +14,8 @@
 3. **Numpy head at 480×640** (the issue's size; independent of the bundle): logits = 1/0.07 · features ·
    embedding (E = 512, the embedding at 240×320), bilinear ×2 with align_corners, argmax, for C = 4 and 10.
 4. ``--full-text``: the same start-up parts for a CLIP ViT-B/32-sized text tower (width 512, 12 layers, random
-   weights; the real LSeg's text graph size), exported here to ONNX (and OpenVINO when that is the backend).
+   weights; the real LSeg's text graph size), exported here to ONNX (and OpenVINO when that is the backend),
+   encoding the tokens as the runtime feeds them (trimmed after the last end-of-text token) and at all 77.
 
 The machine is shared: the load average is recorded with the numbers. Writes
 ``benchmarks/results/seg_startup.json``.
@@ -161,7 +162,7 @@ def full_text_tower(work: Path, backend: str, threads: int, reps: int) -> dict[s
     from dex_edge.export import formats as F
     from dex_edge.export.backbones.lseg_net import CONFIGS, ClipModel, l2_normalize
     from dex_edge.runtime.backends import load_backend
-    from dex_edge.runtime.segmentation import TEXT_INPUT, TEXT_OUTPUT
+    from dex_edge.runtime.segmentation import TEXT_INPUT, TEXT_OUTPUT, trim_tokens
     from dex_edge.runtime.tokenizer import tokenize
 
     class Text(nn.Module):
@@ -175,19 +176,23 @@ def full_text_tower(work: Path, backend: str, threads: int, reps: int) -> dict[s
 
     tokens = tokenize(list(WOODSCAPE))
     g = F.export_onnx(Text().eval(), torch.from_numpy(tokens), work, "text_full.onnx", (TEXT_OUTPUT,),
-                      dynamic_batch=True, input_name=TEXT_INPUT, batch_axis_name="labels")
+                      dynamic_batch=True, input_name=TEXT_INPUT, batch_axis_name="labels",
+                      dynamic_input_axes={1: "tokens"})
     path = work / g.main
     if backend == "openvino":
         path = work / F.openvino_from_onnx(path, work, "text_full", fp16=False).main
-    res: dict[str, list[float]] = {"load": [], "encode": [], "size_mb": [path.stat().st_size / 1e6]}
+    res: dict[str, list[float]] = {"load": [], "encode": [], "encode_77": [], "size_mb": [path.stat().st_size / 1e6]}
     for _ in range(reps):
         t = time.perf_counter()
         be = load_backend(backend, str(path), threads, "f32" if backend == "openvino" else None,
                           weights_path=path.with_suffix(".bin") if backend == "openvino" else None)
         res["load"].append(_ms(t))
         t = time.perf_counter()
-        be.run({TEXT_INPUT: tokens})
+        be.run({TEXT_INPUT: trim_tokens(tokens)})            # what the runtime feeds
         res["encode"].append(_ms(t))
+        t = time.perf_counter()
+        be.run({TEXT_INPUT: tokens})                          # all 77 positions, for comparison
+        res["encode_77"].append(_ms(t))
     return res
 
 
@@ -211,7 +216,8 @@ def _rows(st: dict, ch: dict, head: dict, full: dict | None) -> list[list]:
     rows += [_row(f"numpy head 480x640, C={c} (GEMM, x2 upsample, argmax)", v) for c, v in head.items()]
     if full:
         rows += [_row(f"ViT-B/32-sized text graph load ({full['size_mb'][0]:.0f} MB)", full["load"]),
-                 _row("ViT-B/32-sized text graph: encode 10 labels", full["encode"])]
+                 _row("ViT-B/32-sized text graph: encode 10 labels (trimmed tokens)", full["encode"]),
+                 _row("ViT-B/32-sized text graph: encode 10 labels (all 77 tokens)", full["encode_77"])]
     return rows
 
 

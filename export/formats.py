@@ -53,9 +53,10 @@ def onnx_files(path: Path) -> list[str]:
 def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, name: str,
                 output_names: tuple[str, ...], opset: int = 17, exporter: str = "torchscript",
                 dynamic_batch: bool = False, input_name: str = INPUT_NAME,
-                batch_axis_name: str = "batch") -> GraphFiles:
+                batch_axis_name: str = "batch", dynamic_input_axes: dict[int, str] | None = None) -> GraphFiles:
     """Trace ``module(input)`` to ``out_dir/name``. TorchScript exporter by default (faster graphs here).
-    ``dynamic_batch``: axis 0 of the input and every output is dynamic (named ``batch_axis_name``).
+    ``dynamic_batch``: axis 0 of the input and every output is dynamic (named ``batch_axis_name``);
+    ``dynamic_input_axes``: further dynamic input axes (TorchScript exporter), e.g. ``{1: "tokens"}``.
 
     Models past 2 GB are written with external data (one ``<name>.data`` file beside the graph).
     """
@@ -65,6 +66,9 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, n
     dyn = None
     if dynamic_batch:
         dyn = {input_name: {0: batch_axis_name}, **{o: {0: batch_axis_name} for o in output_names}}
+    if dynamic_input_axes:
+        dyn = dict(dyn or {})
+        dyn[input_name] = {**dyn.get(input_name, {}), **dynamic_input_axes}
     nbytes = sum(p.numel() * p.element_size() for p in module.parameters())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -6,8 +6,11 @@ section the runtime reads (:func:`dex_edge.runtime.manifest.validate_segmentatio
 * The text tower (:meth:`LSegAdapter.text_model`: tokens int64 (C, 77) → (C, E) L2-normalised) is exported
   once to ONNX with a dynamic label axis, and converted to OpenVINO when that format is asked for. Text graphs
   are always fp32: they run once per label list, so a reduced precision would save nothing measurable.
+* The text graph's token axis is dynamic too: the runtime drops the padding after the last end-of-text token
+  (exact for the causal tower, :func:`dex_edge.runtime.segmentation.trim_tokens`), ~77/L times less work.
 * Gate (every text graph): against torch on several token sets (the default labels, the WoodScape and a few
-  ADE20K labels, one long label), ``max_rel <= 1e-5`` of the features' largest |value| and cosine >= 0.99999.
+  ADE20K labels, one long label), each at 77 tokens and trimmed, ``max_rel <= 1e-5`` of the features' largest
+  |value| and cosine >= 0.99999.
   A text graph that fails refuses the export whatever ``--keep-passing`` says (a segmentation bundle without
   its text graph cannot label anything).
 * The vocabulary (``bpe_simple_vocab_16e6.txt.gz``) and its MIT licence are copied from ``runtime/assets`` into
@@ -27,7 +30,7 @@ import torch
 from dex_edge.export import formats as F
 from dex_edge.export.errors import ExportError, ParityGateError
 from dex_edge.export.parity import ParityResult, evaluate
-from dex_edge.runtime.segmentation import TEXT_INPUT, TEXT_OUTPUT, parse_labels
+from dex_edge.runtime.segmentation import TEXT_INPUT, TEXT_OUTPUT, parse_labels, trim_tokens
 
 TEXT_GATE = {"max_rel": 1e-5, "cosine": 0.99999}
 TEXT_STEM = "text"
@@ -92,7 +95,7 @@ def text_side_for(adapter: Any, labels: str | Sequence[str] | None) -> TextSide 
 
 def gate_token_sets(adapter: Any, side: TextSide) -> list[np.ndarray]:
     """Token batches the text graphs are gated on: the default labels, the WoodScape list, five ADE20K labels and
-    one label near the context length (C = 1: the dynamic axis at its smallest)."""
+    one label near the context length (C = 1: the dynamic axis at its smallest), at the full 77 tokens."""
     from dex_edge.export.backbones.lseg_labels import ADE20K_LABELS, WOODSCAPE_LABELS
 
     long_label = " ".join(["a very long description of a street scene object"] * 7)
@@ -113,7 +116,8 @@ def _entry(fmt: str, gfiles: F.GraphFiles, work: Path, res: ParityResult, note: 
     return {"id": f"text-{fmt}-fp32", "variant": "text", "format": fmt, "precision": "fp32", "file": gfiles.main,
             "weights": gfiles.weights, "inference_precision": "f32" if fmt == "openvino" else None,
             "files": list(gfiles.files), "size_bytes": F.total_size(work, gfiles.files), "note": note,
-            "input": {"name": TEXT_INPUT, "shape": ["C", "context_length"], "dtype": "int64"},
+            "input": {"name": TEXT_INPUT, "shape": ["C", "L"], "dtype": "int64", "dynamic_length": True,
+                      "note": "L <= context_length; the runtime feeds tokens up to the last end-of-text token"},
             "output": {"name": TEXT_OUTPUT, "shape": ["C", "E"], "meaning": "L2-normalised CLIP text features"},
             "parity": res.to_dict()}
 
@@ -125,13 +129,15 @@ def export_text_side(side: TextSide, adapter: Any, formats: Sequence[str], work:
     from dex_edge.export.api import GraphReport
     from dex_edge.runtime.tokenizer import ASSETS, VOCAB_FILE, VOCAB_LICENSE_FILE
 
-    tsets = gate_token_sets(adapter, side)
+    full = gate_token_sets(adapter, side)
     with torch.no_grad():
-        refs = [{TEXT_OUTPUT: adapter.encode_text(torch.from_numpy(t)).numpy()} for t in tsets]
+        refs = [{TEXT_OUTPUT: adapter.encode_text(torch.from_numpy(t)).numpy()} for t in full]
+    tsets, refs = full + [trim_tokens(t) for t in full], refs + refs  # trimmed: what the runtime feeds
     model = adapter.text_model().eval()
     t0 = time.perf_counter()
     onnx_files = F.export_onnx(model, torch.from_numpy(side.tokens), work, f"{TEXT_STEM}_fp32.onnx", (TEXT_OUTPUT,),
-                               opset=opset, dynamic_batch=True, input_name=TEXT_INPUT, batch_axis_name="labels")
+                               opset=opset, dynamic_batch=True, input_name=TEXT_INPUT, batch_axis_name="labels",
+                               dynamic_input_axes={1: "tokens"})
     built = {"onnx": (onnx_files, "tokens (C, 77) int64 -> features (C, E); dynamic C")}
     if "openvino" in formats:
         built["openvino"] = (F.openvino_from_onnx(work / onnx_files.main, work, f"{TEXT_STEM}_fp32", fp16=False),

@@ -143,6 +143,14 @@ def labels_to_image(labels: np.ndarray, plan: Any) -> np.ndarray:
 
 
 # --- text side ------------------------------------------------------------------------------------------------
+def trim_tokens(tokens: np.ndarray) -> np.ndarray:
+    """(C, 77) → (C, L) with L = the last end-of-text position + 1 (EOT has the largest id): the CLIP text tower
+    is causal and reads its feature at EOT, so the padding after it changes nothing -- dropping it is exact and
+    makes a short label list ~77/L times cheaper to encode (graphs exported with a dynamic token axis)."""
+    n = int(tokens.argmax(axis=1).max()) + 1
+    return np.ascontiguousarray(tokens[:, :max(2, n)])
+
+
 class TextEncoder:
     """The bundle's tokenizer and text graph, with a per-label-tuple cache (thread-safe).
 
@@ -164,6 +172,8 @@ class TextEncoder:
         self.context_length = int(tok["context_length"])
         self.default_labels = tuple(spec["default_labels"])
         self.graph = bundle.text_graph(backend)
+        raw = next(t for t in spec["text_graphs"] if t["id"] == self.graph.id)
+        self.trim = bool((raw.get("input") or {}).get("dynamic_length", False))
         self._backend = bundle.load_backend(self.graph, backend, threads,
                                             "f32" if backend == "openvino" else None, options)
         self._cache: OrderedDict[tuple[str, ...], LabelFeatures] = OrderedDict()
@@ -186,7 +196,8 @@ class TextEncoder:
                 self._cache.move_to_end(names)
                 return hit
         tokens = self.tokens(names)
-        feats = np.asarray(self._backend.run({TEXT_INPUT: tokens})[TEXT_OUTPUT], dtype=np.float32)
+        feed = trim_tokens(tokens) if self.trim else tokens
+        feats = np.asarray(self._backend.run({TEXT_INPUT: feed})[TEXT_OUTPUT], dtype=np.float32)
         lf = LabelFeatures(names, tokens, feats)
         with self._lock:
             self.encodes += 1
@@ -234,4 +245,4 @@ def segmentation_head(bundle: Any, plan: Any, backend: str, threads: int | None 
 
 
 __all__ = ["LabelFeatures", "TextEncoder", "SegmentationHead", "segmentation_head", "parse_labels", "label_logits",
-           "upsample2_align_corners", "argmax_channels", "labels_to_image", "MAX_LABELS", "TEXT_INPUT", "TEXT_OUTPUT"]
+           "upsample2_align_corners", "argmax_channels", "trim_tokens", "labels_to_image", "MAX_LABELS", "TEXT_INPUT", "TEXT_OUTPUT"]

@@ -185,14 +185,22 @@ def test_fisheye_outside_the_circle_is_invalid_and_minus_one(exported):
     assert (q.labels[~q.valid] == -1).all()
 
 
-def test_tokens_from_the_bundle_vocabulary_equal_the_runtime_tokenizer(sessions):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tokens_from_the_bundle_vocabulary_and_text_features(backend, sessions, exported):
     from dex_edge.runtime.tokenizer import tokenize
 
-    enc = sessions["openvino"].text_encoder
+    enc = sessions[backend].text_encoder
     hard = ("road", "lane markings", "traffic-light (red)!", "Café crème", "  two   spaces ", "it's", "数字 42",
             "x" * 40)
     assert np.array_equal(enc.tokens(hard), tokenize(list(hard)))
-    assert enc.tokenizer.path.parent.resolve() == sessions["openvino"].bundle_dir.resolve()
+    assert enc.tokenizer.path.parent.resolve() == sessions[backend].bundle_dir.resolve()
+    # the runtime feeds tokens trimmed after the last EOT (exact for the causal tower): features as torch's at
+    # 77 tokens within the text gate (max-rel 1e-5 of the largest |component|)
+    assert enc.trim
+    with torch.no_grad():
+        ref = exported[1].encode_text(torch.from_numpy(tokenize(list(hard)))).numpy()
+    got = enc.features(list(hard)).features
+    assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
 
 
 @pytest.mark.parametrize("labels, match", [([], "at least one label"), ("", "empty label"),
