@@ -4,6 +4,7 @@
     s = Session("bundles/x", backend="auto", precision="fp32", threads=None, camera=None)
     p = s.run(image)            # H×W×3 uint8 RGB; bgr=True for OpenCV frames; float images need input_range=
     p.range_m, p.depth_m, p.points_m, p.valid, p.affinity, p.timings_ms, p.notes
+    p = s.run(image, labels=["road", "car"])   # segmentation bundles: p.labels, p.label_names, p.logits (lazy)
 
 The data path reads in one direction: image → :class:`~dex_edge.runtime.preprocess.Preprocessor` → backend →
 (first frame: :class:`~dex_edge.runtime.decoder.CameraDecoder`, whose camera the Session sets) →
@@ -380,6 +381,9 @@ class Session:
                 "height": None if cam.native_wh is None else cam.native_wh[1]},
             "extenders": m.extenders,
             "probe": m.probe is not None,
+            "segmentation": None if self.text_encoder is None else {
+                "default_labels": list(self.text_encoder.default_labels), "text_graph": self.text_encoder.graph.id,
+                "text_warm_up_ms": self.text_encoder.warm_up_ms, "text_encodes": self.text_encoder.encodes},
             "auto_decode": self.auto_decode,
             "load_ms": self.load_ms,
             "first_inference_ms": self.first_inference_ms,
