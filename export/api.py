@@ -98,8 +98,9 @@ class ExportReport:
                 "graphs": [g.to_dict() for g in self.graphs]}
 
     def table(self) -> str:
-        """format | precision | file | size MB | max-rel | cosine | δ1 | status (one row per graph)."""
-        head = ("variant", "format", "precision", "file", "size MB", "max-rel", "cosine", "δ1", "status")
+        """format | precision | file | size MB | max-rel | cosine | δ1 | argmax | status (one row per graph;
+        δ1 for depth outputs, argmax: the label agreement of a segmentation embedding)."""
+        head = ("variant", "format", "precision", "file", "size MB", "max-rel", "cosine", "δ1", "argmax", "status")
         rows = [head]
         for g in self.graphs:
             p = g.parity.primary_metrics if g.parity else None
@@ -108,7 +109,10 @@ class ExportReport:
             rows.append((g.variant, g.format, g.precision, g.file, f"{g.size_bytes / 1e6:.2f}",
                          f"{worst_rel:.2e}" if worst_rel is not None else "-",
                          f"{worst_cos:.7f}" if worst_cos is not None else "-",
-                         f"{p.delta1:.4f}" if p is not None and p.delta1 is not None else "-", g.status))
+                         f"{p.delta1:.4f}" if p is not None and p.delta1 is not None and p.argmax_agreement is None
+                         and g.variant != "text" else "-",
+                         f"{p.argmax_agreement:.4f}" if p is not None and p.argmax_agreement is not None else "-",
+                         g.status))
         widths = [max(len(str(r[i])) for r in rows) for i in range(len(head))]
         lines = ["  ".join(str(c).ljust(w) for c, w in zip(r, widths)) for r in rows]
         lines.insert(1, "  ".join("-" * w for w in widths))
