@@ -32,6 +32,8 @@ SUITE: dict[str, tuple[str, list[str], list[str], list[str]]] = {
     # quick: the tiny VNL (same stages, small widths); --full: the real NYU VNL at 385x385 (~1 h on 2 cores)
     "cnn_extender": ("benchmarks.cnn_extender_cost", ["--model", "vnl-tiny", "--size", "192x256", "--runs", "20"],
                      ["--model", "vnl", "--runs", "10"], ["cnn_extender_cost_vnl-tiny"]),
+    # segmentation: text-side start-up, label change, numpy head at 480x640 (+ a ViT-B/32-sized text tower)
+    "seg_startup": ("benchmarks.seg_startup", [], ["--full-text"], ["seg_startup"]),
 }
 
 

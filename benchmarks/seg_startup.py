@@ -181,7 +181,9 @@ def full_text_tower(work: Path, backend: str, threads: int, reps: int) -> dict[s
     path = work / g.main
     if backend == "openvino":
         path = work / F.openvino_from_onnx(path, work, "text_full", fp16=False).main
-    res: dict[str, list[float]] = {"load": [], "encode": [], "encode_77": [], "size_mb": [path.stat().st_size / 1e6]}
+    files = [path] + ([path.with_suffix(".bin")] if backend == "openvino" else [])
+    res: dict[str, list[float]] = {"load": [], "encode": [], "encode_77": [],
+                                   "size_mb": [sum(f.stat().st_size for f in files) / 1e6]}
     for _ in range(reps):
         t = time.perf_counter()
         be = load_backend(backend, str(path), threads, "f32" if backend == "openvino" else None,
