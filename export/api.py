@@ -192,25 +192,27 @@ def _skill_from_meta(meta: dict, ckpt: Any):
 
 # --- running graphs for the gates ---------------------------------------------------------------------------------
 def _run_graph(fmt: str, path: Path, inputs: list[np.ndarray], inference_precision: str | None,
-               threads: int | None) -> list[dict[str, np.ndarray]]:
-    """Every gate input through the graph at ``path``, with the runtime's own backend loader."""
+               threads: int | None, feed: dict[str, np.ndarray] | None = None) -> list[dict[str, np.ndarray]]:
+    """Every gate input through the graph at ``path``, with the runtime's own backend loader; ``feed``: the
+    graph's other inputs (a class-logits graph's class features), the same for every image."""
     from dex_edge.runtime.backends import FORMAT_BACKEND, load_backend
 
     b = load_backend(FORMAT_BACKEND[fmt], str(path), threads=threads, inference_precision=inference_precision)
-    return [b.run({INPUT_NAME: x}) for x in inputs]
+    return [b.run({INPUT_NAME: x, **(feed or {})}) for x in inputs]
 
 
 def _gate(precision: str, v: "_Variant", fmt: str, path: Path, inputs: list[np.ndarray], ip: str | None,
           opts: ExportOptions) -> ParityResult:
     """Gate one graph of variant ``v``; for ``--batch dynamic`` also as one batch of the first two gate inputs."""
     refs = v.refs
-    res = evaluate(precision, v.primary, refs, _run_graph(fmt, path, inputs, ip, opts.threads), primary_kind=v.kind,
-                   **v.gate_kwargs())
+    res = evaluate(precision, v.primary, refs, _run_graph(fmt, path, inputs, ip, opts.threads, v.feed()),
+                   primary_kind=v.kind, **v.gate_kwargs())
     if opts.batch != "dynamic":
         return res
     batched = np.concatenate(inputs[:2], axis=0)
     ref_b = {k: np.concatenate([refs[0][k], refs[1][k]], axis=0) for k in refs[0]}
-    rb = evaluate(precision, v.primary, [ref_b], _run_graph(fmt, path, [batched], ip, opts.threads), gate=res.gate,
+    rb = evaluate(precision, v.primary, [ref_b], _run_graph(fmt, path, [batched], ip, opts.threads, v.feed()),
+                  gate=res.gate,
                   primary_kind=v.kind, **v.gate_kwargs())
     if not rb.passed:
         res.failures += [f"batch of 2: {f}" for f in rb.failures]
@@ -256,8 +258,12 @@ class _Variant:
     folded: bool = False
     text: Any = None  # segmentation: export.segmentation.TextSide (default labels' features for the argmax gate)
 
+    def feed(self) -> dict[str, np.ndarray]:
+        """The graph's inputs besides the image (a class-logits graph: the default labels' class features)."""
+        return {} if self.text is None else self.text.graph_feed()
+
     def gate_kwargs(self) -> dict:
-        if self.text is None:
+        if self.text is None or self.kind != "embedding":
             return {}
         return {"label_features": self.text.features, "logit_scale": self.text.logit_scale}
 
@@ -270,10 +276,12 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
         t0 = time.perf_counter()
         with export_form(adapter, stack, v.name) as g:
             v.folded = g.spec.normalization_folded
+            extra = tuple((n, torch.from_numpy(a), {0: "labels"}) for n, a in v.feed().items())
             gf = F.export_onnx(g, tensors[0], work, f"{v.name}_raw.onnx", g.spec.output_names, opset=opts.opset,
-                               exporter=opts.exporter, dynamic_batch=opts.batch == "dynamic")
+                               exporter=opts.exporter, dynamic_batch=opts.batch == "dynamic", extra_inputs=extra,
+                               dynamic_output_axes={v.primary: {1: "labels"}} if extra else None)
         chosen = work / gf.main
-        res = evaluate("fp32", v.primary, v.refs, _run_graph("onnx", chosen, inputs, None, opts.threads),
+        res = evaluate("fp32", v.primary, v.refs, _run_graph("onnx", chosen, inputs, None, opts.threads, v.feed()),
                        primary_kind=v.kind, **v.gate_kwargs())
         v.fp32_seconds = time.perf_counter() - t0
     note = "onnxsim skipped (--no-simplify)"
@@ -283,7 +291,8 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
             ok, why = F.simplify_onnx(chosen, simp, quiet=opts.quiet)
             note = f"onnxsim not applied: {why}"
             if ok:
-                res_sim = evaluate("fp32", v.primary, v.refs, _run_graph("onnx", simp, inputs, None, opts.threads),
+                res_sim = evaluate("fp32", v.primary, v.refs,
+                                   _run_graph("onnx", simp, inputs, None, opts.threads, v.feed()),
                                    primary_kind=v.kind, **v.gate_kwargs())
                 if not res_sim.passed:
                     note = "onnxsim output failed the parity gate; unsimplified graph kept"
@@ -382,6 +391,13 @@ def _refuse(report: ExportReport, failed: list[GraphReport], keep_passing: bool,
     raise err
 
 
+def _variant_kind(adapter: BackboneAdapter, name: str, spec: Any) -> str:
+    """The kind of variant ``name``'s primary output (what its gate checks)."""
+    if spec.class_features_input is not None:  # SED: per-class logits given the class features
+        return "class_logits"
+    return "range" if name == "dex" and adapter.output_kind != "embedding" else adapter.output_kind
+
+
 def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None) -> ExportReport:
     """Run the whole export. Raises :class:`ExportError` subclasses for user mistakes and failed gates
     (``ParityGateError`` carries the report in ``.report``); nothing is written unless every gate passes (or,
@@ -406,7 +422,7 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
     from dex_edge.export.memory import check_export_memory
 
     check_export_memory(adapter, h, w)  # refuse a size that cannot fit, before the reference and the export
-    text = text_side_for(adapter, opts.labels)  # segmentation: labels checked and encoded before any long work
+    text = text_side_for(adapter, opts.labels, opts.precisions)  # labels checked and encoded before long work
     names = (["dex"] if stack is not None else []) + (["base"] if opts.with_base or stack is None else [])
 
     clean_stale(Path(__import__("tempfile").gettempdir()), "dex-export-work-")
@@ -425,13 +441,13 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
 
         entries, meanings, folded = [], {}, False
         for name in names:
+            spec = graph_spec(adapter, name, False)
+            cf = None if spec.class_features_input is None else torch.from_numpy(text.features)
             with prog.stage(f"{name}: torch reference ({len(inputs)} inputs)"):
                 refs = [{k: t.detach().numpy() for k, t in r.items()}
-                        for r in run_reference(adapter, stack, name, tensors)]
-            spec = graph_spec(adapter, name, False)
+                        for r in run_reference(adapter, stack, name, tensors, cf)]
             meanings[name] = outputs_meaning(adapter, stack, name, h, w, spec.output_names)
-            kind = "range" if name == "dex" and adapter.output_kind != "embedding" else adapter.output_kind
-            v = _Variant(name, refs, spec.primary, kind, text=text)
+            v = _Variant(name, refs, spec.primary, _variant_kind(adapter, name, spec), text=text)
             _export_fp32(opts, adapter, stack, v, tensors, inputs, work, prog)
             folded = v.folded
             ctx = BuildContext(work, name, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration)

@@ -143,6 +143,11 @@ def outputs_meaning(adapter: Any, stack: Any, variant: str, h: int, w: int, name
             if not stack.uniform_num_extenders:
                 res[n]["num_extenders_per_layer"] = [stack.num_extenders_per_layer[i] for i in stack.layers]
                 res[n]["meaning"] += "; layer l's columns past its own M are 0 (zero-padded)"
+        elif n == getattr(adapter, "logits_output", None):  # class logits (SED): fixed grid of the CLIP input
+            g = int(adapter.cfg.clip_resolution) // int(adapter.logits_stride)
+            res[n] = {"shape": ["B", "N", g, g], "unit": None, "kind": "class_logits",
+                      "meaning": (f"pre-sigmoid per-class logits on a {g}x{g} grid covering the whole graph input "
+                                  "(N = the class features' first axis); see 'segmentation'")}
         elif n == adapter.output_name and adapter.output_kind == "embedding":
             stride = int(getattr(adapter, "embedding_stride", 2))
             res[n] = {"shape": ["B", int(adapter.embedding_dim), h // stride, w // stride], "unit": None,

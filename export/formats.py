@@ -53,10 +53,14 @@ def onnx_files(path: Path) -> list[str]:
 def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, name: str,
                 output_names: tuple[str, ...], opset: int = 17, exporter: str = "torchscript",
                 dynamic_batch: bool = False, input_name: str = INPUT_NAME,
-                batch_axis_name: str = "batch", dynamic_input_axes: dict[int, str] | None = None) -> GraphFiles:
-    """Trace ``module(input)`` to ``out_dir/name``. TorchScript exporter by default (faster graphs here).
+                batch_axis_name: str = "batch", dynamic_input_axes: dict[int, str] | None = None,
+                extra_inputs: tuple[tuple[str, torch.Tensor, dict[int, str]], ...] = (),
+                dynamic_output_axes: dict[str, dict[int, str]] | None = None) -> GraphFiles:
+    """Trace ``module(input, *extra)`` to ``out_dir/name``. TorchScript exporter by default (faster graphs here).
     ``dynamic_batch``: axis 0 of the input and every output is dynamic (named ``batch_axis_name``);
-    ``dynamic_input_axes``: further dynamic input axes (TorchScript exporter), e.g. ``{1: "tokens"}``.
+    ``dynamic_input_axes``: further dynamic input axes (TorchScript exporter), e.g. ``{1: "tokens"}``;
+    ``extra_inputs``: further graph inputs (name, example, dynamic axes), e.g. SED's class features
+    ``("class_features", (N, 80, E), {0: "labels"})``; ``dynamic_output_axes``: further dynamic output axes.
 
     Models past 2 GB are written with external data (one ``<name>.data`` file beside the graph).
     """
@@ -69,15 +73,26 @@ def export_onnx(module: torch.nn.Module, example: torch.Tensor, out_dir: Path, n
     if dynamic_input_axes:
         dyn = dict(dyn or {})
         dyn[input_name] = {**dyn.get(input_name, {}), **dynamic_input_axes}
+    for extra_name, _t, axes in extra_inputs:
+        dyn = dict(dyn or {})
+        dyn[extra_name] = dict(axes)
+    for out_name, axes in (dynamic_output_axes or {}).items():
+        dyn = dict(dyn or {})
+        dyn[out_name] = {**dyn.get(out_name, {}), **axes}
+    args = (example,) + tuple(t for _n, t, _a in extra_inputs)
+    names = [input_name] + [n for n, _t, _a in extra_inputs]
     nbytes = sum(p.numel() * p.element_size() for p in module.parameters())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
             if exporter == "torchscript":
-                torch.onnx.export(module, (example,), str(path), input_names=[input_name],
+                torch.onnx.export(module, args, str(path), input_names=names,
                                   output_names=list(output_names), opset_version=opset,
                                   dynamic_axes=dyn, dynamo=False, do_constant_folding=True)
             elif exporter == "dynamo":
+                if extra_inputs:
+                    raise ExportError("--exporter dynamo: graphs with more than one input (SED's class "
+                                      "features) are exported with --exporter torchscript only")
                 kwargs = {}
                 if dynamic_batch:
                     top = 64 if batch_axis_name == "batch" else 1024  # images per batch / labels per list

@@ -33,6 +33,7 @@ class GraphSpec:
     primary: str  # name of the primary output in the graph ("range" for DEX graphs)
     backbone_primary: str  # name of the primary output in the adapter's dict
     normalization_folded: bool
+    class_features_input: str | None = None  # a second graph input (SED's class features (N, T, E)), or None
 
 
 class ImageGraph(nn.Module):
@@ -54,9 +55,14 @@ class ImageGraph(nn.Module):
         self.register_buffer("mean255", mean, persistent=False)
         self.register_buffer("inv_std255", inv_std, persistent=False)
 
-    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def forward(self, image: torch.Tensor, class_features: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         x = (image - self.mean255) * self.inv_std255 if self.normalize else image
-        out = self.adapter.forward(x)
+        if self.spec.class_features_input is not None:  # SED: the decoder needs the labels' class features
+            if class_features is None:
+                raise ValueError(f"the {self.adapter.family} graph needs '{self.spec.class_features_input}'")
+            out = self.adapter.forward_with_text(x, class_features)
+        else:
+            out = self.adapter.forward(x)
         values: list[torch.Tensor] = []
         for name in self.spec.output_names:
             if name == self.spec.primary:
@@ -73,8 +79,24 @@ def extra_output_names(adapter: BackboneAdapter) -> list[str]:
     return list(adapter.extras_meaning.keys())
 
 
+def class_features_input(adapter: BackboneAdapter) -> str | None:
+    """The name of the image graph's class-features input when the adapter's segmentation kind is
+    "class_logits" (the decoder runs inside the graph and needs the labels), else None."""
+    from dex_edge.runtime.segmentation import SEG_CLASS_LOGITS
+
+    if getattr(adapter, "segmentation_kind", None) == SEG_CLASS_LOGITS:
+        return str(adapter.class_features_input)
+    return None
+
+
 def graph_spec(adapter: BackboneAdapter, variant: str, folded: bool) -> GraphSpec:
     extras = tuple(n for n in extra_output_names(adapter) if n not in ("range", "affinity"))
+    text_in = class_features_input(adapter)
+    if text_in is not None:  # class logits (B, N, R/4, R/4) are the primary output of both variants
+        primary = str(adapter.logits_output)
+        names = (primary, "affinity") + extras if variant == "dex" else (primary,) + extras
+        return GraphSpec(variant=variant, output_names=names, primary=primary, backbone_primary=primary,
+                         normalization_folded=folded, class_features_input=text_in)
     if variant == "dex":  # DEX graphs predict range; a segmentation backbone keeps its embedding
         primary = adapter.output_name if adapter.output_kind == "embedding" else "range"
         names = (primary, "affinity") + extras
@@ -175,11 +197,12 @@ def reference_form(adapter: BackboneAdapter, stack: nn.Module | None, variant: s
 
 @torch.no_grad()
 def run_reference(adapter: BackboneAdapter, stack: nn.Module | None, variant: str,
-                  images: list[torch.Tensor]) -> list[dict[str, torch.Tensor]]:
-    """Torch fp32 outputs of the reference form for each (1,3,H,W) 0–255 image."""
+                  images: list[torch.Tensor], class_features: torch.Tensor | None = None) -> list[dict[str, torch.Tensor]]:
+    """Torch fp32 outputs of the reference form for each (1,3,H,W) 0–255 image (``class_features``: the second
+    input of a class-logits graph)."""
     results = []
     with reference_form(adapter, stack, variant) as g:
         for img in images:
-            vals = g(img)
+            vals = g(img) if class_features is None else g(img, class_features)
             results.append(dict(zip(g.spec.output_names, vals)))
     return results

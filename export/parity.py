@@ -40,6 +40,12 @@ EMBEDDING_GATES: dict[str, dict[str, float]] = {
 }
 
 
+# Class-logits graphs (SED, primary kind "class_logits": (B, N, h, w) pre-sigmoid logits for given class
+# features): the fp32 max-rel / cosine gates of every output, plus "argmax": the share of pixels whose argmax over
+# the classes (the default labels) agrees with torch's (0.999 for fp32, as for embeddings); no δ1.
+CLASS_LOGITS_GATES: dict[str, dict[str, float]] = {"fp32": {"argmax": 0.999}}
+
+
 @dataclass
 class OutputParity:
     """``delta1``: δ1 over the reference's positive pixels (None without any); ``positive_share``: share of the
@@ -244,6 +250,11 @@ def _gate_for(precision: str, primary_kind: str) -> dict[str, float]:
     if primary_kind == "embedding":
         gate.pop("delta1", None)
         gate.update(EMBEDDING_GATES[precision])
+    elif primary_kind == "class_logits":
+        if precision not in CLASS_LOGITS_GATES:
+            raise ValueError(f"class-logits graphs are gated in {', '.join(CLASS_LOGITS_GATES)} only, not {precision}")
+        gate.pop("delta1", None)
+        gate.update(CLASS_LOGITS_GATES[precision])
     return gate
 
 
@@ -270,6 +281,8 @@ def evaluate(precision: str, primary: str, refs: list[dict[str, np.ndarray]],
             if name == primary and primary_kind == "embedding" and label_features is not None and \
                     np.shape(rv) == np.shape(out[name]):
                 p.pixel_cosine, p.argmax_agreement = embedding_agreement(rv, out[name], label_features, logit_scale)
+            if name == primary and primary_kind == "class_logits" and np.shape(rv) == np.shape(out[name]):
+                p.argmax_agreement = float((np.asarray(rv).argmax(axis=1) == np.asarray(out[name]).argmax(axis=1)).mean())
             per[name] = _worst(per[name], p) if name in per else p
     failures = []
     for name, p in per.items():

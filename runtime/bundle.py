@@ -295,6 +295,9 @@ class Bundle:
         embedding = bb.get("output_kind") == "embedding"  # segmentation: DEX graphs keep the embedding output
         primary = "range" if variant == "dex" and not embedding else str(bb.get("output_name", "depth"))
         primary_kind = "range" if variant == "dex" and not embedding else str(bb.get("output_kind", "metric_depth"))
+        seg = m.segmentation or {}
+        if seg.get("kind") == "class_logits":  # SED: per-class logits on the CLIP grid (both variants)
+            primary, primary_kind = str(seg["logits_output"]), "class_logits"
         described.setdefault(primary, {"unit": bb.get("output_unit", "m"), "shape": ["B", 1, "H", "W"]})
         hw = self.input.size
         specs = []
@@ -303,6 +306,7 @@ class Bundle:
             shape = _shape_list(meta.get("shape"))
             # an embedding (B, E, H/2, W/2) is not a map at the export size: the segmentation head consumes it
             spatial = (_is_spatial(shape, hw) or name == primary) and not (name == primary and embedding)
+            spatial = spatial and not (name == primary and primary_kind == "class_logits")
             ch = shape[1] if spatial and len(shape) == 4 and isinstance(shape[1], int) else None
             if name == primary:
                 role, kind = "primary", primary_kind

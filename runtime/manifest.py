@@ -260,15 +260,23 @@ def validate_segmentation(seg: Any, files: dict, where: str) -> None:
     """
     if not isinstance(seg, dict):
         raise _fail(where, "segmentation", "must be an object")
-    for k in ("embedding_output", "logit_scale", "default_labels", "tokenizer", "text_graphs"):
+    kind = seg.get("kind", "embedding")
+    if kind not in ("embedding", "class_logits"):
+        raise _fail(where, "segmentation.kind", f"must be 'embedding' or 'class_logits', got {kind!r}")
+    need = ("embedding_output", "logit_scale") if kind == "embedding" else (
+        "logits_output", "class_features_input", "templates", "synonyms")
+    for k in need + ("default_labels", "tokenizer", "text_graphs"):
         if k not in seg:
-            raise _fail(where, f"segmentation.{k}", "is missing")
+            raise _fail(where, f"segmentation.{k}", f"is missing (a {kind} segmentation section)")
     labels = seg["default_labels"]
     if not isinstance(labels, list) or not labels or not all(isinstance(x, str) and x.strip() for x in labels):
         raise _fail(where, "segmentation.default_labels", "must be a non-empty list of non-empty strings")
-    scale = seg["logit_scale"]
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
-        raise _fail(where, "segmentation.logit_scale", f"must be a positive number, got {scale!r}")
+    if kind == "class_logits":
+        _validate_class_logits(seg, where)
+    else:
+        scale = seg["logit_scale"]
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+            raise _fail(where, "segmentation.logit_scale", f"must be a positive number, got {scale!r}")
     tok = seg["tokenizer"]
     if not isinstance(tok, dict):
         raise _fail(where, "segmentation.tokenizer", "must be an object")
@@ -280,6 +288,25 @@ def validate_segmentation(seg: Any, files: dict, where: str) -> None:
     if not isinstance(seg["text_graphs"], list) or not seg["text_graphs"]:
         raise _fail(where, "segmentation.text_graphs", "must be a non-empty list")
     _validate_graph_list(seg["text_graphs"], files, where, "segmentation.text_graphs", ("text",))
+
+
+def _validate_class_logits(seg: dict, where: str) -> None:
+    """A class-logits (SED) section: ``templates`` (strings with one ``{}``), ``synonyms.separator``,
+    ``class_features_input`` {"name", "shape": ["N", T, E]} with T = the template count, ``logits_output``."""
+    tpl = seg["templates"]
+    if not isinstance(tpl, list) or not tpl or not all(isinstance(t, str) and t.count("{}") == 1 for t in tpl):
+        raise _fail(where, "segmentation.templates", "must be a non-empty list of strings holding one '{}' each")
+    syn = seg["synonyms"]
+    if not isinstance(syn, dict) or not isinstance(syn.get("separator"), str) or not syn["separator"]:
+        raise _fail(where, "segmentation.synonyms.separator", "must be a non-empty string")
+    cf = seg["class_features_input"]
+    shape = cf.get("shape") if isinstance(cf, dict) else None
+    if not isinstance(cf, dict) or not isinstance(cf.get("name"), str) or not isinstance(shape, list) or \
+            len(shape) != 3 or shape[1] != len(tpl) or not isinstance(shape[2], int):
+        raise _fail(where, "segmentation.class_features_input",
+                    f"must be {{'name': str, 'shape': ['N', {len(tpl)}, E]}} (T = the template count), got {cf!r}")
+    if not isinstance(seg["logits_output"], str) or not seg["logits_output"]:
+        raise _fail(where, "segmentation.logits_output", "must name the image graph's logits output")
 
 
 def read_manifest(bundle_dir: str | os.PathLike) -> Manifest:

@@ -22,6 +22,7 @@ import numpy as np
 
 from dex_edge.runtime.bundle import Bundle
 from dex_edge.runtime.errors import BundleError
+from dex_edge.runtime.segmentation import default_graph_inputs
 from dex_edge.runtime.profiling import (CpuInfo, LatencyStats, RatioCI, cpu_info, current_rss_mb, latency_stats,
                                paired_ratio, peak_rss_mb)
 
@@ -286,33 +287,33 @@ class _Loaded:
     rss_growth_mb: float
 
 
-def _load(b: Bundle, g: Any, backend: str, threads: int | None, feed: str, x: np.ndarray) -> _Loaded:
+def _load(b: Bundle, g: Any, backend: str, threads: int | None, feeds: dict[str, np.ndarray]) -> _Loaded:
     gc.collect()
     rss0 = current_rss_mb()
     t0 = time.perf_counter()
     be = b.load_backend(g, backend, threads=threads, inference_precision=g.inference_precision)
     load_ms = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()
-    be.run({feed: x})
+    be.run(feeds)
     first_ms = (time.perf_counter() - t0) * 1e3
     return _Loaded(g, be, load_ms, first_ms, current_rss_mb() - rss0)
 
 
-def _time_pairs(loaded: dict[str, _Loaded], feed: str, x: np.ndarray, runs: int, warmup: int,
+def _time_pairs(loaded: dict[str, _Loaded], feeds: dict[str, np.ndarray], runs: int, warmup: int,
                 max_runs: int | None = None) -> dict[str, list]:
     """Alternating pairs, the order flipped every pair (A B, B A, ...), after ``warmup`` untimed pairs. With
     ``max_runs`` > ``runs``, more batches of ``runs`` pairs follow while the DEX/base interval is still noisy
     (:class:`~dex_edge.runtime.profiling.RatioCI`), up to ``max_runs`` pairs."""
     for _ in range(warmup):
-        loaded["base"].backend.run({feed: x})
-        loaded["dex"].backend.run({feed: x})
+        loaded["base"].backend.run(feeds)
+        loaded["dex"].backend.run(feeds)
     samples: dict[str, list] = {"base": [], "dex": []}
     target = max(runs, max_runs or runs)
     i = 0
     while i < target:
         for variant in (("base", "dex") if i % 2 == 0 else ("dex", "base")):
             t0 = time.perf_counter()
-            loaded[variant].backend.run({feed: x})
+            loaded[variant].backend.run(feeds)
             samples[variant].append((time.perf_counter() - t0) * 1e3)
         i += 1
         if i >= runs and i % runs == 0 and not paired_ratio(samples["base"], samples["dex"]).noisy:
@@ -362,9 +363,10 @@ def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precis
                 skipped.append(f"{backend} {prec}: no base+DEX pair in the bundle")
                 log(skipped[-1] + ", skipped")
                 continue
-            loaded = {v: _load(b, g, backend, threads, feed, x) for v, g in pair.items()}
+            feeds = {feed: x, **default_graph_inputs(b, backend, threads)}  # class logits: + class features
+            loaded = {v: _load(b, g, backend, threads, feeds) for v, g in pair.items()}
             log(f"{backend} {prec}: warm-up {warmup}, {runs} paired runs")
-            samples = _time_pairs(loaded, feed, x, runs, warmup, max_runs)
+            samples = _time_pairs(loaded, feeds, runs, warmup, max_runs)
             vres = {v: _variant_result(b, v, loaded[v], samples[v], gflops.get(v), peak) for v in ("base", "dex")}
             added = vres["dex"].latency.p50 - vres["base"].latency.p50
             be = loaded["dex"].backend

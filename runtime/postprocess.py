@@ -8,6 +8,8 @@ into the Session.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 
@@ -17,7 +19,7 @@ from dex_edge.runtime.camera import LutCache
 from dex_edge.runtime.errors import TokenizerError
 from dex_edge.runtime.prediction import LazyOutputs, Prediction
 from dex_edge.runtime.preprocess import ResizePlan, interpolation_for
-from dex_edge.runtime.segmentation import LabelFeatures, SegmentationHead, labels_to_image
+from dex_edge.runtime.segmentation import LabelFeatures, labels_to_image
 
 _MAX_RESIZE_CHANNELS = 512  # OpenCV's resize limit
 
@@ -79,12 +81,13 @@ class Postprocessor:
 
     ``plan``: the variant's :class:`~dex_edge.runtime.bundle.OutputPlan`; ``luts``: the Session's camera state.
     The primary output's kind decides what is computed: "range" → range, depth (R·cos θ) and lazy points;
-    "metric_depth" → depth, range (z / cos θ) and lazy points; "embedding" (segmentation) → ``segmentation``
-    (a :class:`~dex_edge.runtime.segmentation.SegmentationHead`) makes labels and lazy logits; other kinds → none
+    "metric_depth" → depth, range (z / cos θ) and lazy points; "embedding" / "class_logits" (segmentation) →
+    ``segmentation`` (:class:`~dex_edge.runtime.segmentation.SegmentationHead` /
+    :class:`~dex_edge.runtime.class_logits.ClassLogitsHead`) makes labels and lazy logits; other kinds → none
     of them, with a note.
     """
 
-    def __init__(self, plan: OutputPlan, luts: LutCache, segmentation: SegmentationHead | None = None) -> None:
+    def __init__(self, plan: OutputPlan, luts: LutCache, segmentation: Any = None) -> None:
         self.plan = plan
         self.luts = luts
         self.segmentation = segmentation
@@ -114,6 +117,11 @@ class Postprocessor:
                                      f"{self.primary.kind}; labels need a segmentation bundle (e.g. backbone lseg)")
             return None
         return self.segmentation.prepare(labels)
+
+    def graph_inputs(self, text: LabelFeatures | None) -> dict[str, np.ndarray]:
+        """The image graph's inputs besides the image for a frame prepared with ``text`` (a class-logits
+        bundle's class features; none for other bundles)."""
+        return {} if self.segmentation is None or text is None else self.segmentation.graph_inputs(text)
 
     def __call__(self, outs: dict[str, np.ndarray], plan: ResizePlan, b: int = 0,
                  notes: list[str] | None = None, text: LabelFeatures | None = None) -> Prediction:
@@ -161,6 +169,7 @@ class Postprocessor:
         assert self.segmentation is not None
         emb = np.asarray(outs[self.primary.name])[b]
         logits, labels_export = self.segmentation.export_logits_and_labels(emb, text)
+        export_logits = logits if callable(logits) else (lambda: logits)  # class logits resize on first access
         labels = labels_to_image(labels_export, plan)
         valid = labels >= 0
         cl = self.luts.get(plan.src_w, plan.src_h)
@@ -177,7 +186,7 @@ class Postprocessor:
         lazy_outs = LazyOutputs(self._names, lambda n: _convert(self._specs[n], outs[n], plan, b), ready)
         return Prediction(range_m=None, depth_m=None, points_m=None, valid=valid, affinity=aff, outputs=lazy_outs,
                           timings_ms={}, notes=notes, camera_source=cl.camera.source if cl is not None else None,
-                          labels=labels, label_names=text.names, _lazy_logits=lambda: resize_channels(logits, plan))
+                          labels=labels, label_names=text.names, _lazy_logits=lambda: resize_channels(export_logits(), plan))
 
 
 __all__ = ["Postprocessor", "resize_map", "resize_channels", "intrinsics_to_image"]

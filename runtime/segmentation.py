@@ -35,6 +35,13 @@ import numpy as np
 from dex_edge.runtime.errors import BundleError, TokenizerError
 
 MAX_LABELS = 1024
+#: segmentation kinds (the manifest's ``segmentation.kind``; absent = embedding): "embedding" (LSeg: the image
+#: graph outputs a per-pixel embedding, the numpy head dots it with the text features) and "class_logits" (SED:
+#: the image graph takes the class features as a second input and outputs per-class logits, see
+#: :mod:`dex_edge.runtime.class_logits`)
+SEG_EMBEDDING = "embedding"
+SEG_CLASS_LOGITS = "class_logits"
+SEG_KINDS = (SEG_EMBEDDING, SEG_CLASS_LOGITS)
 TEXT_INPUT = "tokens"
 TEXT_OUTPUT = "text_features"
 _CACHE_SIZE = 32
@@ -171,6 +178,12 @@ class TextEncoder:
         bundle.file(tok["license"])  # shipped with the vocabulary; checked like every file
         self.context_length = int(tok["context_length"])
         self.default_labels = tuple(spec["default_labels"])
+        self.kind = spec.get("kind", SEG_EMBEDDING)
+        self.prompts = None  # class logits: labels -> prompts (templates, synonyms) -> per-label class features
+        if self.kind == SEG_CLASS_LOGITS:
+            from dex_edge.runtime.class_logits import PromptEnsemble
+
+            self.prompts = PromptEnsemble(tuple(spec["templates"]), str(spec["synonyms"]["separator"]))
         self.graph = bundle.text_graph(backend)
         raw = next(t for t in spec["text_graphs"] if t["id"] == self.graph.id)
         self.trim = bool((raw.get("input") or {}).get("dynamic_length", False))
@@ -184,8 +197,20 @@ class TextEncoder:
         self.warm_up_ms = (time.perf_counter() - t) * 1e3
 
     def tokens(self, names: tuple[str, ...]) -> np.ndarray:
-        """Labels → int64 (C, context); a label past the context length is refused (TokenizerError naming it)."""
-        return self.tokenizer.tokenize(list(names), self.context_length, truncate=False)
+        """Labels → int64 (C, context) (class logits: their prompts' tokens (P, context)); a label (prompt) past
+        the context length is refused (TokenizerError naming it)."""
+        texts = list(names) if self.prompts is None else self.prompts.prompts(names)[0]
+        return self.tokenizer.tokenize(texts, self.context_length, truncate=False)
+
+    def _encode(self, names: tuple[str, ...], tokens: np.ndarray) -> np.ndarray:
+        """One text-graph run: (C, E) label features, or (C, T, E) class features (prompts averaged per label)."""
+        feed = trim_tokens(tokens) if self.trim else tokens
+        feats = np.asarray(self._backend.run({TEXT_INPUT: feed})[TEXT_OUTPUT], dtype=np.float32)
+        if self.prompts is None:
+            return feats
+        from dex_edge.runtime.class_logits import class_features
+
+        return class_features(feats, self.prompts.prompts(names)[1], len(self.prompts.templates))
 
     def features(self, labels: str | Sequence[str] | None) -> LabelFeatures:
         """The (cached) :class:`LabelFeatures` of ``labels`` (None: the bundle's default labels)."""
@@ -196,9 +221,7 @@ class TextEncoder:
                 self._cache.move_to_end(names)
                 return hit
         tokens = self.tokens(names)
-        feed = trim_tokens(tokens) if self.trim else tokens
-        feats = np.asarray(self._backend.run({TEXT_INPUT: feed})[TEXT_OUTPUT], dtype=np.float32)
-        lf = LabelFeatures(names, tokens, feats)
+        lf = LabelFeatures(names, tokens, self._encode(names, tokens))
         with self._lock:
             self.encodes += 1
             self._cache[names] = lf
@@ -221,6 +244,10 @@ class SegmentationHead:
     def prepare(self, labels: str | Sequence[str] | None) -> LabelFeatures:
         return self.encoder.features(labels)
 
+    def graph_inputs(self, text: LabelFeatures) -> dict[str, np.ndarray]:
+        """The image graph's inputs besides the image: none (the text meets the embedding after the graph)."""
+        return {}
+
     def export_logits_and_labels(self, embedding: np.ndarray,
                                  text: LabelFeatures) -> tuple[np.ndarray, np.ndarray]:
         """(logits (C, H, W) at the export size, labels (H, W) int32 with -1 where a logit is not finite)."""
@@ -233,16 +260,32 @@ class SegmentationHead:
 
 
 def segmentation_head(bundle: Any, plan: Any, backend: str, threads: int | None = None,
-                      options: dict[str, Any] | None = None) -> SegmentationHead | None:
-    """A :class:`SegmentationHead` when ``plan``'s primary output is an embedding, else None."""
-    if plan.primary.kind != "embedding":
+                      options: dict[str, Any] | None = None) -> Any:
+    """The head of ``plan``'s primary output kind: :class:`SegmentationHead` for an embedding (LSeg),
+    :class:`~dex_edge.runtime.class_logits.ClassLogitsHead` for class logits (SED), None for other kinds."""
+    kind = plan.primary.kind
+    if kind not in SEG_KINDS:
         return None
     spec = bundle.manifest.segmentation
     if spec is None:
-        raise BundleError(f"{bundle.manifest.path}: the {plan.variant} graph outputs an embedding but the manifest "
+        raise BundleError(f"{bundle.manifest.path}: the {plan.variant} graph outputs {kind} but the manifest "
                           "has no 'segmentation' section (text graph, tokenizer, labels)")
-    return SegmentationHead(TextEncoder(bundle, backend, threads, options), float(spec["logit_scale"]))
+    encoder = TextEncoder(bundle, backend, threads, options)
+    if kind == SEG_CLASS_LOGITS:
+        from dex_edge.runtime.class_logits import ClassLogitsHead
+
+        return ClassLogitsHead(encoder, str(spec["class_features_input"]["name"]), bundle.input.size)
+    return SegmentationHead(encoder, float(spec["logit_scale"]))
 
 
-__all__ = ["LabelFeatures", "TextEncoder", "SegmentationHead", "segmentation_head", "parse_labels", "label_logits",
+def default_graph_inputs(bundle: Any, backend: str, threads: int | None = None) -> dict[str, np.ndarray]:
+    """The image graph's inputs besides the image for the bundle's default labels: a class-logits bundle's
+    class features (encoded once by its text graph on ``backend``), {} for other bundles (what timing tools feed)."""
+    spec = bundle.manifest.segmentation
+    if not spec or spec.get("kind") != SEG_CLASS_LOGITS:
+        return {}
+    return {str(spec["class_features_input"]["name"]): TextEncoder(bundle, backend, threads).features(None).features}
+
+
+__all__ = ["default_graph_inputs", "SEG_EMBEDDING", "SEG_CLASS_LOGITS", "SEG_KINDS", "LabelFeatures", "TextEncoder", "SegmentationHead", "segmentation_head", "parse_labels", "label_logits",
            "upsample2_align_corners", "argmax_channels", "trim_tokens", "labels_to_image", "MAX_LABELS", "TEXT_INPUT", "TEXT_OUTPUT"]

@@ -171,8 +171,9 @@ class Session:
         outputs are checked against the output plan once, so ``run`` never has to look at shapes."""
         x = np.empty((1, 3) + self.export_hw, dtype=np.float32)
         x[0] = self._pre.pad_value.reshape(3, 1, 1)
+        feed = self._post.graph_inputs(self._post.prepare(None))  # class logits: the default labels' features
         t = time.perf_counter()
-        outs = self._backend.run({self._input_name: x})
+        outs = self._backend.run({self._input_name: x, **feed})
         ms = (time.perf_counter() - t) * 1e3
         for spec in self.output_plan.outputs:
             shape = np.asarray(outs[spec.name]).shape
@@ -282,12 +283,13 @@ class Session:
                                 status=source, reason=reason, **(sk if source == "decoded" else {}))
 
     # --- running ------------------------------------------------------------------------------------------
-    def _infer(self, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None):
+    def _infer(self, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None, text: Any = None):
+        """``text``: the frame's prepared label features (their graph inputs, if any, are fed with the image)."""
         t0 = time.perf_counter()
         vr, warning = check_image(image, input_range)
         x, plan = self._pre(image, bgr=bgr, value_range=vr)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: x})
+        outs = self._backend.run({self._input_name: x, **self._post.graph_inputs(text)})
         return outs, plan, warning, t0, t1, time.perf_counter()
 
     def affinity(self, image: np.ndarray, bgr: bool = False,
@@ -297,7 +299,7 @@ class Session:
         if self.output_plan.affinity is None:
             raise BundleError(f"{self.bundle_dir}: the {self.variant} graph has no 'affinity' output; decoding and "
                               "probe fitting need a DEX graph")
-        outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range)
+        outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range, self._post.prepare(None))
         return np.asarray(outs[self.output_plan.affinity.name][0], dtype=np.float64), (t2 - t1) * 1e3
 
     def run(self, image: np.ndarray, labels: str | Sequence[str] | None = None, bgr: bool = False,
@@ -312,7 +314,7 @@ class Session:
         tt = time.perf_counter()
         text = self._post.prepare(labels)
         tt = (time.perf_counter() - tt) * 1e3
-        outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range)
+        outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range, text)
         notes = self._first_frame(outs, plan.src_w, plan.src_h, 0)
         if warning:
             notes.append(warning)
@@ -345,7 +347,7 @@ class Session:
             xs.append(x.copy())
             warnings.append(warning)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: np.concatenate(xs, axis=0)})
+        outs = self._backend.run({self._input_name: np.concatenate(xs, axis=0), **self._post.graph_inputs(text)})
         t2 = time.perf_counter()
         preds = []
         for i in range(len(images)):

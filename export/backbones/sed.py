@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dex_edge.export.backbones.base import BackboneAdapter, BlockSite
+from dex_edge.export.backbones.lseg_labels import WOODSCAPE_LABELS
 from dex_edge.export.backbones.sed_decoder import EarlyRejection
 from dex_edge.export.backbones.sed_net import CONFIGS, SEDConfig, SEDNet
 from dex_edge.export.backbones.sed_templates import IMAGENET_TEMPLATES
@@ -120,12 +121,32 @@ class SEDAdapter(BackboneAdapter):
 
     source: str = ""
     templates: tuple[str, ...] = IMAGENET_TEMPLATES
+    default_labels: tuple[str, ...] = WOODSCAPE_LABELS
+    #: how a bundle segments (runtime.segmentation.SEG_CLASS_LOGITS): the image graph takes the class features
+    #: (N, T, E) as a second input and outputs per-class logits; names of that input and output
+    segmentation_kind = "class_logits"
+    class_features_input = "class_features"
+    logits_output = "logits"
     _tokenizer: Any = field(default=None, repr=False)
     _text_cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def cfg(self) -> SEDConfig:
         return self.model.cfg
+
+    @property
+    def context_length(self) -> int:
+        return int(self.cfg.context_length)
+
+    @property
+    def text_dim(self) -> int:
+        """E of the class features (N, T, E): the CLIP text projection's width."""
+        return int(self.model.clip.text_projection.shape[1])
+
+    @property
+    def logits_stride(self) -> int:
+        """The logits grid is (R/4, R/4) of the fixed R x R CLIP input, whatever the image size."""
+        return 4
 
     def sites(self) -> list[BlockSite]:
         return [BlockSite(i, m, self.cfg.widths[i], "nchw") for i, m in enumerate(self.model.stages())]
@@ -191,6 +212,11 @@ class SEDAdapter(BackboneAdapter):
         self.check_size(int(image.shape[-2]), int(image.shape[-1]))
         dense, _ = self.model.image_features(image, debug)
         return {"embedding": F.normalize(dense, dim=1)}
+
+    def forward_with_text(self, image: torch.Tensor, class_features: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The exported image graph: image (B, 3, H, W) CLIP-normalised and class features (N, T, E) ->
+        ``logits`` (B, N, R/4, R/4), pre-sigmoid (no grad context of its own: traced as is)."""
+        return {self.logits_output: self.model(image, class_features)}
 
     # --- both ------------------------------------------------------------------------------------------------
     def _features(self, labels_or_features: str | Sequence[str] | torch.Tensor) -> torch.Tensor:

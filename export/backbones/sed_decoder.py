@@ -110,10 +110,13 @@ class ClassTransformerLayer(nn.Module):
         b, c, n, h, w = x.shape
         p = self.pool(x.transpose(1, 2).reshape(b * n, c, h, w))           # (B·N, C, h', w')
         hp, wp = p.shape[-2], p.shape[-1]
-        p = p.reshape(b, n, c, hp, wp).permute(0, 3, 4, 1, 2).reshape(b * hp * wp, n, c)
+        # (B·N, C, h', w') -> (B·h'·w', N, C) and back with 4-D transposes only: the same data movement as one
+        # 5-D permute, but OpenVINO's ShuffleChannelsFusion cannot compile that 5-D pattern with a dynamic N
+        p = p.flatten(2).transpose(1, 2).reshape(b, n, hp * wp, c).transpose(1, 2).reshape(b * hp * wp, n, c)
         p = p + self.attention(self.norm1(p))
         p = p + self.MLP(self.norm2(p))
-        p = p.reshape(b, hp, wp, n, c).permute(0, 3, 4, 1, 2).reshape(b * n, c, hp, wp)
+        p = p.reshape(b, hp * wp, n, c).transpose(1, 2).reshape(b * n, hp * wp, c).transpose(1, 2)
+        p = p.reshape(b * n, c, hp, wp)
         p = F.interpolate(p, size=(h, w), mode="bilinear", align_corners=True)
         return x + p.reshape(b, n, c, h, w).transpose(1, 2)
 
