@@ -55,7 +55,7 @@ def exported(tmp_path_factory):
     save_extenders(d / "ext.safetensors", st, ExtenderMeta.for_adapter(ad, st))
     rep = export_bundle(ExportOptions(out=d / "bundle", backbone="sed", variant="tiny", weights="random",
                                       ckpt=str(d / "ext.safetensors"), size=SIZE, labels=",".join(LABELS),
-                                      quiet=True))
+                                      with_base=True, quiet=True))
     assert rep.ok
     return d / "bundle", ad, load_extenders(d / "ext.safetensors").stack.eval()
 
@@ -100,7 +100,9 @@ def test_manifest_records_gates_templates_and_synonym_rule(exported):
         p = g["parity"]
         assert p["passed"] and p["gate"]["max_rel"] == 1e-4 and p["gate"]["argmax"] == 0.999
         assert p["outputs"]["logits"]["max_rel"] <= 1e-4 and p["outputs"]["logits"]["argmax_agreement"] >= 0.999
-    assert {g["format"] for g in m["graphs"]} == {"onnx", "openvino"}
+    assert {(g["variant"], g["format"]) for g in m["graphs"]} == {(v, f) for v in ("dex", "base")
+                                                                  for f in ("onnx", "openvino")}
+    assert list(m["outputs_by_variant"]["base"]) == ["logits"]
     seg = m["segmentation"]
     assert seg["kind"] == "class_logits" and seg["default_labels"] == list(LABELS)
     assert seg["template_count"] == len(seg["templates"]) == 80 and seg["synonyms"]["separator"] == ", "
@@ -197,3 +199,23 @@ def test_dex_run_writes_the_label_png(exported, sessions, tmp_path):
     assert np.array_equal(labels, sessions["onnxruntime"].run(img, labels=["car", "road"]).labels)
     pic = cv2.imread(str(tmp_path / "out" / "frame.labels.png"))
     assert pic.shape[0] == SIZE[0] and pic.shape[1] > SIZE[1]  # the labels, then the legend
+
+
+def test_manifest_refuses_a_template_count_that_does_not_match(exported, tmp_path):
+    from dex_edge.runtime import Session
+
+    bad = tmp_path / "bundle"
+    shutil.copytree(exported[0], bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["segmentation"]["templates"] = m["segmentation"]["templates"][:79]      # the graph takes 80 per label
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="segmentation.class_features_input"):
+        Session(bad, backend="onnxruntime")
+
+
+def test_dex_profile_feeds_the_class_features(exported):
+    from dex_edge.runtime.overhead import profile_bundle
+
+    rep = profile_bundle(exported[0], backends=["onnxruntime"], runs=3, warmup=1, threads=2, matmul_peak=False)
+    (pair,) = rep.results
+    assert pair.base.latency.p50 > 0 and pair.dex.latency.p50 > 0 and np.isfinite(pair.ratio.ratio)
