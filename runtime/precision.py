@@ -157,7 +157,8 @@ def _pick(timed: list[Candidate], tolerance: float) -> tuple[Candidate, str]:
 def choose_precision(bundle: Any, variant: str, backends: list[str], threads: int | None,
                      load: Callable[[GraphEntry, str], Any], input_name: str, probe_input: np.ndarray, *,
                      request: str = "auto", budget_s: float = 1.0, tolerance: float = 0.05,
-                     use_cache: bool = True) -> tuple[PrecisionChoice, GraphEntry, Any]:
+                     use_cache: bool = True,
+                     extra_inputs: dict[str, np.ndarray] | None = None) -> tuple[PrecisionChoice, GraphEntry, Any]:
     """Choose, load and return ``(choice, graph, loaded backend)``; see the module docstring.
 
     ``load(graph, backend)`` loads one graph (hash-checked, by the Session); ``probe_input`` is the (1, 3, H, W)
@@ -190,7 +191,7 @@ def choose_precision(bundle: Any, variant: str, backends: list[str], threads: in
             loaded[(c.backend, c.precision)] = load(g, c.backend)
             c.load_ms = (time.perf_counter() - t) * 1e3
     runnable = [c for c, _ in listed if c.skipped is None]
-    feed = {input_name: probe_input}
+    feed = {input_name: probe_input, **(extra_inputs or {})}  # a class-logits graph: + the class features
     for c in runnable:                                   # warm-up (first-inference allocations), not timed
         loaded[(c.backend, c.precision)].run(feed)
     t0 = time.perf_counter()

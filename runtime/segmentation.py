@@ -1,4 +1,5 @@
-"""Open-vocabulary segmentation at run time (LSeg bundles), torch-free.
+"""Open-vocabulary segmentation at run time (LSeg bundles; SED's class-logits bundles share the tokenizer, the
+text graph and :class:`TextEncoder`, their head is :mod:`dex_edge.runtime.class_logits`), torch-free.
 
 A segmentation bundle's image graph outputs ``embedding`` (B, E, H/2, W/2), the per-pixel L2-normalised CLIP-space
 embedding (role "primary", kind "embedding"), plus the mean Extender affinities. Its manifest section

@@ -36,7 +36,7 @@ from dex_edge.runtime.postprocess import Postprocessor
 from dex_edge.runtime.precision import PrecisionChoice, choose_precision, inference_precision
 from dex_edge.runtime.prediction import Prediction
 from dex_edge.runtime.preprocess import Preprocessor, check_image
-from dex_edge.runtime.segmentation import segmentation_head
+from dex_edge.runtime.segmentation import default_graph_inputs, segmentation_head
 from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
                                         process_cpu_seconds)
 
@@ -162,7 +162,8 @@ class Session:
 
         self.precision_choice, self.graph, loaded = choose_precision(
             self.bundle, variant, self.bundle.backends_for(backend), self.threads, load, self.bundle.input.name, x,
-            request=backend)
+            request=backend, extra_inputs=default_graph_inputs(self.bundle, self.bundle.backends_for(backend)[0],
+                                                               self.threads))
         self.backend_name, self.precision = self.precision_choice.backend, self.graph.precision
         return loaded
 
@@ -404,7 +405,8 @@ class Session:
             "extenders": m.extenders,
             "probe": m.probe is not None,
             "segmentation": None if self.text_encoder is None else {
-                "default_labels": list(self.text_encoder.default_labels), "text_graph": self.text_encoder.graph.id,
+                "kind": self.text_encoder.kind, "default_labels": list(self.text_encoder.default_labels),
+                "text_graph": self.text_encoder.graph.id,
                 "text_warm_up_ms": self.text_encoder.warm_up_ms, "text_encodes": self.text_encoder.encodes},
             "auto_decode": self.auto_decode,
             "load_ms": self.load_ms,

@@ -219,3 +219,14 @@ def test_dex_profile_feeds_the_class_features(exported):
     rep = profile_bundle(exported[0], backends=["onnxruntime"], runs=3, warmup=1, threads=2, matmul_peak=False)
     (pair,) = rep.results
     assert pair.base.latency.p50 > 0 and pair.dex.latency.p50 > 0 and np.isfinite(pair.ratio.ratio)
+
+
+def test_auto_precision_probe_and_batch_feed_the_class_features(exported, sessions):
+    from dex_edge.runtime import Session
+
+    s = Session(exported[0], precision="auto", threads=2)      # the timed probe runs the two-input graph too
+    assert s.precision == "fp32" and s.precision_choice is not None
+    imgs = gate_images(*SIZE, 4, seed=0)[:2]
+    one = [sessions[s.backend_name].run(im).labels for im in imgs]
+    both = s.run_batch(imgs)
+    assert all(np.array_equal(p.labels, q) for p, q in zip(both, one))
