@@ -13,6 +13,13 @@ section the runtime reads (:func:`dex_edge.runtime.manifest.validate_segmentatio
   |value| and cosine >= 0.99999.
   A text graph that fails refuses the export whatever ``--keep-passing`` says (a segmentation bundle without
   its text graph cannot label anything).
+* Class-logits backbones (SED, ``adapter.segmentation_kind == "class_logits"``): the default labels' class
+  features (N, 80, E) (80 prompt templates per label, synonyms split at ", " and averaged) are the image graph's
+  second input for its export and gate (:meth:`TextSide.graph_feed`); the text graph is SED's tower, tokens
+  (P, 77) -> one L2-normalised feature per prompt over the full context (not trimmed: its positional slice is
+  traced), gated on the prompts of the default labels, of five more labels (one with a synonym) and of a long
+  label; the manifest section records the templates, the synonym rule and the class-features input
+  (:func:`class_logits_section`). fp32 only.
 * The vocabulary (``bpe_simple_vocab_16e6.txt.gz``) and its MIT licence are copied from ``runtime/assets`` into
   the bundle, listed and hash-checked like every file.
 """
