@@ -16,9 +16,8 @@ section the runtime reads (:func:`dex_edge.runtime.manifest.validate_segmentatio
 * Class-logits backbones (SED, ``adapter.segmentation_kind == "class_logits"``): the default labels' class
   features (N, 80, E) (80 prompt templates per label, synonyms split at ", " and averaged) are the image graph's
   second input for its export and gate (:meth:`TextSide.graph_feed`); the text graph is SED's tower, tokens
-  (P, 77) -> one L2-normalised feature per prompt over the full context (not trimmed: its positional slice is
-  traced), gated on the prompts of the default labels, of five more labels (one with a synonym) and of a long
-  label; the manifest section records the templates, the synonym rule and the class-features input
+  (P, L) -> one L2-normalised feature per prompt (C above is then P = 80 per label, trimmed like LSeg's), gated
+  on the prompts of the default labels, of five more labels (one with a synonym) and of a long label; the manifest section records the templates, the synonym rule and the class-features input
   (:func:`class_logits_section`). fp32 only.
 * The vocabulary (``bpe_simple_vocab_16e6.txt.gz``) and its MIT licence are copied from ``runtime/assets`` into
   the bundle, listed and hash-checked like every file.
@@ -163,14 +162,12 @@ def _run_text(fmt: str, path: Path, token_sets: list[np.ndarray], threads: int |
     return [{TEXT_OUTPUT: be.run({TEXT_INPUT: t})[TEXT_OUTPUT]} for t in token_sets]
 
 
-def _entry(fmt: str, gfiles: F.GraphFiles, work: Path, res: ParityResult, note: str, trims: bool) -> dict:
+def _entry(fmt: str, gfiles: F.GraphFiles, work: Path, res: ParityResult, note: str) -> dict:
     return {"id": f"text-{fmt}-fp32", "variant": "text", "format": fmt, "precision": "fp32", "file": gfiles.main,
             "weights": gfiles.weights, "inference_precision": "f32" if fmt == "openvino" else None,
             "files": list(gfiles.files), "size_bytes": F.total_size(work, gfiles.files), "note": note,
-            "input": {"name": TEXT_INPUT, "shape": ["C", "L" if trims else "context_length"], "dtype": "int64",
-                      "dynamic_length": trims,
-                      "note": ("L <= context_length; the runtime feeds tokens up to the last end-of-text token"
-                               if trims else "the full context (one row per prompt)")},
+            "input": {"name": TEXT_INPUT, "shape": ["C", "L"], "dtype": "int64", "dynamic_length": True,
+                      "note": "L <= context_length; the runtime feeds tokens up to the last end-of-text token"},
             "output": {"name": TEXT_OUTPUT, "shape": ["C", "E"], "meaning": "L2-normalised CLIP text features"},
             "parity": res.to_dict()}
 
@@ -184,17 +181,15 @@ def export_text_side(side: TextSide, adapter: Any, formats: Sequence[str], work:
 
     full = gate_token_sets(adapter, side)
     model = adapter.text_model().eval()
-    trims = side.kind != SEG_CLASS_LOGITS  # SED's text graph runs over the full context (its positions are traced)
-    encode = adapter.encode_text if trims else model
+    encode = model if side.kind == SEG_CLASS_LOGITS else adapter.encode_text  # SED: one feature per prompt
     with torch.no_grad():
         refs = [{TEXT_OUTPUT: encode(torch.from_numpy(t)).numpy()} for t in full]
-    tsets = full + [trim_tokens(t) for t in full] if trims else full  # trimmed: what the runtime feeds
-    refs = refs + refs if trims else refs
+    tsets, refs = full + [trim_tokens(t) for t in full], refs + refs  # trimmed: what the runtime feeds
     t0 = time.perf_counter()
     onnx_files = F.export_onnx(model, torch.from_numpy(side.tokens), work, f"{TEXT_STEM}_fp32.onnx", (TEXT_OUTPUT,),
                                opset=opset, dynamic_batch=True, input_name=TEXT_INPUT,
-                               batch_axis_name="labels" if trims else "prompts",
-                               dynamic_input_axes={1: "tokens"} if trims else None)
+                               batch_axis_name="prompts" if side.kind == SEG_CLASS_LOGITS else "labels",
+                               dynamic_input_axes={1: "tokens"})
     built = {"onnx": (onnx_files, "tokens (C, 77) int64 -> features (C, E); dynamic C")}
     if "openvino" in formats:
         built["openvino"] = (F.openvino_from_onnx(work / onnx_files.main, work, f"{TEXT_STEM}_fp32", fp16=False),
@@ -208,7 +203,7 @@ def export_text_side(side: TextSide, adapter: Any, formats: Sequence[str], work:
             f"({'ok' if res.passed else 'FAILED'})")
         side.rows.append(GraphReport("text", fmt, "fp32", gfiles.main, F.total_size(work, gfiles.files), res,
                                      "ok" if res.passed else "FAILED", note, time.perf_counter() - t0))
-        side.graphs.append(_entry(fmt, gfiles, work, res, note, trims))
+        side.graphs.append(_entry(fmt, gfiles, work, res, note))
         failures += [f"text/{fmt}/fp32: {f}" for f in res.failures]
     if failures:
         raise ParityGateError("parity gate failed: " + "; ".join(failures) + "; no bundle written (a segmentation "

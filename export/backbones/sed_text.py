@@ -70,7 +70,7 @@ def encode_tokens(clip: nn.Module, tokens: torch.Tensor, trim: bool = True) -> t
         raise BackboneError(f"tokens: expected int64 (P, {clip.positional_embedding.shape[0]}), got {tokens.dtype} "
                             f"{tuple(tokens.shape)}")
     eot = tokens.argmax(dim=-1)
-    n = int(eot.max()) + 1 if trim else int(tokens.shape[1])
+    n = int(eot.max()) + 1 if trim else tokens.shape[1]  # not int(): a traced graph keeps the token axis dynamic
     t = tokens[:, :n]
     x = clip.token_embedding(t) + clip.positional_embedding[:n]
     mask = torch.full((n, n), float("-inf"), dtype=x.dtype, device=x.device).triu(1)
@@ -123,8 +123,9 @@ def template_average(features: torch.Tensor) -> torch.Tensor:
 
 
 class SEDTextModel(nn.Module):
-    """The text graph: prompt tokens int64 (P, 77) -> per-prompt L2-normalised features (P, E), over the full
-    context (no trimming: a traced graph must not depend on the tokens' values). Shares the CLIP module; the
+    """The text graph: prompt tokens int64 (P, L) -> per-prompt L2-normalised features (P, E), over the L positions
+    it is given (no trimming inside: a traced graph must not depend on the tokens' values; the exported token
+    axis stays dynamic, so the runtime feeds L = the last EOT + 1, exact by causality). Shares the CLIP module; the
     per-label synonym average (:func:`class_features`) is a reshape + mean after it."""
 
     def __init__(self, clip: nn.Module) -> None:
