@@ -36,7 +36,7 @@ from dex_edge.runtime.postprocess import Postprocessor
 from dex_edge.runtime.precision import PrecisionChoice, choose_precision, inference_precision
 from dex_edge.runtime.prediction import Prediction
 from dex_edge.runtime.preprocess import Preprocessor, check_image
-from dex_edge.runtime.segmentation import segmentation_head
+from dex_edge.runtime.segmentation import default_graph_inputs, segmentation_head
 from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
                                         process_cpu_seconds)
 
@@ -162,7 +162,8 @@ class Session:
 
         self.precision_choice, self.graph, loaded = choose_precision(
             self.bundle, variant, self.bundle.backends_for(backend), self.threads, load, self.bundle.input.name, x,
-            request=backend)
+            request=backend, extra_inputs=default_graph_inputs(self.bundle, self.bundle.backends_for(backend)[0],
+                                                               self.threads))
         self.backend_name, self.precision = self.precision_choice.backend, self.graph.precision
         return loaded
 
@@ -171,8 +172,9 @@ class Session:
         outputs are checked against the output plan once, so ``run`` never has to look at shapes."""
         x = np.empty((1, 3) + self.export_hw, dtype=np.float32)
         x[0] = self._pre.pad_value.reshape(3, 1, 1)
+        feed = self._post.graph_inputs(self._post.prepare(None))  # class logits: the default labels' features
         t = time.perf_counter()
-        outs = self._backend.run({self._input_name: x})
+        outs = self._backend.run({self._input_name: x, **feed})
         ms = (time.perf_counter() - t) * 1e3
         for spec in self.output_plan.outputs:
             shape = np.asarray(outs[spec.name]).shape
@@ -282,12 +284,13 @@ class Session:
                                 status=source, reason=reason, **(sk if source == "decoded" else {}))
 
     # --- running ------------------------------------------------------------------------------------------
-    def _infer(self, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None):
+    def _infer(self, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None, text: Any = None):
+        """``text``: the frame's prepared label features (their graph inputs, if any, are fed with the image)."""
         t0 = time.perf_counter()
         vr, warning = check_image(image, input_range)
         x, plan = self._pre(image, bgr=bgr, value_range=vr)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: x})
+        outs = self._backend.run({self._input_name: x, **self._post.graph_inputs(text)})
         return outs, plan, warning, t0, t1, time.perf_counter()
 
     def affinity(self, image: np.ndarray, bgr: bool = False,
@@ -297,7 +300,7 @@ class Session:
         if self.output_plan.affinity is None:
             raise BundleError(f"{self.bundle_dir}: the {self.variant} graph has no 'affinity' output; decoding and "
                               "probe fitting need a DEX graph")
-        outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range)
+        outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range, self._post.prepare(None))
         return np.asarray(outs[self.output_plan.affinity.name][0], dtype=np.float64), (t2 - t1) * 1e3
 
     def run(self, image: np.ndarray, labels: str | Sequence[str] | None = None, bgr: bool = False,
@@ -312,7 +315,7 @@ class Session:
         tt = time.perf_counter()
         text = self._post.prepare(labels)
         tt = (time.perf_counter() - tt) * 1e3
-        outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range)
+        outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range, text)
         notes = self._first_frame(outs, plan.src_w, plan.src_h, 0)
         if warning:
             notes.append(warning)
@@ -345,7 +348,7 @@ class Session:
             xs.append(x.copy())
             warnings.append(warning)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: np.concatenate(xs, axis=0)})
+        outs = self._backend.run({self._input_name: np.concatenate(xs, axis=0), **self._post.graph_inputs(text)})
         t2 = time.perf_counter()
         preds = []
         for i in range(len(images)):
@@ -402,7 +405,8 @@ class Session:
             "extenders": m.extenders,
             "probe": m.probe is not None,
             "segmentation": None if self.text_encoder is None else {
-                "default_labels": list(self.text_encoder.default_labels), "text_graph": self.text_encoder.graph.id,
+                "kind": self.text_encoder.kind, "default_labels": list(self.text_encoder.default_labels),
+                "text_graph": self.text_encoder.graph.id,
                 "text_warm_up_ms": self.text_encoder.warm_up_ms, "text_encodes": self.text_encoder.encodes},
             "auto_decode": self.auto_decode,
             "load_ms": self.load_ms,
