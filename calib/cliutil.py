@@ -116,12 +116,28 @@ def check_writable_dir(path: str | os.PathLike, arg: str) -> Path:
     return p
 
 
+_INTERRUPT_REQUESTED: list[int] = []
+
+
+def check_interrupted() -> None:
+    """Raise KeyboardInterrupt if a SIGTERM arrived whose KeyboardInterrupt was swallowed.
+
+    Python runs a signal handler at the next bytecode of the main thread, which can be inside a finalizer
+    (``__del__``, a weakref callback, GC) where exceptions are printed and dropped; long operations call this at
+    their stage boundaries so such a signal still stops the work."""
+    if _INTERRUPT_REQUESTED:
+        raise KeyboardInterrupt(f"signal {_INTERRUPT_REQUESTED[0]}")
+
+
 @contextlib.contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """Within the block, SIGTERM raises KeyboardInterrupt, so ``finally`` clean-ups run as on Ctrl-C."""
+    """Within the block, SIGTERM raises KeyboardInterrupt, so ``finally`` clean-ups run as on Ctrl-C (and is
+    remembered for :func:`check_interrupted`)."""
     def handler(signum: int, frame: Any) -> None:
+        _INTERRUPT_REQUESTED.append(signum)
         raise KeyboardInterrupt(f"signal {signum}")
 
+    _INTERRUPT_REQUESTED.clear()
     try:
         old = signal.signal(signal.SIGTERM, handler)
     except ValueError:  # not the main thread: leave signals alone

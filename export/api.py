@@ -20,6 +20,7 @@ import torch
 
 from dex_edge.export import formats as F
 from dex_edge.export.backbones.base import BackboneAdapter
+from dex_edge.calib.cliutil import check_interrupted
 from dex_edge.export.bundle_writer import (PACKAGE_VERSION, BundleContents, check_out, clean_stale, outputs_meaning,
                                            owned_tempdir, write_bundle)
 from dex_edge.export.errors import ExportError, ParityGateError
@@ -139,11 +140,14 @@ class _Stage:
         self.p, self.name = p, name
 
     def __enter__(self):
+        check_interrupted()                     # a SIGTERM swallowed by a finalizer still stops the export here
         self.t = time.perf_counter()
         self.p.log(f"[dex-export] {self.name} …")
         return self
 
     def __exit__(self, *exc):
+        if exc[0] is None:
+            check_interrupted()
         dt = time.perf_counter() - self.t
         self.p.stages.append((self.name, dt))
         if exc[0] is None:

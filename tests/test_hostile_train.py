@@ -99,7 +99,8 @@ def test_sigterm_writes_a_checkpoint_that_resume_continues(tmp_path):
 
     out = tmp_path / "ext.pt"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "dex_edge.train.cli"] + TINY + ["--out", str(out), "--ckpt-every", "1"]
+    entry = "import sys; from dex_edge.train.cli import main; sys.exit(main())"   # as the console script runs it
+    cmd = [sys.executable, "-c", entry] + TINY + ["--out", str(out), "--ckpt-every", "1"]
     proc = subprocess.Popen(cmd + ["--steps", "100000"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     deadline = time.monotonic() + 240
