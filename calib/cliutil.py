@@ -54,6 +54,22 @@ class CliParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
+def int_at_least(lo: int, what: str | None = None) -> Callable[[str], int]:
+    """An argparse ``type`` for integers >= ``lo``; the message says "a positive integer" for lo = 1, else
+    "an integer >= lo" (or ``what``)."""
+    want = what or ("a positive integer" if lo == 1 else f"an integer >= {lo}")
+
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {want}, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected {want}, got {v}")
+        return v
+    return parse
+
+
 def json_safe(obj: Any) -> Any:
     """``obj`` with numpy scalars/arrays turned into Python values and non-finite floats into None."""
     if isinstance(obj, float):

@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, dumps, run_cli
+from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, dumps, int_at_least, run_cli
 
 EPILOG = """\
 examples:
@@ -38,18 +38,9 @@ def _size(s: str) -> tuple[int, int]:
     return h, w
 
 
-def _positive(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
 
 def _gate_inputs(s: str) -> int:
-    v = _positive(s)
+    v = int_at_least(1)(s)
     if v < 4:
         raise argparse.ArgumentTypeError(f"the parity gate needs at least 4 inputs, got {v}")
     return v
@@ -81,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--with-base", action="store_true", help="also export the backbone-only graphs (dex-profile)")
     p.add_argument("--batch", choices=("1", "dynamic"), default="1", help="batch dimension (default 1)")
     p.add_argument("--gate-inputs", type=_gate_inputs, default=4, help="number of parity-gate inputs (>= 4)")
-    p.add_argument("--threads", type=_positive, help="CPU threads for torch and the gate runs (>= 1)")
+    p.add_argument("--threads", type=int_at_least(1), help="CPU threads for torch and the gate runs (>= 1)")
     p.add_argument("--keep-passing", action="store_true",
                    help="when some graphs fail their gate, write the ones that passed (the failed ones are listed "
                         "in the manifest and the report) instead of writing nothing")

@@ -14,7 +14,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, run_cli
+from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, int_at_least, run_cli
 from dex_edge.calib.errors import DexError
 
 EPILOG_FIT = """\
@@ -62,15 +62,6 @@ def _size_arg(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (e.g. 640x480), got {s!r}") from None
 
 
-def _threads(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
 
 def build_parser() -> argparse.ArgumentParser:
     p = CliParser(
@@ -87,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="inference backend (default: auto)")
         sp.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8"],
                         help="which of the bundle's DEX graphs to run (default: fp32)")
-        sp.add_argument("--threads", type=_threads, default=None,
+        sp.add_argument("--threads", type=int_at_least(1), default=None,
                         help="intra-op threads (default: backend's; capped at the logical CPUs)")
         sp.add_argument("--json", action="store_true", help="print one JSON object instead of text")
         sp.add_argument("--quiet", "-q", action="store_true", help="no progress bars, only the result")

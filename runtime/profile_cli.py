@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dex_edge.calib.cliutil import (EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, run_cli)
+from dex_edge.calib.cliutil import (EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, int_at_least, run_cli)
 
 EPILOG = """\
 examples:
@@ -29,17 +29,6 @@ def _csv(s: str) -> list[str]:
     return [x.strip().lower() for x in s.split(",") if x.strip()]
 
 
-def _int_at_least(lo: int):
-    def parse(s: str) -> int:
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {s!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
-        return v
-    return parse
-
 
 def build_parser() -> argparse.ArgumentParser:
     p = CliParser(prog="dex-profile", description=__doc__, epilog=EPILOG,
@@ -47,13 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bundle", help="bundle directory (exported with --with-base)")
     p.add_argument("--backends", type=_csv, help="onnxruntime,openvino (default: every installed one)")
     p.add_argument("--precision", type=_csv, default=["fp32"], help="fp32[,fp16,bf16,int8] (default fp32)")
-    p.add_argument("--runs", type=_int_at_least(2), default=50,
+    p.add_argument("--runs", type=int_at_least(2), default=50,
                    help="paired runs per backend x precision (default 50, at least 2)")
-    p.add_argument("--max-runs", type=_int_at_least(2), default=None,
+    p.add_argument("--max-runs", type=int_at_least(2), default=None,
                    help="keep adding batches of --runs pairs while the DEX/base interval is wider than ±5 %% (the "
                         "machine is noisy), up to this many pairs (default: --runs, no extension)")
-    p.add_argument("--warmup", type=_int_at_least(0), default=5, help="warm-up calls per graph (default 5)")
-    p.add_argument("--threads", type=_int_at_least(1),
+    p.add_argument("--warmup", type=int_at_least(0), default=5, help="warm-up calls per graph (default 5)")
+    p.add_argument("--threads", type=int_at_least(1),
                    help="intra-op threads (default: the backend's own choice; capped at the logical CPUs)")
     p.add_argument("--image", help="input image (resized to the export size); default: seeded noise")
     p.add_argument("--no-peak", action="store_true", help="skip the matmul-peak microbenchmark")

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from dex_edge.calib.cliutil import (EXIT_CODES_HELP, EXIT_FAILED, EXIT_OK, CliParser, check_writable_dir,
-                                   check_writable_file, dumps, run_cli)
+                                   check_writable_file, dumps, int_at_least, run_cli)
 from dex_edge.calib.errors import DexError
 
 EPILOG = """\
@@ -54,24 +54,6 @@ bundles/demo data/ --out /shared/out --ray --ray-actors 16
 """ + EXIT_CODES_HELP + " (dex-run: 1 when any frame failed)\n"
 
 
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _non_negative_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a device index (0, 1, ...), got {s!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a device index (0, 1, ...), got {v}")
-    return v
 
 
 def _viz_range(s: str) -> tuple[float, float]:
@@ -91,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bundle", help="bundle directory (dex-export --out ...)")
     p.add_argument("sources", nargs="*", metavar="SOURCE", help="image files, folders, glob patterns, video files")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
-    p.add_argument("--device", type=_non_negative_int, metavar="N",
+    p.add_argument("--device", type=int_at_least(0, "a device index (0, 1, ...)"), metavar="N",
                    help="read camera device N (cv2.VideoCapture) until Ctrl-C")
     g = p.add_argument_group("model")
     g.add_argument("--camera", metavar="FILE", help="camera calibration file (default: the bundle's camera)")
@@ -100,13 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8", "auto"],
                    help="which of the bundle's graphs (default fp32); auto: the fastest gated graph on this CPU "
                         "(a <= 1 s timed probe at start-up, cached; the choice is in the run summary)")
-    g.add_argument("--threads", type=_positive_int, default=None,
+    g.add_argument("--threads", type=int_at_least(1), default=None,
                    help="intra-op threads (default: the backend's; with --ray 1 per actor)")
     g.add_argument("--variant", default="dex", choices=["dex", "base"], help="dex (range) or base graph")
     g.add_argument("--labels", metavar="NAMES",
                    help="segmentation bundles: comma-separated labels (default: the bundle's default labels)")
     g = p.add_argument_group("frames")
-    g.add_argument("--every", type=_positive_int, default=1, metavar="N", help="every N-th frame (default 1)")
+    g.add_argument("--every", type=int_at_least(1), default=1, metavar="N", help="every N-th frame (default 1)")
     g.add_argument("--start", metavar="POS", help="first frame: a frame number or seconds (4.5s)")
     g.add_argument("--end", metavar="POS", help="stop before this frame / time")
     g.add_argument("--resume", action="store_true", help="skip frames whose output files all exist")
@@ -120,18 +102,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="picture: the colourised range (default) or side by side with the input")
     g.add_argument("--viz-range", type=_viz_range, metavar="LO,HI",
                    help="fixed colour scale in metres (default: per frame, 2nd-98th percentile)")
-    g.add_argument("--points-stride", type=_positive_int, default=1, metavar="N",
+    g.add_argument("--points-stride", type=int_at_least(1), default=1, metavar="N",
                    help="every N-th row and column in PLY files and Rerun points (default 1)")
-    g.add_argument("--writers", type=_positive_int, default=2, metavar="N",
+    g.add_argument("--writers", type=int_at_least(1), default=2, metavar="N",
                    help="encoder threads (default 2; MP4 frames stay in order)")
     g.add_argument("--rerun", action="store_true", help="log to Rerun (spawns the viewer unless --rerun-save)")
     g.add_argument("--rerun-save", metavar="FILE.rrd", help="write the Rerun recording to a file")
     g = p.add_argument_group("ray")
     g.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run on Ray: a local instance (or RAY_ADDRESS), or the cluster at ADDRESS")
-    g.add_argument("--ray-actors", type=_positive_int, metavar="N", help="actors (default: CPUs // --ray-cpus)")
+    g.add_argument("--ray-actors", type=int_at_least(1), metavar="N", help="actors (default: CPUs // --ray-cpus)")
     g.add_argument("--ray-cpus", type=float, metavar="C", help="CPUs per actor (default: --threads)")
-    g.add_argument("--ray-batch", type=_positive_int, default=4, metavar="B", help="frames per batch (default 4)")
+    g.add_argument("--ray-batch", type=int_at_least(1), default=4, metavar="B", help="frames per batch (default 4)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object (also on failure)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     return p
