@@ -1,5 +1,7 @@
-"""What Extenders cost on a CNN: VNL (ResNeXt-101, NYU) at its native 385x385, with the paper's 72/18/9/4/2
-Extenders on the five residual stages, fp32.
+"""What Extenders cost on a CNN, fp32: VNL (ResNeXt-101, NYU) at its native 385x385 with the paper's 72/18/9/4/2
+Extenders on the five residual stages, or SED (CLIP ConvNeXt-B) at its native 768x768 CLIP input with the paper's
+24/12/6/3 Extenders on the four ConvNeXt stages (the SED graphs also take the class features of the bundle's 10
+default labels as their second input; the decoder's cost depends on the number of classes).
 
 1. Whole graph: a ``--with-base`` bundle (dex-export, fp32 ONNX + OpenVINO, gated) timed by ``dex-profile``'s
    paired runner (``runtime.overhead.profile_bundle``: base and DEX loaded side by side, called in alternating
@@ -12,10 +14,10 @@ Extenders on the five residual stages, fp32.
    as its own ONNX graph on that stage's map (1, C, h, w), timed in both runtimes (median of ``--runs`` calls) and
    put next to the base graph's median latency. Early stages have the big maps (res1/res2 at H/4: 97x97).
 
-    python -m benchmarks.cnn_extender_cost [--model vnl|vnl-tiny] [--size 385x385] [--runs 10] [--threads 1,2]
+    python -m benchmarks.cnn_extender_cost [--model vnl|vnl-tiny|sed|sed-tiny] [--size 385x385] [--runs 10] [--threads 1,2]
                                            [--bundle DIR] [--keep DIR] [--out results.json]
 
-Weights are the parity fixtures' deterministic fill (no trained VNL here); Extender E ~ N(0, 0.3²). Latency does
+Weights are the parity fixtures' deterministic fill (no trained VNL or SED here); Extender E ~ N(0, 0.3²). Latency does
 not depend on the values. Prints the tables and writes ``benchmarks/results/cnn_extender_cost_<model>.json``.
 """
 from __future__ import annotations
@@ -29,7 +31,11 @@ from pathlib import Path
 
 from benchmarks.common import random_extenders, write_result
 
-MODELS = {"vnl": "nyu", "vnl-tiny": "tiny"}
+#: --model -> (family, variant, stage names)
+MODELS = {"vnl": ("vnl", "nyu", ("res1 (stem)", "res2", "res3", "res4", "res5")),
+          "vnl-tiny": ("vnl", "tiny", ("res1 (stem)", "res2", "res3", "res4", "res5")),
+          "sed": ("sed", "convnext_b_768", ("stage1 (H/4)", "stage2 (H/8)", "stage3 (H/16)", "stage4 (H/32)")),
+          "sed-tiny": ("sed", "tiny", ("stage1 (H/4)", "stage2 (H/8)", "stage3 (H/16)", "stage4 (H/32)"))}
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -79,11 +85,11 @@ def _time_graph(backend: str, path: Path, shape: tuple[int, ...], threads: int, 
     return statistics.median(ts)
 
 
-def _export(variant: str, ck: Path, size: tuple[int, int], out: Path, threads: int | None):
+def _export(family: str, variant: str, ck: Path, size: tuple[int, int], out: Path, threads: int | None):
     from dex_edge.export.api import ExportOptions, export_bundle
 
     t0 = time.perf_counter()
-    rep = export_bundle(ExportOptions(out=out, backbone="vnl", variant=variant, weights="random", ckpt=str(ck),
+    rep = export_bundle(ExportOptions(out=out, backbone=family, variant=variant, weights="random", ckpt=str(ck),
                                       size=size, with_base=True, quiet=False, force=True, threads=threads))
     secs = time.perf_counter() - t0
     print(f"[cnn_extender_cost] exported in {secs:.0f} s", file=sys.stderr, flush=True)
@@ -117,10 +123,9 @@ def _whole_graph(bundle: Path, threads: list[int], backends: list[str], runs: in
 
 
 def _per_stage(stack, cost, shapes, work: Path, threads: list[int], backends: list[str], runs: int,
-               base_p50: dict):
+               base_p50: dict, names: tuple[str, ...]):
     """Each stage's fused Extender timed alone: (table rows, result dicts)."""
     graphs = _stage_graphs(stack, shapes, work)
-    names = ["res1 (stem)", "res2", "res3", "res4", "res5"]
     keys = [(b, t) for b in backends for t in threads]
     rows, per = [], []
     for c in cost.per_layer:
@@ -135,7 +140,7 @@ def _per_stage(stack, cost, shapes, work: Path, threads: list[int], backends: li
                      f"{flops / 1e6:.1f}", f"{100 * flops / cost.backbone_flops:.3f} %"]
                     + [f"{ms[k]:.2f} ({100 * ms[k] / base_p50[k]:.2f} %)" for k in keys])
     tot = sum(p["flops"] for p in per)
-    rows.append(["all five", "", "", f"{tot / 1e6:.1f}", f"{100 * tot / cost.backbone_flops:.3f} %"]
+    rows.append([f"all {len(per)}", "", "", f"{tot / 1e6:.1f}", f"{100 * tot / cost.backbone_flops:.3f} %"]
                 + [f"{sum(p['ms'][f'{b}/{t}'] for p in per):.2f} "
                    f"({sum(p['pct_of_base_p50'][f'{b}/{t}'] for p in per):.2f} %)" for b, t in keys])
     return rows, per
@@ -148,17 +153,17 @@ def _stage_shapes(adapter, size: tuple[int, int]) -> dict[int, tuple[int, ...]]:
     hooks = [s.module.register_forward_hook(lambda m, i, o, k=s.index: shapes.__setitem__(k, tuple(o.shape)))
              for s in adapter.sites()]
     with torch.no_grad():
-        adapter.model(torch.zeros(1, 3, *size))
+        adapter.forward(torch.zeros(1, 3, *size))
     for h in hooks:
         h.remove()
     return shapes
 
 
-def _print_summary(variant, size, cost, f_base, f_dex, export) -> None:
+def _print_summary(model, size, cost, f_base, f_dex, export) -> None:
     from benchmarks.common import table
 
     added = f_dex.total - f_base.total
-    print(f"\nVNL {variant} at {size[0]}x{size[1]}, fp32: backbone {cost.backbone_flops / 1e9:.1f} GFLOP (torch), "
+    print(f"\n{model} at {size[0]}x{size[1]}, fp32: backbone {cost.backbone_flops / 1e9:.1f} GFLOP (torch), "
           f"graphs base {f_base.gflops:.2f} / DEX {f_dex.gflops:.2f} GFLOP (ONNX): Extenders add "
           f"{added / 1e6:.1f} MFLOP = {100 * added / f_base.total:.3f} %; analytic {cost.extender_flops / 1e6:.1f} "
           f"MFLOP = {100 * cost.flops_ratio:.3f} %; Extender parameters {cost.extender_params_fused:,} fused "
@@ -173,11 +178,11 @@ def _print_summary(variant, size, cost, f_base, f_dex, export) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="vnl", choices=tuple(MODELS))
-    ap.add_argument("--size", type=_size, default=None, help="HxW (default: the native 385x385)")
+    ap.add_argument("--size", type=_size, default=None, help="HxW (default: the model's native size)")
     ap.add_argument("--runs", type=int, default=10, help="paired runs per backend and thread count (default 10)")
     ap.add_argument("--threads", default="1,2", help="comma list of thread counts (default 1,2)")
     ap.add_argument("--backends", default="onnxruntime,openvino")
-    ap.add_argument("--bundle", help="reuse this --with-base VNL bundle instead of exporting one")
+    ap.add_argument("--bundle", help="reuse this --with-base bundle of --model instead of exporting one")
     ap.add_argument("--keep", help="export the bundle to this directory and keep it")
     ap.add_argument("--out", help="result JSON (default benchmarks/results/cnn_extender_cost_<model>.json)")
     a = ap.parse_args(argv)
@@ -191,9 +196,9 @@ def main(argv: list[str] | None = None) -> int:
 
     threads = [int(t) for t in a.threads.split(",") if t.strip()]
     backends = [b for b in a.backends.split(",") if b.strip()]
-    variant = MODELS[a.model]
+    family, variant, names = MODELS[a.model]
     torch.set_num_threads(max(threads))
-    ad = create_backbone("vnl", variant=variant, weights="random")
+    ad = create_backbone(family, variant=variant, weights="random")
     size = tuple(a.size) if a.size else tuple(ad.default_size)
     with tempfile.TemporaryDirectory() as td:
         td = Path(td)
@@ -205,21 +210,21 @@ def main(argv: list[str] | None = None) -> int:
         export = None
         bundle = Path(a.bundle) if a.bundle else Path(a.keep) if a.keep else td / "bundle"
         if not a.bundle:
-            secs, gates, stages = _export(variant, ck, size, bundle, max(threads))
+            secs, gates, stages = _export(family, variant, ck, size, bundle, max(threads))
             export = {"seconds": round(secs, 1), "gates": gates, "stages": stages}
         f_base, f_dex = count_flops(bundle / "base_fp32.onnx"), count_flops(bundle / "dex_fp32.onnx")
         whole_rows, whole, base_p50 = _whole_graph(bundle, threads, backends, a.runs)
-        stage_rows, per_stage = _per_stage(stack, cost, shapes, td, threads, backends, a.runs, base_p50)
+        stage_rows, per_stage = _per_stage(stack, cost, shapes, td, threads, backends, a.runs, base_p50, names)
 
     stage_head = ["stage", "C x h x w", "M", "MFLOP", "of backbone FLOPs"] + [
         f"{'ORT' if b == 'onnxruntime' else 'OV'} {t}t ms (of base)" for b in backends for t in threads]
     whole_head = ["backend", "threads", "base p50 ms", "DEX p50 ms", "DEX/base (95% CI)", "added", "pairs"]
-    _print_summary(variant, size, cost, f_base, f_dex, export)
+    _print_summary(f"{family}/{variant}", size, cost, f_base, f_dex, export)
     print("\nper stage (the fused Extender alone on the stage's map, median ms, and its share of the base graph):")
     print(table(stage_head, stage_rows))
     print("\nwhole graph (paired A B / B A runs):")
     write_result(f"cnn_extender_cost_{a.model}", whole_head, whole_rows, {
-        "model": f"vnl/{variant}", "size": list(size), "threads": threads, "backends": backends, "runs": a.runs,
+        "model": f"{family}/{variant}", "size": list(size), "threads": threads, "backends": backends, "runs": a.runs,
         "num_extenders_per_layer": stack.num_extenders_per_layer, "cost": cost.to_dict(),
         "graph_flops": {"base": f_base.to_dict(), "dex": f_dex.to_dict(), "added": f_dex.total - f_base.total,
                         "added_share": (f_dex.total - f_base.total) / f_base.total},

@@ -76,8 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-passing", action="store_true",
                    help="when some graphs fail their gate, write the ones that passed (the failed ones are listed "
                         "in the manifest and the report) instead of writing nothing")
-    p.add_argument("--labels", help="segmentation backbones (lseg): the bundle's default labels, comma-separated "
-                                    "(e.g. road,car,person,other; default: the paper's WoodScape list)")
+    p.add_argument("--labels", help="segmentation backbones (lseg, sed): the bundle's default labels, "
+                                    "comma-separated (e.g. road,car,person,other), or @FILE with one label per line "
+                                    "(SED: a line 'car, automobile' is one label with synonyms); default: the "
+                                    "paper's WoodScape list")
     p.add_argument("--out", required=True, help="bundle directory to write (refused if it exists, see --force)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
@@ -88,17 +90,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from dex_edge.export.api import ExportOptions, export_bundle
+    from dex_edge.runtime.segmentation import labels_argument
 
-    opts = ExportOptions(out=Path(args.out), backbone=args.backbone, variant=args.variant, weights=args.weights,
-                         ckpt=args.ckpt, size=args.size, camera=args.camera, formats=args.formats,
-                         precisions=args.precision, opset=args.opset, exporter=args.exporter,
-                         calib_images=args.calib_images, simplify=not args.no_simplify, with_base=args.with_base,
-                         batch=args.batch, force=args.force, quiet=args.quiet or args.json,
-                         gate_inputs=args.gate_inputs, threads=args.threads, keep_passing=args.keep_passing,
-                         labels=args.labels)
+    def options() -> ExportOptions:
+        return ExportOptions(out=Path(args.out), backbone=args.backbone, variant=args.variant, weights=args.weights,
+                             ckpt=args.ckpt, size=args.size, camera=args.camera, formats=args.formats,
+                             precisions=args.precision, opset=args.opset, exporter=args.exporter,
+                             calib_images=args.calib_images, simplify=not args.no_simplify, with_base=args.with_base,
+                             batch=args.batch, force=args.force, quiet=args.quiet or args.json,
+                             gate_inputs=args.gate_inputs, threads=args.threads, keep_passing=args.keep_passing,
+                             labels=labels_argument(args.labels))
 
     def work() -> int:
-        rep = export_bundle(opts)
+        rep = export_bundle(options())
         if args.json:
             print(dumps(rep.to_dict()))
         else:

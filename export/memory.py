@@ -5,7 +5,9 @@ site's exact layout at that size (tokens: N, D; maps: C and stride), then scales
 
 * token sites: activations ``≈ 12 · N · D`` floats per block (q, k, v, MLP hidden, residual) and the attention
   matrix ``heads · N²`` floats (heads = D / 64), the largest block at a time;
-* map sites: ``C · (H/s) · (W/s)`` floats per site, all kept (skip connections, decoders);
+* map sites: ``C · h · w`` floats per site, all kept (skip connections, decoders), with ``h · w`` fitted
+  linearly in the image area from the two probes (``C·(H/s)·(W/s)`` for a fully convolutional net; constant
+  for a backbone that resizes to a fixed input inside, e.g. SED's 768² CLIP input);
 * weights: held by torch, the ONNX file, ONNX Runtime and OpenVINO at once (4 copies);
 * activations: held by torch, ONNX Runtime's arena and OpenVINO during the gates (3 copies).
 
@@ -98,8 +100,13 @@ def estimate_export_memory(adapter, height: int, width: int, probed=None) -> Mem
                 act_tokens = block
                 notes = [f"attention over {int(n):,} tokens x {heads} heads"]
         else:
-            c, h_site, w_site = shape[-3], shape[-2], shape[-1]
-            act_maps += c * h_site * w_site * area / a0
+            e0 = float(shape[-3] * shape[-2] * shape[-1])
+            if len(probes) > 1:
+                a1, s1 = float(sizes[1][0] * sizes[1][1]), probes[1][i][1]
+                g = (float(s1[-3] * s1[-2] * s1[-1]) - e0) / (a1 - a0)
+                act_maps += max(e0, e0 + g * (area - a0))
+            else:
+                act_maps += e0 * area / a0
     weight_bytes = sum(p.numel() * p.element_size() for p in adapter.model.parameters())
     act_bytes = int(FLOAT_BYTES * (act_tokens + act_maps))
     if act_maps:

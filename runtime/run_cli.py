@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="intra-op threads (default: the backend's; with --ray 1 per actor)")
     g.add_argument("--variant", default="dex", choices=["dex", "base"], help="dex (range) or base graph")
     g.add_argument("--labels", metavar="NAMES",
-                   help="segmentation bundles: comma-separated labels (default: the bundle's default labels)")
+                   help="segmentation bundles: comma-separated labels, or @FILE with one label per line (a line may "
+                        "hold a synonym label 'car, automobile' for SED bundles; default: the bundle's labels)")
     g = p.add_argument_group("frames")
     g.add_argument("--every", type=int_at_least(1), default=1, metavar="N", help="every N-th frame (default 1)")
     g.add_argument("--start", metavar="POS", help="first frame: a frame number or seconds (4.5s)")
@@ -137,9 +138,10 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def _options(args: argparse.Namespace) -> Any:
     from dex_edge.runtime.outputs import DEFAULT_SAVE, OutputOptions, parse_formats, parse_save
-    from dex_edge.runtime.segmentation import parse_labels
+    from dex_edge.runtime.segmentation import labels_argument, parse_labels
 
-    labels = None if args.labels is None else parse_labels(args.labels, (), arg="--labels")
+    given = labels_argument(args.labels)
+    labels = None if given is None else parse_labels(given, (), arg="--labels")
     return OutputOptions(save=parse_save(args.save or DEFAULT_SAVE), formats=parse_formats(args.formats),
                          viz=args.viz, viz_range=args.viz_range, points_stride=args.points_stride, every=args.every,
                          labels=labels)

@@ -18,7 +18,9 @@ tokenizer vocabulary and licence, the default labels and the logit scale. Per fr
    export size, ``labels`` may differ from ``logits.argmax(0)`` at class boundaries: labels are the graph-size
    decision, logits the smooth map).
 
-Labels are given as a sequence of strings or one comma-separated string. Refused with
+Labels are given as a sequence of strings or one comma-separated string; on the command lines (``--labels`` of
+dex-export and dex-run) also as ``@FILE``, one label per line (:func:`labels_argument`), the only way to give a
+synonym label such as ``car, automobile`` there (SED splits a label at ``", "`` into synonyms). Refused with
 :class:`~dex_edge.runtime.errors.TokenizerError` (naming the argument): no labels, an empty label, a duplicate,
 a label longer than the context length (77 tokens with start/end; refused, not truncated: a cut label would
 silently mean something else), more than :data:`MAX_LABELS`.
@@ -82,6 +84,47 @@ def parse_labels(labels: str | Sequence[str] | None, default: Sequence[str], arg
     if len(out) > MAX_LABELS:
         raise TokenizerError(f"{arg}: {len(out)} labels, at most {MAX_LABELS}")
     return tuple(out)
+
+
+MAX_LABEL_FILE_BYTES = 1 << 20
+
+
+def labels_argument(value: str | None, arg: str = "--labels") -> str | tuple[str, ...] | None:
+    """A command line's labels: ``None`` → None; ``"@FILE"`` → the file's labels, one per line (UTF-8; blank
+    lines and lines starting with ``#`` skipped; a line may hold a synonym label ``car, automobile``); anything
+    else is returned as given (comma-separated, split by :func:`parse_labels`). Raises TokenizerError naming
+    ``arg`` and the file when it cannot be read, is not UTF-8 text, is over 1 MiB or holds no label.
+
+    >>> labels_argument("road,car")
+    'road,car'
+    """
+    if value is None or not value.startswith("@"):
+        return value
+    from pathlib import Path
+
+    path = Path(value[1:])
+    where = f"{arg} @{path}"
+    if not value[1:]:
+        raise TokenizerError(f"{arg} @: expected a file name after '@' (one label per line)")
+    try:
+        size = path.stat().st_size
+        if size > MAX_LABEL_FILE_BYTES:
+            raise TokenizerError(f"{where}: {size} bytes, expected a label file of at most "
+                                 f"{MAX_LABEL_FILE_BYTES} bytes (one label per line)")
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise TokenizerError(f"{where}: no such file (expected one label per line)") from None
+    except IsADirectoryError:
+        raise TokenizerError(f"{where}: is a directory, expected a text file with one label per line") from None
+    except UnicodeDecodeError as e:
+        raise TokenizerError(f"{where}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise TokenizerError(f"{where}: cannot read ({e.strerror or e})") from None
+    labels = tuple(ln.strip() for ln in text.lstrip("\ufeff").splitlines()
+                   if ln.strip() and not ln.strip().startswith("#"))
+    if not labels:
+        raise TokenizerError(f"{where}: holds no label (expected one label per line; '#' starts a comment)")
+    return labels
 
 
 # --- numpy head: logits, upsample, labels ---------------------------------------------------------------------
@@ -288,5 +331,5 @@ def default_graph_inputs(bundle: Any, backend: str, threads: int | None = None) 
     return {str(spec["class_features_input"]["name"]): TextEncoder(bundle, backend, threads).features(None).features}
 
 
-__all__ = ["default_graph_inputs", "SEG_EMBEDDING", "SEG_CLASS_LOGITS", "SEG_KINDS", "LabelFeatures", "TextEncoder", "SegmentationHead", "segmentation_head", "parse_labels", "label_logits",
+__all__ = ["default_graph_inputs", "SEG_EMBEDDING", "SEG_CLASS_LOGITS", "SEG_KINDS", "LabelFeatures", "TextEncoder", "SegmentationHead", "segmentation_head", "parse_labels", "labels_argument", "label_logits",
            "upsample2_align_corners", "argmax_channels", "trim_tokens", "labels_to_image", "MAX_LABELS", "TEXT_INPUT", "TEXT_OUTPUT"]

@@ -15,6 +15,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dex_edge.export.api import ExportOptions, export_bundle  # noqa: E402
+from dex_edge.export.backbones import create_backbone  # noqa: E402
 from dex_edge.export.bundle_writer import OWNER_FILE, clean_stale  # noqa: E402
 from dex_edge.export.cli import main as cli_main  # noqa: E402
 from dex_edge.export.errors import BackboneError, ExportError  # noqa: E402
@@ -75,6 +76,35 @@ def test_json_failure_is_strict_json(tmp_path, capsys):
     out = capsys.readouterr().out
     doc = json.loads(out, parse_constant=lambda c: pytest.fail(f"non-strict JSON token {c}"))
     assert doc == {"ok": False, "error": doc["error"], "exit_code": 2} and "--force" in doc["error"]
+
+
+def test_memory_estimate_follows_how_each_backbone_scales_its_maps():
+    """Map sites scale as the probes show: VNL (fully convolutional) with the image area, SED (resized to its fixed
+    CLIP input inside) not at all, so a 768x768 SED export is not refused for terabytes of maps it never makes."""
+    from dex_edge.export.memory import estimate_export_memory, probe
+
+    vnl = create_backbone("vnl", variant="tiny", weights="random")
+    pv = probe(vnl)
+    small, big = (estimate_export_memory(vnl, s, s, pv).activation_bytes for s in (64, 256))
+    assert big / small == pytest.approx(16.0, rel=0.1)  # 16x the area; the +-1 px of odd strides is < 10 %
+    sed = create_backbone("sed", variant="tiny", weights="random")
+    ps = probe(sed)
+    r = sed.cfg.clip_resolution
+    at = {s: estimate_export_memory(sed, s, s, ps).activation_bytes for s in (64, r, 4 * r)}
+    assert at[64] == at[r] == at[4 * r]
+    # the four stage maps at the CLIP input (strides 4, 8, 16, 32), in float32
+    want = 4 * sum(c * (r // st) ** 2 for c, st in zip(sed.cfg.widths, (4, 8, 16, 32)))
+    assert at[r] == pytest.approx(want, rel=1e-6)
+
+
+def test_a_missing_label_file_is_named_before_work(tmp_path, capsys):
+    """``--labels @FILE`` is read before any backbone is built; a missing file is a usage error naming it."""
+    lab = tmp_path / "labels.txt"
+    assert cli_main(["--backbone", "sed", "--variant", "tiny", "--weights", "random", "--labels", f"@{lab}",
+                     "--out", str(tmp_path / "b"), "--json"]) == 2
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["ok"] is False and str(lab) in doc["error"] and "no such file" in doc["error"]
+    assert not (tmp_path / "b").exists()
 
 
 def test_nan_in_backbone_weights_is_named_at_load(tmp_path):

@@ -201,6 +201,40 @@ def test_dex_run_writes_the_label_png(exported, sessions, tmp_path):
     assert pic.shape[0] == SIZE[0] and pic.shape[1] > SIZE[1]  # the labels, then the legend
 
 
+def test_dex_run_takes_a_synonym_label_from_a_label_file(exported, sessions, tmp_path):
+    """``--labels @FILE``: one label per line, so a line 'car, automobile' is one class with two synonyms (the
+    only way to give one on a command line, where a comma separates labels); comments and blank lines skipped."""
+    from dex_edge.runtime.run_cli import main
+
+    img = gate_images(*SIZE, 4, seed=0)[2]
+    src = tmp_path / "frame.png"
+    cv2.imwrite(str(src), img[..., ::-1])
+    (tmp_path / "labels.txt").write_text("# classes\ncar, automobile\n\nroad\n", encoding="utf-8")
+    assert main([str(exported[0]), str(src), "--out", str(tmp_path / "out"), "--labels", f"@{tmp_path / 'labels.txt'}",
+                 "-q", "--backend", "onnxruntime", "--threads", "2"]) == 0
+    labels = np.load(tmp_path / "out" / "frame.labels.npy")
+    want = sessions["onnxruntime"].run(img, labels=["car, automobile", "road"])
+    assert want.label_names == ("car, automobile", "road")
+    assert np.array_equal(labels, want.labels)   # the same graphs and features: bit-identical
+
+
+@pytest.mark.parametrize("content, expect", [(None, "no such file"), (b"", "holds no label"),
+                                             (b"# only a comment\n\n", "holds no label"),
+                                             (b"road\n\xff\xfecar\n", "not UTF-8 text")])
+def test_a_bad_label_file_is_refused_naming_it(exported, tmp_path, capsys, content, expect):
+    from dex_edge.runtime.run_cli import main
+
+    lab = tmp_path / "labels.txt"
+    if content is not None:
+        lab.write_bytes(content)
+    src = tmp_path / "frame.png"
+    cv2.imwrite(str(src), gate_images(*SIZE, 1, seed=0)[0])
+    code = main([str(exported[0]), str(src), "--out", str(tmp_path / "out"), "--labels", f"@{lab}", "--json"])
+    err = json.loads(capsys.readouterr().out)
+    assert code == 2 and not err["ok"] and expect in err["error"] and str(lab) in err["error"]
+    assert not (tmp_path / "out").exists()       # refused before any frame or output
+
+
 def test_manifest_refuses_a_template_count_that_does_not_match(exported, tmp_path):
     from dex_edge.runtime import Session
 
