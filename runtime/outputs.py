@@ -15,7 +15,9 @@ labels   segmentation bundles: ``NAME.labels.png``, the colour-coded labels with
          (``viz`` on a segmentation bundle draws the same picture, so videos get a label MP4)
 ======== ============================================================================================
 
-``--formats png,npy`` (default both) chooses which of the two map files range and depth get. A killed run leaves
+``--formats png,npy`` (default both) chooses which of the two map files range and depth get; ``--png-level``
+(zlib level 0-9, default 1: OpenCV's fastest compressing level) trades PNG size for encoding time (0 stores the
+pixels uncompressed: several times faster to write, several times larger). A killed run leaves
 only whole files (temp files are dot-files beside their target, removed by :func:`remove_stale_temps` when a run
 resumes); an MP4 appears under its name only when its video has been processed to the end.
 """
@@ -40,6 +42,7 @@ MAP_FORMATS = ("png", "npy")
 DEFAULT_SAVE = ("viz", "range")
 SEGMENTATION_SAVE = ("labels",)  # dex-run's default for a segmentation bundle
 _MM_MAX = 65535
+PNG_LEVEL_DEFAULT = 1
 _DEFAULT_MP4_FPS = 30.0
 
 
@@ -68,7 +71,8 @@ def parse_formats(text: str | Sequence[str]) -> tuple[str, ...]:
 class OutputOptions:
     """save: kinds (:data:`SAVE_KINDS`); formats: map files for range/depth; viz: "range" | "side";
     viz_range: fixed (lo, hi) metres of the colour scale (None: per frame); points_stride: every n-th row and
-    column in the PLY; every: the frame step (sets the MP4 frame rate: the video's fps / every)."""
+    column in the PLY; every: the frame step (sets the MP4 frame rate: the video's fps / every); png_level: the
+    zlib level of every PNG written (0 = uncompressed … 9 = smallest)."""
 
     save: tuple[str, ...] = DEFAULT_SAVE
     formats: tuple[str, ...] = MAP_FORMATS
@@ -77,6 +81,7 @@ class OutputOptions:
     points_stride: int = 1
     every: int = 1
     labels: tuple[str, ...] | None = None  # segmentation: the labels every frame is run with (None: the bundle's)
+    png_level: int = PNG_LEVEL_DEFAULT
 
     def __post_init__(self) -> None:
         parse_save(self.save)
@@ -87,6 +92,8 @@ class OutputOptions:
             raise DexError(f"--viz-range {self.viz_range}: expected LO,HI metres with HI > LO")
         if isinstance(self.points_stride, bool) or int(self.points_stride) < 1:
             raise DexError(f"--points-stride {self.points_stride!r}: expected a positive integer")
+        if isinstance(self.png_level, bool) or not isinstance(self.png_level, int) or not 0 <= self.png_level <= 9:
+            raise DexError(f"--png-level {self.png_level!r}: expected an integer 0 (uncompressed) … 9 (smallest)")
 
     def frame_files(self, ref: FrameRef) -> list[str]:
         """Paths (relative to ``--out``) of the per-frame files of ``ref``."""
@@ -132,11 +139,12 @@ def as_float32_map(values_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(valid, values_m, np.nan).astype(np.float32)
 
 
-def _write_png(path: Path, img: np.ndarray) -> None:
+def write_png(path: Path, img: np.ndarray, level: int = PNG_LEVEL_DEFAULT) -> None:
+    """``img`` (H, W) uint16 / uint8 or (H, W, 3) BGR uint8 → a PNG at ``path``, atomically, zlib ``level``."""
     import cv2
 
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(os.fspath(tmp), img):
+        if not cv2.imwrite(os.fspath(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, int(level)]):
             raise OSError(f"{path}: OpenCV could not write the PNG")
 
 
@@ -228,7 +236,7 @@ class FrameWriter:
             for fmt in o.formats:
                 rel = f"{ref.name}.{kind}.{fmt}"
                 if fmt == "png":
-                    _write_png(out / rel, millimetres_u16(values, pred.valid))
+                    write_png(out / rel, millimetres_u16(values, pred.valid), o.png_level)
                 else:
                     _write_npy(out / rel, as_float32_map(values, pred.valid))
                 written.append(rel)
@@ -255,7 +263,7 @@ class FrameWriter:
         if ref.group is not None:
             return written, pic
         rel = f"{ref.name}.viz.png"
-        _write_png(out / rel, pic)
+        write_png(out / rel, pic, o.png_level)
         written.append(rel)
         return written, None
 
@@ -266,7 +274,8 @@ class FrameWriter:
         for fmt in self.options.formats:
             rel = f"{ref.name}.labels.{fmt}"
             if fmt == "png":
-                _write_png(self.out_dir / rel, render_labels(rgb, pred.labels, pred.label_names, "range"))
+                write_png(self.out_dir / rel, render_labels(rgb, pred.labels, pred.label_names, "range"),
+                          self.options.png_level)
             else:
                 _write_npy(self.out_dir / rel, np.asarray(pred.labels, dtype=np.int32))
             written.append(rel)
@@ -328,5 +337,5 @@ def remove_stale_temps(out_dir: Path, rel_paths: Iterable[str]) -> int:
 
 
 __all__ = ["SAVE_KINDS", "MAP_FORMATS", "DEFAULT_SAVE", "SEGMENTATION_SAVE", "OutputOptions", "FrameWriter", "FrameFailure", "Mp4Sink",
-           "parse_save", "parse_formats", "millimetres_u16", "as_float32_map", "is_done", "remove_stale_temps",
+           "parse_save", "parse_formats", "write_png", "PNG_LEVEL_DEFAULT", "millimetres_u16", "as_float32_map", "is_done", "remove_stale_temps",
            "viz_values"]

@@ -37,7 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from dex_edge.calib.errors import DexError
-from dex_edge.runtime.outputs import (DEFAULT_SAVE, MAP_FORMATS, FrameWriter, Mp4Sink, OutputOptions,
+from dex_edge.runtime.outputs import (DEFAULT_SAVE, MAP_FORMATS, FrameWriter, Mp4Sink, OutputOptions, write_png,
                                       remove_stale_temps)
 from dex_edge.runtime.pipeline import STAGES, RunSummary, plan_todo, stage_stats
 from dex_edge.runtime.sources import FramePosition, FrameRange, FrameReader, FrameRef, plan_frames
@@ -85,14 +85,7 @@ class FramePredictor:
             t = time.perf_counter()
             files, pic = self.writer.write(ref, rgb, pred)
             if pic is not None:  # a video frame's picture: staged for the MP4 the driver encodes
-                import cv2
-
-                from dex_edge.calib.atomic import atomic_path
-
-                staged = self.out / STAGING / f"{ref.name}.png"
-                with atomic_path(staged) as tmp:
-                    if not cv2.imwrite(os.fspath(tmp), pic):
-                        raise OSError(f"{staged}: cannot write the staged picture")
+                write_png(self.out / STAGING / f"{ref.name}.png", pic, self.writer.options.png_level)
             times["write"] = (time.perf_counter() - t) * 1e3
             return files, "", times
         except (DexError, OSError) as e:
@@ -159,7 +152,7 @@ def _assemble_videos(out: Path, refs: list[FrameRef], ok_names: set[str], option
 
 def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.PathLike, *,
             save: Sequence[str] = DEFAULT_SAVE, formats: Sequence[str] = MAP_FORMATS, viz: str = "range",
-            viz_range: tuple[float, float] | None = None, points_stride: int = 1, camera: Any = None,
+            viz_range: tuple[float, float] | None = None, points_stride: int = 1, png_level: int = 1, camera: Any = None,
             backend: str = "auto", precision: str = "fp32", variant: str = "dex", threads: int = 1,
             every: int = 1, start: str | None = None, end: str | None = None, resume: bool = False,
             actors: int | None = None, num_cpus: float | None = None, batch_size: int = 4,
@@ -177,7 +170,7 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
 
     options = OutputOptions(save=tuple(save), formats=tuple(formats), viz=viz,
                             viz_range=None if viz_range is None else tuple(viz_range), points_stride=points_stride,
-                            every=every)
+                            every=every, png_level=png_level)
     frange = FrameRange(every, None if start is None else FramePosition.parse(start, "--start"),
                         None if end is None else FramePosition.parse(end, "--end"))
     b = Bundle.open(bundle, verify=False)  # refuse a bad bundle here; every worker verifies the hashes
@@ -207,7 +200,8 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
     session_kwargs = {"backend": backend, "precision": precision, "threads": threads, "camera": camera,
                       "variant": variant}
     opt_dict = {"save": options.save, "formats": options.formats, "viz": options.viz,
-                "viz_range": options.viz_range, "points_stride": options.points_stride, "every": options.every}
+                "viz_range": options.viz_range, "points_stride": options.points_stride, "every": options.every,
+                "png_level": options.png_level}
     ctor = {"bundle": os.fspath(bundle), "out": os.fspath(out_dir), "options": opt_dict,
             "session_kwargs": session_kwargs}
     result = ds.map_batches(FramePredictor, fn_constructor_kwargs=ctor, batch_size=batch_size, batch_format="numpy",

@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fixed colour scale in metres (default: per frame, 2nd-98th percentile)")
     g.add_argument("--points-stride", type=int_at_least(1), default=1, metavar="N",
                    help="every N-th row and column in PLY files and Rerun points (default 1)")
+    g.add_argument("--png-level", type=int, choices=range(10), default=1, metavar="0-9",
+                   help="zlib level of every PNG (default 1, the fastest compressing level; 0 = uncompressed: "
+                        "several times faster to encode, several times larger)")
     g.add_argument("--writers", type=int_at_least(1), default=2, metavar="N",
                    help="encoder threads (default 2; MP4 frames stay in order)")
     g.add_argument("--rerun", action="store_true", help="log to Rerun (spawns the viewer unless --rerun-save)")
@@ -144,7 +147,7 @@ def _options(args: argparse.Namespace) -> Any:
     labels = None if given is None else parse_labels(given, (), arg="--labels")
     return OutputOptions(save=parse_save(args.save or DEFAULT_SAVE), formats=parse_formats(args.formats),
                          viz=args.viz, viz_range=args.viz_range, points_stride=args.points_stride, every=args.every,
-                         labels=labels)
+                         labels=labels, png_level=args.png_level)
 
 
 def _segmentation_options(session: Any, options: Any, save_given: bool) -> Any:
@@ -244,7 +247,8 @@ def _run_ray(args: argparse.Namespace, options: Any, out: Path) -> Any:
     from dex_edge.runtime.ray import predict
 
     return predict(args.bundle, args.sources, out, save=options.save, formats=options.formats, viz=options.viz,
-                   viz_range=options.viz_range, points_stride=options.points_stride, camera=args.camera,
+                   viz_range=options.viz_range, points_stride=options.points_stride, png_level=options.png_level,
+                   camera=args.camera,
                    backend=args.backend, precision=args.precision, variant=args.variant,
                    threads=args.threads or 1, every=args.every, start=args.start, end=args.end,
                    resume=args.resume, actors=args.ray_actors, num_cpus=args.ray_cpus, batch_size=args.ray_batch,

@@ -135,6 +135,29 @@ def test_maps_match_the_session(data, tmp_path, capsys):
         assert np.array_equal(np.load(out / f"{name}.affinity.npy"), p.affinity)
 
 
+def test_png_level_changes_size_not_pixels(data, tmp_path, capsys):
+    """--png-level 0 stores the pixels uncompressed: the same 16-bit range and picture, larger files."""
+    sizes = {}
+    for level in (0, 1):
+        out = tmp_path / f"l{level}"
+        code, doc = _run(capsys, data["bundle"], data["imgs"] / "frame_000000.png", "--out", out, "--save",
+                         "range,viz", "--formats", "png", "--png-level", level, "--backend", "onnxruntime",
+                         "--threads", 1)
+        assert code == 0 and doc["processed"] == 1
+        sizes[level] = {k: (out / f"frame_000000.{k}.png").stat().st_size for k in ("range", "viz")}
+        for k in ("range", "viz"):
+            sizes[level][k + "_px"] = cv2.imread(str(out / f"frame_000000.{k}.png"), cv2.IMREAD_UNCHANGED)
+    for k in ("range", "viz"):
+        assert np.array_equal(sizes[0][k + "_px"], sizes[1][k + "_px"])
+        assert sizes[0][k] > sizes[1][k]
+    # uncompressed: at least the raw pixel bytes (2 per range pixel, 3 per picture pixel)
+    assert sizes[0]["range"] >= 2 * H * W and sizes[0]["viz"] >= sizes[0]["viz_px"].size
+    with pytest.raises(SystemExit) as e:  # an argparse usage error, reported as JSON too
+        main([str(data["bundle"]), str(data["imgs"]), "--out", str(tmp_path / "x"), "--png-level", "10", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert e.value.code == 2 and doc["ok"] is False and "--png-level" in doc["error"]
+
+
 def test_ply_points_coloured_from_the_image(data, tmp_path, capsys):
     from dex_edge.runtime.ply import read_ply
 
@@ -263,7 +286,7 @@ def test_help_lists_exit_codes_and_every_option(capsys):
     assert e.value.code == 0
     text = capsys.readouterr().out
     for opt in ("--every", "--start", "--end", "--device", "--camera", "--backend", "--precision", "--threads",
-                "--variant", "--save", "--viz", "--rerun", "--rerun-save", "--resume", "--ray", "--ray-actors",
+                "--variant", "--save", "--viz", "--png-level", "--rerun", "--rerun-save", "--resume", "--ray", "--ray-actors",
                 "--json", "--quiet", "exit codes: 0 ok", "ray job submit"):
         assert opt in text, opt
 
