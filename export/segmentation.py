@@ -186,7 +186,10 @@ def export_text_side(side: TextSide, adapter: Any, formats: Sequence[str], work:
         refs = [{TEXT_OUTPUT: encode(torch.from_numpy(t)).numpy()} for t in full]
     tsets, refs = full + [trim_tokens(t) for t in full], refs + refs  # trimmed: what the runtime feeds
     t0 = time.perf_counter()
-    onnx_files = F.export_onnx(model, torch.from_numpy(side.tokens), work, f"{TEXT_STEM}_fp32.onnx", (TEXT_OUTPUT,),
+    # traced on two rows (both axes are dynamic): tracing keeps every activation alive, and SED's 800 default
+    # prompts (10 labels x 80 templates) at 77 tokens made that > 20 GB (the OOM of a 768 export)
+    example = torch.from_numpy(side.tokens[:2])
+    onnx_files = F.export_onnx(model, example, work, f"{TEXT_STEM}_fp32.onnx", (TEXT_OUTPUT,),
                                opset=opset, dynamic_batch=True, input_name=TEXT_INPUT,
                                batch_axis_name="prompts" if side.kind == SEG_CLASS_LOGITS else "labels",
                                dynamic_input_axes={1: "tokens"})
