@@ -1,6 +1,6 @@
 """dex-run throughput: end-to-end against the Session alone, memory over a long video, and the Ray path.
 
-    python -m benchmarks.run_bench [--frames 300] [--rounds 2] [--ray-frames 48]
+    python -m benchmarks.run_bench [--frames 300] [--rounds 2] [--ray-frames 48] [--outputs default,png-level-0,npy-only]
 
 1. **Video**: a ``--frames`` 1280×800 fisheye video of the demo world (the renderer through the KB fisheye of
    ``benchmarks/make_run_assets.py`` at full size; the camera turns on the spot, 6° per frame), written with
@@ -12,7 +12,10 @@
    Session's own fps (``Session.profile`` on the first frame, in memory: pre + infer + post, no decode, no files)
    and ``dex-run BUNDLE video.mp4 --out ... --json`` in a fresh process (decode + the same Session + writing
    ``viz,range``: a 16-bit PNG and a .npy per frame, the MP4 of the pictures), both with ``--threads 1`` so the
-   second core is left to the reader and writers. Ratio = dex-run fps / Session fps (goal ≥ 0.9); RSS growth =
+   second core is left to the reader and writers. ``--outputs`` picks what dex-run writes: ``default``
+   (``viz,range`` as above, PNGs at zlib level 1), ``png-level-0`` (the same, PNGs uncompressed) and ``npy-only``
+   (``--save range --formats npy``: the float32 range only, no picture, no MP4) -- what the encoders cost.
+   Ratio = dex-run fps / Session fps (goal ≥ 0.9); RSS growth =
    the RSS trend over the run (:func:`rss_trend_pct`: the slope of RSS sampled every 10 frames while the queues
    are full, frames 30 … end − 10), with the band the samples span (goal < 2 %). CPU ms per frame (process CPU time / frames, all threads)
    shows what decoding and encoding add to inference: the part that needs spare cores to be hidden.
@@ -166,20 +169,30 @@ def video_rows(raw: dict) -> list:
     return rows
 
 
-def bench_video(video: Path, bs: dict[str, Path], camera: str, rounds: int, runs: int) -> tuple[list, dict]:
+#: what dex-run writes per frame in each measured configuration (extra dex-run arguments): the default outputs,
+#: the same with uncompressed PNGs, and the lightest useful output (float32 range .npy only, no picture)
+OUTPUTS = {"default": [], "png-level-0": ["--png-level", "0"],
+           "npy-only": ["--save", "range", "--formats", "npy"]}
+
+
+def bench_video(video: Path, bs: dict[str, Path], camera: str, rounds: int, runs: int,
+                outputs: list[str]) -> tuple[list, dict]:
+    """Per round and bundle: the Session's own fps, then dex-run with each of ``outputs`` (keys of OUTPUTS),
+    each ratio against that round's Session fps."""
     import cv2
 
     ok, bgr = cv2.VideoCapture(str(video)).read()
     frame = np.ascontiguousarray(bgr[..., ::-1])
-    raw: dict[str, list] = {name: [] for name in bs}
+    raw: dict[str, list] = {f"{name} | {o}": [] for name in bs for o in outputs}
     for r in range(rounds):
         for name, b in bs.items():
             s = session_fps(b, frame, camera, runs)
-            d = dex_run(b, [str(video)], CACHE / f"out_{name}", camera)
-            raw[name].append({"session": s, "dex_run": d, "ratio": d["fps"] / s["fps"]})
-            print(f"round {r}: {name}: session {s['fps']:.2f} fps, dex-run {d['fps']:.2f} fps, ratio "
-                  f"{d['fps'] / s['fps']:.2f}, RSS trend {d['rss_growth_pct']:+.2f} %, load {s['load']}/{d['load']}",
-                  file=sys.stderr)
+            for o in outputs:
+                d = dex_run(b, [str(video)], CACHE / f"out_{name}", camera, OUTPUTS[o])
+                raw[f"{name} | {o}"].append({"session": s, "dex_run": d, "ratio": d["fps"] / s["fps"]})
+                print(f"round {r}: {name} | {o}: session {s['fps']:.2f} fps, dex-run {d['fps']:.2f} fps, ratio "
+                      f"{d['fps'] / s['fps']:.2f}, RSS trend {d['rss_growth_pct']:+.2f} %, load "
+                      f"{s['load']}/{d['load']}", file=sys.stderr)
     return video_rows(raw), raw
 
 
@@ -245,7 +258,7 @@ def paper_scale(per_actor_fps: float, startup_s: float, frames: int = 200_000, c
     return rows
 
 
-HEAD = ["bundle", "Session fps", "dex-run fps", "ratio (min-max)", "CPU ms/frame Session / dex-run",
+HEAD = ["bundle | outputs", "Session fps", "dex-run fps", "ratio (min-max)", "CPU ms/frame Session / dex-run",
         "RSS trend (band)", "load avg"]
 
 
@@ -276,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ray-frames", type=int, default=48)
     ap.add_argument("--skip-ray", action="store_true")
     ap.add_argument("--only", choices=["demo", "vits_like"], help="one bundle only")
+    ap.add_argument("--outputs", default=",".join(OUTPUTS),
+                    help=f"comma list of output configurations (default all: {', '.join(OUTPUTS)})")
     ap.add_argument("--retable", action="store_true", help="rebuild the tables from results/run_bench.json")
     args = ap.parse_args(argv)
     from dex_edge.calib.atomic import write_text_atomic
@@ -299,9 +314,13 @@ def main(argv: list[str] | None = None) -> int:
     bs = bundles()
     if args.only:
         bs = {args.only: bs[args.only]}
-    extra: dict = {"video": {"frames": args.frames, "size": [W, H], "save": "viz,range (png+npy, MP4)"},
+    outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
+    bad = [o for o in outputs if o not in OUTPUTS]
+    if bad or not outputs:
+        ap.error(f"--outputs {args.outputs!r}: expected a comma list of {', '.join(OUTPUTS)}")
+    extra: dict = {"video": {"frames": args.frames, "size": [W, H], "outputs": {o: OUTPUTS[o] for o in outputs}},
                    "loadavg_start": os.getloadavg(), "ray_frames": args.ray_frames}
-    _, extra["raw"] = bench_video(video, bs, camera, args.rounds, args.runs)
+    _, extra["raw"] = bench_video(video, bs, camera, args.rounds, args.runs, outputs)
     if not args.skip_ray:
         _, extra["ray"] = bench_ray(video, bs.get("demo", next(iter(bs.values()))), camera, args.ray_frames,
                                     args.rounds)
