@@ -17,6 +17,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -224,10 +225,40 @@ def onnx_to_int8(src: Path, dst: Path, quiet: bool = False, float_scopes: list[s
             f" (head: {', '.join(float_scopes or []) or 'none'})")
 
 
+#: NNCF PTQ settings :func:`openvino_to_int8` takes (``tuning``): ``preset`` "performance" (symmetric
+#: activations, NNCF's default) | "mixed" (asymmetric activations: GELU/softmax outputs are one-sided);
+#: ``smooth_quant`` the MatMul SmoothQuant alpha (NNCF's transformer default 0.95; -1 = off);
+#: ``bias_correction`` "fast" (default) | "full"
+INT8_TUNING_KEYS = ("preset", "smooth_quant", "bias_correction")
+
+
+def _nncf_tuning(nncf: Any, tuning: dict | None) -> dict:
+    """NNCF quantize() keyword arguments for ``tuning`` (see :data:`INT8_TUNING_KEYS`)."""
+    tuning = dict(tuning or {})
+    bad = sorted(set(tuning) - set(INT8_TUNING_KEYS))
+    if bad:
+        raise ExportError(f"int8 tuning {bad}: expected keys among {', '.join(INT8_TUNING_KEYS)}")
+    kw: dict = {}
+    if "preset" in tuning:
+        presets = {"performance": nncf.QuantizationPreset.PERFORMANCE, "mixed": nncf.QuantizationPreset.MIXED}
+        if tuning["preset"] not in presets:
+            raise ExportError(f"int8 preset {tuning['preset']!r}: expected performance or mixed")
+        kw["preset"] = presets[tuning["preset"]]
+    if "bias_correction" in tuning:
+        kw["fast_bias_correction"] = tuning["bias_correction"] != "full"
+    if "smooth_quant" in tuning:
+        from nncf.quantization.advanced_parameters import (AdvancedQuantizationParameters,
+                                                           AdvancedSmoothQuantParameters)
+        kw["advanced_parameters"] = AdvancedQuantizationParameters(
+            smooth_quant_alphas=AdvancedSmoothQuantParameters(matmul=float(tuning["smooth_quant"])))
+    return kw
+
+
 def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: list[np.ndarray],
                      model_type_transformer: bool, quiet: bool = False,
-                     float_scopes: list[str] | None = None) -> tuple[GraphFiles, str]:
-    """NNCF post-training INT8 quantisation of the fp32 IR with the given (1,3,H,W) float32 inputs."""
+                     float_scopes: list[str] | None = None, tuning: dict | None = None) -> tuple[GraphFiles, str]:
+    """NNCF post-training INT8 quantisation of the fp32 IR with the given (1,3,H,W) float32 inputs (``tuning``:
+    see :data:`INT8_TUNING_KEYS`; None = NNCF's defaults for the model type)."""
     try:
         import nncf
     except ImportError as e:
@@ -239,7 +270,7 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
     names = [op.get_friendly_name() for op in model.get_ops()]
     ignored = [n for n in names if _keep_float(n, list(float_scopes or []))]
     dataset = nncf.Dataset(calib_inputs)
-    kwargs = {}
+    kwargs = _nncf_tuning(nncf, tuning)
     if model_type_transformer:
         kwargs["model_type"] = nncf.ModelType.TRANSFORMER
     scope = nncf.IgnoredScope(names=ignored, types=["Softmax"], validate=False)

@@ -97,6 +97,20 @@ def test_memory_estimate_follows_how_each_backbone_scales_its_maps():
     assert at[r] == pytest.approx(want, rel=1e-6)
 
 
+def test_int8_tuning_maps_onto_nncf_and_refuses_unknown_keys():
+    nncf = pytest.importorskip("nncf")
+    from dex_edge.export.formats import _nncf_tuning
+
+    kw = _nncf_tuning(nncf, {"preset": "mixed", "smooth_quant": 0.5, "bias_correction": "full"})
+    assert kw["preset"] == nncf.QuantizationPreset.MIXED and kw["fast_bias_correction"] is False
+    assert kw["advanced_parameters"].smooth_quant_alphas.matmul == 0.5
+    assert _nncf_tuning(nncf, None) == {}
+    with pytest.raises(ExportError, match="bogus"):
+        _nncf_tuning(nncf, {"bogus": 1})
+    with pytest.raises(ExportError, match="performance or mixed"):
+        _nncf_tuning(nncf, {"preset": "fast"})
+
+
 def test_a_missing_label_file_is_named_before_work(tmp_path, capsys):
     """``--labels @FILE`` is read before any backbone is built; a missing file is a usage error naming it."""
     lab = tmp_path / "labels.txt"
