@@ -4,7 +4,9 @@
 * ``latency x N``: N Sessions with one thread each, one caller thread per Session (one per core), with OpenVINO's
   default CPU pinning and with ``ENABLE_CPU_PINNING: False``;
 * ``openvino THROUGHPUT``: one OpenVINO Session with ``PERFORMANCE_HINT: THROUGHPUT`` (OpenVINO picks the streams),
-  called from as many threads as it has streams (its infer requests are per thread).
+  called from as many threads as it has streams (its infer requests are per thread);
+* ``dynamic batch B`` (bundles exported with ``--batch dynamic`` only): one latency Session, all threads, one caller
+  that runs ``Session.run_batch`` on B images at a time (one graph call per B frames), B in ``--batch-sizes``.
 
 Each mode runs ``--seconds`` of back-to-back full ``Session.run`` calls (pre + graph + post on a 518²-sized or the
 bundle's image), and the modes are measured in interleaved blocks (A B C A B C ...), ``--blocks`` each, so machine
@@ -23,15 +25,27 @@ import numpy as np
 from benchmarks.common import write_result
 
 
+class Batched:
+    """A Session called with B images per call (a dynamic-batch bundle): ``run`` returns B frames' predictions."""
+
+    def __init__(self, session, batch: int) -> None:
+        self.session, self.batch = session, int(batch)
+
+    def run(self, image: np.ndarray) -> list:
+        return self.session.run_batch([image] * self.batch)
+
+
 def _measure(sessions: list, image: np.ndarray, seconds: float) -> float:
-    """frames/s of len(sessions) caller threads, thread i calling sessions[i] (the same object may repeat)."""
+    """frames/s of len(sessions) caller threads, thread i calling sessions[i] (the same object may repeat; a
+    :class:`Batched` counts B frames per call)."""
     stop = time.perf_counter() + seconds
     counts = [0] * len(sessions)
 
     def loop(i: int) -> None:
+        per_call = getattr(sessions[i], "batch", 1)
         while time.perf_counter() < stop:
             sessions[i].run(image)
-            counts[i] += 1
+            counts[i] += per_call
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=loop, args=(i,)) for i in range(len(sessions))]
@@ -48,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--blocks", type=int, default=3)
     ap.add_argument("--image-size", default=None, help="HxW of the input image (default: the export size)")
+    ap.add_argument("--batch-sizes", default="2,4", help="dynamic-batch bundles: images per run_batch call")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
 
@@ -68,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(n)],
         f"openvino THROUGHPUT ({streams} streams)": [tp] * streams,
     }
+    if probe.bundle.input.batch == "dynamic":
+        for b in (int(v) for v in a.batch_sizes.split(",") if v.strip()):
+            modes[f"dynamic batch {b} ({n} threads, run_batch)"] = [Batched(probe, b)]
     for sessions in modes.values():               # warm-up (not recorded): every caller's infer request allocated
         _measure(sessions, image, min(2.0, a.seconds))
     fps: dict[str, list[float]] = {k: [] for k in modes}

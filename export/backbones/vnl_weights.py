@@ -7,27 +7,26 @@ a training run's scheduler (old PyTorch pickled its ``lr_lambda`` functions; dil
 code) can only be read by executing that code. So:
 
 - ``.safetensors``: read directly.
-- ``.pth`` / ``.pt`` / ...: the pickle's globals are listed statically first (zip format); anything beyond torch's
-  weights-only allow-list plus numpy's scalar/dtype reconstructors (numbers such as a stored ``val_err``) is
-  refused *before* loading, naming the globals, and the error gives the one conversion command
-  (:data:`CONVERT_COMMAND`), which the user runs where they trust the file; it unpickles. The legacy (pre-1.6)
-  format cannot be listed statically; torch's weights-only unpickler then refuses at the first unsafe global.
+- ``.pth`` / ``.pt`` / ...: the pickle's globals are listed statically first (zip format); anything beyond the
+  one allow-list of every weights reader (:func:`dex_edge.export.backbones.weights.allowed_globals`: torch's
+  weights-only types, numpy's scalar/dtype reconstructors for numbers such as a stored ``val_err``, inert
+  training bookkeeping) is refused *before* loading, naming the globals, and the error gives the one conversion
+  command (:data:`CONVERT_COMMAND`), which the user runs where they trust the file; it unpickles. The legacy
+  (pre-1.6) format, upstream's own file, is read by the data-only reader of
+  :mod:`~dex_edge.export.backbones.legacy_torch` with the same allow-list.
 """
 from __future__ import annotations
 
-import contextlib
 import pickle
-import re
 import zlib
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from dex_edge.export.backbones.legacy_torch import (LegacyFormatError, UnsafeGlobal, is_legacy_torch_file,
-                                                  read_legacy_torch)
+from dex_edge.export.backbones.weights import read_torch_pickle
 from dex_edge.export.errors import BackboneError
 
 PREFIX = "depth_model."
@@ -35,30 +34,12 @@ CONVERT_COMMAND = "python -m dex_edge.export.convert_checkpoint vnl {src} {dst}"
 PICKLE_SUFFIXES = (".pth", ".pt", ".bin", ".ckpt", ".tar")
 
 
-def _numpy_safe_globals() -> list[tuple[Any, str]]:
-    """numpy's scalar and dtype reconstructors (data only: a dtype and raw bytes), under the names numpy 1.x
-    (``numpy.core``) and 2.x (``numpy._core``) pickles use, as (object, pickled name) pairs."""
-    try:
-        from numpy._core.multiarray import scalar                          # numpy >= 2
-    except ImportError:  # pragma: no cover - numpy 1.x
-        from numpy.core.multiarray import scalar  # type: ignore[no-redef]
-    out: list[tuple[Any, str]] = [(np.dtype, "numpy.dtype"), (scalar, "numpy._core.multiarray.scalar"),
-                                  (scalar, "numpy.core.multiarray.scalar")]
-    dtypes = getattr(np, "dtypes", None)
-    if dtypes is not None:
-        for n in dir(dtypes):
-            cls = getattr(dtypes, n)
-            if n.endswith("DType") and isinstance(cls, type) and n not in ("StringDType", "ObjectDType"):
-                out.append((cls, f"numpy.dtypes.{n}"))
-    return out
-
-
 def conversion_hint(path: Path) -> str:
     dst = path.with_suffix(".safetensors").name
     return CONVERT_COMMAND.format(src=path, dst=dst)
 
 
-def _refusal(path: Path, globals_: list[str]) -> BackboneError:
+def _refusal(path: Path, globals_: Sequence[str]) -> BackboneError:
     what = ", ".join(sorted(globals_)[:6]) + (" ..." if len(globals_) > 6 else "")
     return BackboneError(
         f"--weights {path}: refused to load: the pickle references {what}, which is not tensor data; reading it "
@@ -68,36 +49,14 @@ def _refusal(path: Path, globals_: list[str]) -> BackboneError:
 
 
 def read_torch_weights(path: Path) -> Any:
-    """The object in a torch pickle file, read weights-only (see the module docstring); refusals name the file."""
-    allowed = _numpy_safe_globals()
-    import zipfile
-
-    if not zipfile.is_zipfile(path) and is_legacy_torch_file(path):
-        # pre-1.6 format (upstream's own file): recent torch cannot read it weights-only; our reader allows only
-        # tensor data and refuses any other global by name before anything from the file runs
-        try:
-            return read_legacy_torch(path, {name: obj for obj, name in allowed})
-        except UnsafeGlobal as e:
-            raise _refusal(path, e.names) from None
-        except (LegacyFormatError, OSError) as e:
-            raise BackboneError(f"--weights {path}: not a readable legacy torch checkpoint ({e})") from None
-    scan = getattr(torch.serialization, "get_unsafe_globals_in_checkpoint", None)      # torch >= 2.5
-    if scan is not None and zipfile.is_zipfile(path):
-        try:
-            unsafe = scan(str(path))
-        except Exception as e:  # noqa: BLE001 - a torchscript archive or a corrupt zip
-            raise BackboneError(f"--weights {path}: not a torch.save checkpoint ({e})") from None
-        extra = sorted(set(unsafe) - {name for _, name in allowed})
-        if extra:
-            raise _refusal(path, extra)
-    allow = getattr(torch.serialization, "safe_globals", None)                          # torch >= 2.5
+    """The object in a torch pickle file, read weights-only (see the module docstring;
+    :func:`~dex_edge.export.backbones.weights.read_torch_pickle` with the one allow-list); refusals name the
+    file and give the conversion command."""
     try:
-        with allow(allowed) if allow is not None else contextlib.nullcontext():
-            return torch.load(str(path), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        found = re.findall(r"GLOBAL ([\w.]+)", str(e)) or ["a global outside the weights-only allow-list"]
-        raise _refusal(path, found) from None
-    except (RuntimeError, EOFError, ValueError, OSError) as e:
+        return read_torch_pickle(path, _refusal)
+    except BackboneError:
+        raise
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else repr(e)
         raise BackboneError(f"--weights {path}: not a readable torch checkpoint ({first})") from None
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import zlib
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -96,7 +96,8 @@ class _Namespace:
 
 #: globals a training checkpoint may pickle that carry no code we would run, each mapped to the inert object the
 #: weights-only unpickler builds instead (Lightning's ``AttributeDict`` of hyper-parameters becomes a plain dict).
-#: Only the ones a file actually needs are allow-listed when it is read; any other global is refused by name.
+#: With numpy's data reconstructors they form the one allow-list (:func:`allowed_globals`); any other global is
+#: refused by name.
 INERT_GLOBALS: dict[str, Any] = {
     "pytorch_lightning.callbacks.model_checkpoint.ModelCheckpoint": _InertClass,
     "pytorch_lightning.callbacks.early_stopping.EarlyStopping": _InertClass,
@@ -106,33 +107,90 @@ INERT_GLOBALS: dict[str, Any] = {
 }
 
 
-def _read_torch(path: Path, inert: Mapping[str, Any]) -> Any:
-    """weights-only torch.load with exactly the inert globals the file needs (refuses any other global)."""
+def _numpy_data_globals() -> dict[str, Any]:
+    """numpy's scalar and dtype reconstructors (data only: a dtype and raw bytes; numbers such as a stored
+    ``val_err``), under the names numpy 1.x (``numpy.core``) and 2.x (``numpy._core``) pickles use."""
+    try:
+        from numpy._core.multiarray import scalar                          # numpy >= 2
+    except ImportError:  # pragma: no cover - numpy 1.x
+        from numpy.core.multiarray import scalar  # type: ignore[no-redef]
+    out: dict[str, Any] = {"numpy.dtype": np.dtype, "numpy._core.multiarray.scalar": scalar,
+                           "numpy.core.multiarray.scalar": scalar}
+    dtypes = getattr(np, "dtypes", None)
+    if dtypes is not None:
+        for n in dir(dtypes):
+            cls = getattr(dtypes, n)
+            if n.endswith("DType") and isinstance(cls, type) and n not in ("StringDType", "ObjectDType"):
+                out[f"numpy.dtypes.{n}"] = cls
+    return out
+
+
+def allowed_globals() -> dict[str, Any]:
+    """The one allow-list of every weights reader: pickled global name → what the weights-only unpickler builds
+    (:data:`INERT_GLOBALS` plus numpy's data reconstructors). Anything else is refused by name."""
+    return {**INERT_GLOBALS, **_numpy_data_globals()}
+
+
+def _default_refusal(path: Path, names: Sequence[str]) -> BackboneError:
+    return BackboneError(
+        f"weights {path}: the file pickles {', '.join(list(names)[:5])}, which dex-edge does not unpickle (it "
+        f"reads tensors, plain containers, numpy numbers and the inert training bookkeeping classes "
+        f"{', '.join(sorted(INERT_GLOBALS))}). Save its state_dict as .safetensors where you trust the file")
+
+
+def read_torch_pickle(path: Path, refusal: Callable[[Path, Sequence[str]], BackboneError] = _default_refusal
+                      ) -> Any:
+    """The object in a torch checkpoint, read without executing pickled code. Zip format: its globals are listed
+    statically first and any outside :func:`allowed_globals` is refused (``refusal(path, names)``) before
+    loading; then ``torch.load(weights_only=True)`` with the allowed globals. Legacy
+    (pre-1.6) format: :mod:`~dex_edge.export.backbones.legacy_torch`'s data-only reader with the same allow-list.
+    Other read errors propagate (callers name the file)."""
+    import pickle
+    import re
+    import zipfile
+
     from torch import serialization
 
+    from dex_edge.export.backbones.legacy_torch import (LegacyFormatError, UnsafeGlobal, is_legacy_torch_file,
+                                                        read_legacy_torch)
+
+    allowed = allowed_globals()
+    if not zipfile.is_zipfile(path) and is_legacy_torch_file(path):
+        try:
+            return read_legacy_torch(path, allowed)
+        except UnsafeGlobal as e:
+            raise refusal(path, e.names) from None
+        except (LegacyFormatError, OSError) as e:
+            raise BackboneError(f"weights {path}: not a readable legacy torch checkpoint ({e})") from None
+    needed: list[str] = []
+    if zipfile.is_zipfile(path):
+        try:
+            needed = list(serialization.get_unsafe_globals_in_checkpoint(str(path)))
+        except Exception as e:  # noqa: BLE001 - a torchscript archive or a corrupt zip
+            raise BackboneError(f"weights {path}: not a torch.save checkpoint ({e})") from None
+        unknown = sorted(set(needed) - set(allowed))
+        if unknown:
+            raise refusal(path, unknown)
     try:
-        needed = list(serialization.get_unsafe_globals_in_checkpoint(str(path)))
-    except Exception:  # not a zip-format checkpoint: the plain weights-only load below explains
-        needed = []
-    unknown = [g for g in needed if g not in inert]
-    if unknown:
-        raise BackboneError(
-            f"weights {path}: the file pickles {', '.join(unknown[:5])}, which dex-edge does not unpickle (it reads "
-            f"tensors, plain containers and the inert training bookkeeping classes {', '.join(sorted(inert))}). "
-            "Save its state_dict as .safetensors where you trust the file")
-    with serialization.safe_globals([(inert[g], g) for g in needed]):
-        return torch.load(str(path), map_location="cpu", weights_only=True)
+        # the whole list, not only the scan's names: numpy's dtype classes are built by a reduce the scan misses
+        with serialization.safe_globals([(obj, name) for name, obj in allowed.items()]):
+            return torch.load(str(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        found = re.findall(r"GLOBAL ([\w.]+)", str(e))
+        if found:
+            raise refusal(path, found) from None
+        raise
 
 
-def read_state_dict(path: Path, inert: Mapping[str, Any] = INERT_GLOBALS) -> dict:
-    """The object stored in a ``.safetensors`` or torch checkpoint, read without executing pickled code:
-    ``torch.load(weights_only=True)`` with exactly the :data:`INERT_GLOBALS` the file needs allowed."""
+def read_state_dict(path: Path) -> dict:
+    """The object stored in a ``.safetensors`` or torch checkpoint, read without executing pickled code
+    (:func:`read_torch_pickle`)."""
     try:
         if path.name.lower().endswith(".safetensors"):
             from safetensors.torch import load_file
             obj: Any = dict(load_file(str(path), device="cpu"))
         else:
-            obj = _read_torch(path, inert)
+            obj = read_torch_pickle(path)
     except BackboneError:
         raise
     except Exception as e:  # unsafe pickle, truncated file, not a checkpoint
