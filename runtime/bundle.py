@@ -4,7 +4,8 @@
     b = Bundle.open("bundles/demo")                  # validates manifest.json; files are hash-checked on use
     g = b.graph("dex", "openvino", "fp32")           # GraphEntry; BundleError listing what the bundle has
     be = b.load_backend(g, "openvino", threads=2)    # verifies every file of the graph, then loads it
-    b.input.name, b.input.height, b.input.width      # InputSpec
+    b.input.name, b.input.height, b.input.width      # InputSpec (the default size)
+    b.sizes, b.input_at((392, 392))                  # multi-size bundles: every (H, W); the input at one
     b.output_plan("dex").primary.kind                 # "range"; roles/kinds/units of every output, once
     b.camera, b.lut(), b.probe(), b.extenders         # the camera (+ native size), its LUT, the probe
 
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import os
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -188,20 +189,50 @@ class Bundle:
         """(variant, format, precision) triples present in the bundle."""
         return self.manifest.available(variant)
 
-    def graph(self, variant: str, backend: str, precision: str) -> GraphEntry:
-        """The graph of ``variant`` for ``backend`` ("onnxruntime" | "openvino") at ``precision``."""
+    @property
+    def sizes(self) -> list[tuple[int, int]]:
+        """Every input size (H, W) the bundle has graphs for, the default first (one for most bundles)."""
+        return self.manifest.sizes
+
+    def resolve_size(self, size: Any, arg: str = "size") -> tuple[int, int]:
+        """A fixed size request (None: the default; (H, W) or "HxW") → one of :attr:`sizes`; BundleError naming
+        ``arg`` and the sizes otherwise."""
+        from dex_edge.runtime.sizes import resolve_size
+
+        return resolve_size(size, self.sizes, str(self.dir), arg)
+
+    def input_at(self, size: tuple[int, int] | None) -> InputSpec:
+        """The graph input at ``size`` (None: the default size)."""
+        hw = self.resolve_size(size)
+        return self.input if hw == self.input.size else replace(self.input, height=hw[0], width=hw[1])
+
+    def graph(self, variant: str, backend: str, precision: str, size: tuple[int, int] | None = None) -> GraphEntry:
+        """The graph of ``variant`` for ``backend`` ("onnxruntime" | "openvino") at ``precision`` and ``size``
+        ((H, W), None: the default size)."""
         if variant not in VARIANTS:
             raise BundleError(f"variant: {variant!r} is unknown; expected one of {', '.join(VARIANTS)}")
         if precision not in PRECISIONS:
             raise BundleError(f"precision: {precision!r} is unknown; expected one of {', '.join(PRECISIONS)}")
         if backend not in BACKEND_FORMAT:
             raise BundleError(f"backend: {backend!r} is unknown; expected one of {', '.join(BACKENDS)}")
-        g = self.manifest.find_graph(variant, BACKEND_FORMAT[backend], precision)
+        hw = self.resolve_size(size)
+        g = self.manifest.find_graph(variant, BACKEND_FORMAT[backend], precision, hw)
         if g is None:
-            have = ", ".join(f"{v}/{f}/{p}" for v, f, p in self.available()) or "none"
             raise BundleError(f"{self.dir}: no {variant} graph for backend {backend} ({BACKEND_FORMAT[backend]} "
-                              f"format) at precision {precision}; the bundle has (variant/format/precision): {have}")
+                              f"format) at precision {precision}{self._at(hw)}; the bundle has "
+                              f"(variant/format/precision): {self._have()}")
         return g
+
+    def _at(self, hw: tuple[int, int]) -> str:
+        """The size phrase of an error message: empty for a one-size bundle."""
+        return f" at size {hw[0]}x{hw[1]}" if len(self.sizes) > 1 else ""
+
+    def _have(self) -> str:
+        m = self.manifest
+        if len(self.sizes) == 1:
+            return ", ".join(f"{v}/{f}/{p}" for v, f, p in self.available()) or "none"
+        return ", ".join(f"{g.variant}/{g.format}/{g.precision}@{m.graph_size(g)[0]}x{m.graph_size(g)[1]}"
+                         for g in m.graphs)
 
     @staticmethod
     def backends_for(backend: str) -> list[str]:
@@ -233,23 +264,26 @@ class Bundle:
                               f"segmentation.text_graphs have (format/precision): {have}")
         return g
 
-    def pick_backend(self, backend: str, variant: str, precision: str) -> tuple[str, GraphEntry]:
+    def pick_backend(self, backend: str, variant: str, precision: str,
+                     size: tuple[int, int] | None = None) -> tuple[str, GraphEntry]:
         """Resolve ``backend`` ("auto" → OpenVINO when installed and the bundle has the graph, else ONNX Runtime)
-        → (backend name, graph). Raises BackendUnavailableError / BundleError with what is available."""
+        → (backend name, graph) at ``size`` (None: the default). Raises BackendUnavailableError / BundleError
+        with what is available."""
         if backend != "auto":
             if backend not in BACKENDS:
                 self.backends_for(backend)                   # raises: unknown backend
-            g = self.graph(variant, backend, precision)      # what the bundle lacks comes before what is installed
+            g = self.graph(variant, backend, precision, size)  # what the bundle lacks comes before what is installed
             self.backends_for(backend)
             return backend, g
+        hw = self.resolve_size(size)
         installed = self.backends_for("auto")
         for name in installed:
-            g = self.manifest.find_graph(variant, BACKEND_FORMAT[name], precision)
+            g = self.manifest.find_graph(variant, BACKEND_FORMAT[name], precision, hw)
             if g is not None:
                 return name, g
-        have = ", ".join(f"{v}/{f}/{p}" for v, f, p in self.available()) or "none"
-        raise BundleError(f"{self.dir}: no {variant} graph at precision {precision} for an installed backend "
-                          f"({', '.join(installed)}); the bundle has (variant/format/precision): {have}")
+        raise BundleError(f"{self.dir}: no {variant} graph at precision {precision}{self._at(hw)} for an installed "
+                          f"backend ({', '.join(installed)}); the bundle has (variant/format/precision): "
+                          f"{self._have()}")
 
     def load_backend(self, g: GraphEntry, backend: str, threads: int | None = None,
                      inference_precision: str | None = None, options: dict[str, Any] | None = None) -> Backend:
@@ -375,6 +409,16 @@ class Bundle:
 
         ext = self.manifest.extenders or {}
         return load_probe(self.file(entry["file"]), layers=ext.get("layers"), num_extenders=ext.get("num_extenders"))
+
+    @property
+    def probe_size(self) -> tuple[int, int] | None:
+        """The input size (H, W) the probe's affinities were fitted at (``probe.input_size``; absent: the default
+        size), or None without a probe."""
+        entry = self.manifest.probe
+        if not entry:
+            return None
+        s = entry.get("input_size")
+        return (int(s[0]), int(s[1])) if s else self.input.size
 
     def __repr__(self) -> str:
         return f"Bundle({str(self.dir)!r}, graphs={len(self.manifest.graphs)})"

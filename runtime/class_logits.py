@@ -109,6 +109,12 @@ class ClassLogitsHead:
     def prepare(self, labels: str | Sequence[str] | None) -> Any:
         return self.encoder.features(labels)
 
+    def at_size(self, export_hw: tuple[int, int]) -> "ClassLogitsHead":
+        """This head for a graph input of ``export_hw`` (a multi-size bundle's other size), same text encoder."""
+        if tuple(export_hw) == self.export_hw:
+            return self
+        return ClassLogitsHead(self.encoder, self.input_name, export_hw)
+
     def graph_inputs(self, text: Any) -> dict[str, np.ndarray]:
         """The image graph's inputs besides the image: the labels' class features (N, T, E)."""
         return {self.input_name: text.features}

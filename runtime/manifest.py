@@ -9,7 +9,8 @@ A bundle is a directory holding ``manifest.json`` and the files it lists. Schema
       "input":   {"name": "image", "layout": "NCHW", "color": "RGB", "dtype": "float32",
                   "value_range": [0, 255], "height": H, "width": W, "batch": 1 | "dynamic",
                   "resize": "squash" | "letterbox",
-                  "normalization": {"mean": [...], "std": [...], "folded_into_graph": true}},
+                  "normalization": {"mean": [...], "std": [...], "folded_into_graph": true},
+                  "sizes": [[H, W], ...]},                      # optional (multi-size bundles), see below
       "outputs": {"range": {"shape": ["B", 1, H, W], "unit": "m", "meaning": "..."},
                   "affinity": {"shape": ["B", L, M], "unit": null, "meaning": "..."}, ...},
       "extenders": {"layers": [...], "num_extenders": M, "rank": d, "dims": [...], "layout": "tokens"} | null,
@@ -18,11 +19,20 @@ A bundle is a directory holding ``manifest.json`` and the files it lists. Schema
       "probe":   {"file": "probe.npz", ...} | null,
       "graphs":  [{"id": "dex-onnx-fp32", "variant": "dex" | "base", "format": "onnx" | "openvino",
                    "precision": "fp32" | "fp16" | "bf16" | "int8", "file": "...", "weights": "..." | null,
-                   "inference_precision": "f32" | "f16" | "bf16" | null, "parity": {...}}],
+                   "inference_precision": "f32" | "f16" | "bf16" | null, "parity": {...},
+                   "input_size": [H, W]}],                      # optional, absent = input.height/width
       "files":   {"relative/path": {"size": bytes, "sha256": hex}},
       "toolchain": {"torch": "...", ...},
       "export":  {settings as given on the command line}
     }
+
+Several input sizes (``dex-export --size 266x266,392x392``, additive to schema 1, so every older bundle reads as
+one size): ``input.sizes`` lists every size the bundle has graphs for, the first being the default size, which
+``input.height/width`` keep; each graph entry's ``input_size`` says which size it takes (absent: the default
+size). Graph ids stay unique: default-size graphs keep ``dex-onnx-fp32``, others get a ``-HxW`` suffix
+(``dex-onnx-fp32-392x392``). ``probe.input_size`` (optional, absent: the default size) is the size the probe's
+affinities were fitted at. Output shapes in ``outputs`` are at the default size; another size's spatial outputs
+are at its own ``input_size``.
 
 Paths are relative to the bundle directory and use ``/``. Every file a graph, the LUT or the probe names is
 listed in ``files`` (a graph's ``files`` also names its ONNX external-data files). This module validates the
@@ -72,11 +82,15 @@ class GraphEntry:
     inference_precision: str | None = None
     parity: dict = field(default_factory=dict)
     files: tuple[str, ...] = ()  # every file the graph reads (main, weights, ONNX external data)
+    input_size: tuple[int, int] | None = None  # (H, W) of its input; None: the manifest's default size
 
     def to_dict(self) -> dict:
-        return {"id": self.id, "variant": self.variant, "format": self.format, "precision": self.precision,
-                "file": self.file, "weights": self.weights, "inference_precision": self.inference_precision,
-                "parity": self.parity, "files": list(self.files)}
+        d = {"id": self.id, "variant": self.variant, "format": self.format, "precision": self.precision,
+             "file": self.file, "weights": self.weights, "inference_precision": self.inference_precision,
+             "parity": self.parity, "files": list(self.files)}
+        if self.input_size is not None:
+            d["input_size"] = list(self.input_size)
+        return d
 
 
 @dataclass
@@ -99,6 +113,16 @@ class Manifest:
     def input_size(self) -> tuple[int, int]:
         """(height, width) of the graph input."""
         return int(self.raw["input"]["height"]), int(self.raw["input"]["width"])
+
+    @property
+    def sizes(self) -> list[tuple[int, int]]:
+        """Every (height, width) the bundle has graphs for, the default size (``input_size``) first."""
+        listed = self.raw["input"].get("sizes")
+        return [(int(h), int(w)) for h, w in listed] if listed else [self.input_size]
+
+    def graph_size(self, g: GraphEntry) -> tuple[int, int]:
+        """The (height, width) graph ``g`` takes (its ``input_size``, else the default size)."""
+        return g.input_size if g.input_size is not None else self.input_size
 
     @property
     def outputs(self) -> dict[str, dict]:
@@ -142,15 +166,19 @@ class Manifest:
         """The text graphs of a segmentation bundle (variant "text"; empty for other bundles)."""
         return _graph_entries((self.segmentation or {}).get("text_graphs") or [])
 
-    def find_graph(self, variant: str, fmt: str, precision: str) -> GraphEntry | None:
+    def find_graph(self, variant: str, fmt: str, precision: str,
+                   size: tuple[int, int] | None = None) -> GraphEntry | None:
+        """The graph of ``variant`` / ``fmt`` / ``precision`` at ``size`` (H, W; None: the default size)."""
+        want = self.input_size if size is None else (int(size[0]), int(size[1]))
         for g in self.graphs:
-            if g.variant == variant and g.format == fmt and g.precision == precision:
+            if g.variant == variant and g.format == fmt and g.precision == precision and self.graph_size(g) == want:
                 return g
         return None
 
     def available(self, variant: str | None = None) -> list[tuple[str, str, str]]:
-        """(variant, format, precision) triples present in the bundle."""
-        return [(g.variant, g.format, g.precision) for g in self.graphs if variant in (None, g.variant)]
+        """(variant, format, precision) triples present in the bundle (once each, whatever the sizes)."""
+        return list(dict.fromkeys((g.variant, g.format, g.precision) for g in self.graphs
+                                  if variant in (None, g.variant)))
 
     def to_json(self) -> str:
         return json.dumps(self.raw, indent=2, sort_keys=False)
@@ -163,6 +191,8 @@ def _graph_entries(raw_graphs: list[dict]) -> list[GraphEntry]:
         names = list(g.get("files") or [])
         names += [n for n in (g["file"], g.get("weights")) if n and n not in names]
         kw["files"] = tuple(names)
+        if g.get("input_size") is not None:
+            kw["input_size"] = (int(g["input_size"][0]), int(g["input_size"][1]))
         out.append(GraphEntry(**kw))
     return out
 
@@ -214,6 +244,7 @@ def validate_manifest(raw: Any, where: str = MANIFEST_NAME) -> Manifest:
     if not isinstance(raw["graphs"], list) or not raw["graphs"]:
         raise _fail(where, "graphs", "must be a non-empty list")
     _validate_graph_list(raw["graphs"], raw["files"], where, "graphs", VARIANTS)
+    _validate_sizes(raw, where)
     if raw.get("segmentation") is not None:
         validate_segmentation(raw["segmentation"], raw["files"], where)
     for k in ("lut",):
@@ -245,6 +276,38 @@ def _validate_graph_list(graphs: list, files: dict, where: str, field_: str, var
         for f in g.get("files") or []:
             if f not in files:
                 raise _fail(where, f"{field_}[{i}].files", f"names {f!r}, which 'files' does not list")
+
+
+def _is_size(v: Any) -> bool:
+    return (isinstance(v, list) and len(v) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v))
+
+
+def _validate_sizes(raw: dict, where: str) -> None:
+    """``input.sizes`` (optional: a list of distinct [H, W], the first = input.height/width), each graph's
+    ``input_size`` (optional: one of them), unique graph ids, and ``probe.input_size`` (optional [H, W])."""
+    inp = raw["input"]
+    default = [inp["height"], inp["width"]]
+    sizes = inp.get("sizes")
+    if sizes is not None:
+        if not isinstance(sizes, list) or not sizes or not all(_is_size(s) for s in sizes):
+            raise _fail(where, "input.sizes", f"must be a non-empty list of [H, W] positive integers, got {sizes!r}")
+        if sizes[0] != default:
+            raise _fail(where, "input.sizes", f"must start with the default size input.height/width {default}, "
+                                              f"got {sizes[0]}")
+        if len({tuple(s) for s in sizes}) != len(sizes):
+            raise _fail(where, "input.sizes", f"lists a size twice: {sizes}")
+    allowed = sizes or [default]
+    for i, g in enumerate(raw["graphs"]):
+        s = g.get("input_size")
+        if s is not None and (not _is_size(s) or s not in allowed):
+            raise _fail(where, f"graphs[{i}].input_size", f"must be one of input.sizes {allowed}, got {s!r}")
+    ids = [g["id"] for g in raw["graphs"]]
+    if len(set(ids)) != len(ids):
+        raise _fail(where, "graphs", f"ids must be unique, got {sorted(i for i in ids if ids.count(i) > 1)} twice")
+    probe = raw.get("probe")
+    if isinstance(probe, dict) and probe.get("input_size") is not None and not _is_size(probe["input_size"]):
+        raise _fail(where, "probe.input_size", f"must be [H, W] positive integers, got {probe['input_size']!r}")
 
 
 def validate_segmentation(seg: Any, files: dict, where: str) -> None:

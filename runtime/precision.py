@@ -85,16 +85,19 @@ class PrecisionChoice:
                 "candidates": [c.to_dict() for c in self.candidates]}
 
 
-def candidates(bundle: Any, variant: str, backends: list[str], cpu: Any) -> list[tuple[Candidate, GraphEntry]]:
-    """Every graph of ``variant`` for ``backends`` (installed ones), each with the reason it is skipped, if any:
-    precisions the CPU only emulates (bf16 without AMX/avx512_bf16) and INT8 without fast INT8 dot products."""
+def candidates(bundle: Any, variant: str, backends: list[str], cpu: Any,
+               size: tuple[int, int] | None = None) -> list[tuple[Candidate, GraphEntry]]:
+    """Every graph of ``variant`` at ``size`` (None: the default size) for ``backends`` (installed ones), each
+    with the reason it is skipped, if any: precisions the CPU only emulates (bf16 without AMX/avx512_bf16) and
+    INT8 without fast INT8 dot products."""
     from dex_edge.runtime.backends import BACKEND_FORMAT
 
     support = cpu.precision_support()
+    at = () if size is None else (size,)  # None: the default size (find_graph's own default)
     out = []
     for backend in backends:
         for precision in ACCURACY_ORDER:
-            g = bundle.manifest.find_graph(variant, BACKEND_FORMAT[backend], precision)
+            g = bundle.manifest.find_graph(variant, BACKEND_FORMAT[backend], precision, *at)
             if g is None:
                 continue
             c = Candidate(backend, precision, g.id)
@@ -105,11 +108,14 @@ def candidates(bundle: Any, variant: str, backends: list[str], cpu: Any) -> list
     return out
 
 
-def _cache_key(bundle: Any, variant: str, backend: str, threads: int | None, cpu: Any) -> str:
+def _cache_key(bundle: Any, variant: str, backend: str, threads: int | None, cpu: Any,
+               size: tuple[int, int] | None = None) -> str:
     manifest_bytes = (bundle.dir / "manifest.json").read_bytes()
-    ident = json.dumps({"manifest": hashlib.sha256(manifest_bytes).hexdigest(), "variant": variant,
-                        "backend": backend, "threads": threads, "cpu": cpu.model, "isa": cpu.isa(),
-                        "v": CACHE_VERSION}, sort_keys=True)
+    doc = {"manifest": hashlib.sha256(manifest_bytes).hexdigest(), "variant": variant,
+           "backend": backend, "threads": threads, "cpu": cpu.model, "isa": cpu.isa(), "v": CACHE_VERSION}
+    if size is not None and tuple(size) != tuple(bundle.manifest.input_size):
+        doc["size"] = [int(size[0]), int(size[1])]  # one choice per size; the default keeps its old key
+    ident = json.dumps(doc, sort_keys=True)
     return hashlib.sha256(ident.encode()).hexdigest()[:32]
 
 
@@ -157,22 +163,26 @@ def _pick(timed: list[Candidate], tolerance: float) -> tuple[Candidate, str]:
 def choose_precision(bundle: Any, variant: str, backends: list[str], threads: int | None,
                      load: Callable[[GraphEntry, str], Any], input_name: str, probe_input: np.ndarray, *,
                      request: str = "auto", budget_s: float = 1.0, tolerance: float = 0.05,
-                     use_cache: bool = True,
+                     use_cache: bool = True, size: tuple[int, int] | None = None,
                      extra_inputs: dict[str, np.ndarray] | None = None) -> tuple[PrecisionChoice, GraphEntry, Any]:
     """Choose, load and return ``(choice, graph, loaded backend)``; see the module docstring.
 
     ``load(graph, backend)`` loads one graph (hash-checked, by the Session); ``probe_input`` is the (1, 3, H, W)
-    float32 tensor the probe runs. Raises BundleError when no graph of the variant can run here."""
+    float32 tensor the probe runs, at ``size`` (a multi-size bundle: the graphs of that size compete, and the
+    choice is cached per size; None: the default size). Raises BundleError when no graph of the variant can
+    run here."""
     from dex_edge.runtime.errors import BundleError
     from dex_edge.runtime.profiling import cpu_info
 
     cpu = cpu_info()
-    listed = candidates(bundle, variant, backends, cpu)
+    listed = candidates(bundle, variant, backends, cpu, size)
     found = {(c.backend, c.precision): g for c, g in listed if c.skipped is None}
     if not found:
         have = "; ".join(f"{c.backend} {c.precision}: {c.skipped}" for c, _ in listed) or "no graphs"
-        raise BundleError(f"{bundle.dir}: precision='auto' found no {variant} graph that runs natively here ({have})")
-    path = cache_dir() / f"{_cache_key(bundle, variant, request, threads, cpu)}.json" if use_cache else None
+        at = f" at size {size[0]}x{size[1]}" if size is not None and len(bundle.manifest.sizes) > 1 else ""
+        raise BundleError(f"{bundle.dir}: precision='auto' found no {variant} graph{at} that runs natively here "
+                          f"({have})")
+    path = cache_dir() / f"{_cache_key(bundle, variant, request, threads, cpu, size)}.json" if use_cache else None
     doc = _read_cache(path, found) if path is not None else None
     if doc is not None:
         g = found[(doc["backend"], doc["precision"])]

@@ -346,3 +346,65 @@ class ProfileReport:
         for n in self.notes:
             lines.append(f"note: {n}")
         return "\n".join(lines)
+
+
+def profile_session(session: Any, image: np.ndarray, runs: int = 100, warmup: int = 10, bgr: bool = False,
+                    input_range: Sequence[float] | None = None, progress: bool = False) -> "ProfileReport":
+    """Time ``runs`` calls of ``session.run`` on ``image`` after ``warmup`` untimed ones → :class:`ProfileReport`
+    (what :meth:`dex_edge.runtime.session.Session.profile` returns)."""
+    import time
+
+    from dex_edge.calib.errors import DexError
+    from dex_edge.runtime.preprocess import check_image
+
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
+        raise DexError(f"runs: expected a positive integer, got {runs!r}")
+    if isinstance(warmup, bool) or not isinstance(warmup, (int, np.integer)) or warmup < 0:
+        raise DexError(f"warmup: expected a non-negative integer, got {warmup!r}")
+    check_image(image, input_range)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=warmup + runs, desc="profile", unit="run", file=sys.stderr)
+    for _ in range(warmup):
+        session.run(image, bgr=bgr, input_range=input_range)
+        if bar is not None:
+            bar.update()
+    total = np.empty(runs)
+    stages = {k: np.empty(runs) for k in ("pre", "infer", "post")}
+    rss0 = current_rss_mb()
+    c0, w0 = process_cpu_seconds(), time.perf_counter()
+    for i in range(runs):
+        t = time.perf_counter()
+        p = session.run(image, bgr=bgr, input_range=input_range)
+        total[i] = (time.perf_counter() - t) * 1e3
+        for k in stages:
+            stages[k][i] = p.timings_ms[k]
+        if bar is not None:
+            bar.update()
+    wall = time.perf_counter() - w0
+    cpu_s = process_cpu_seconds() - c0
+    if bar is not None:
+        bar.close()
+    ci = cpu_info()
+    versions = {"python": sys.version.split()[0], "numpy": np.__version__}
+    try:
+        import cv2
+
+        versions["opencv"] = cv2.__version__
+    except ImportError:  # pragma: no cover
+        pass
+    lane = session._image_lane(image, input_range)  # the size the runs used (size="auto": this image's)
+    versions[lane.backend_name] = lane.backend.version
+    return ProfileReport(
+        backend=lane.backend_name, backend_version=lane.backend.version, graph_id=lane.graph.id,
+        graph_file=lane.graph.file, precision=lane.graph.precision, inference_precision=lane.inference_precision,
+        threads=session.threads, threads_effective=lane.backend.threads_effective, export_size=lane.size,
+        image_size=(int(image.shape[0]), int(image.shape[1])), runs=int(runs), warmup=int(warmup),
+        load_ms=session.load_ms, first_inference_ms=session.first_inference_ms, duration_s=wall,
+        latency=latency_stats(total), stages={k: latency_stats(v) for k, v in stages.items()},
+        throughput_fps=runs / wall if wall > 0 else float("inf"),
+        cpu_usage_percent=100.0 * cpu_s / wall / (ci.logical_cores or 1) if wall > 0 else 0.0,
+        rss_before_mb=rss0, rss_after_mb=(rss1 := current_rss_mb()), peak_rss_mb=max(peak_rss_mb(), rss1), cpu=ci,
+        versions=versions, notes=list(session.notes))

@@ -245,6 +245,10 @@ class SegmentationHead:
     def prepare(self, labels: str | Sequence[str] | None) -> LabelFeatures:
         return self.encoder.features(labels)
 
+    def at_size(self, export_hw: tuple[int, int]) -> "SegmentationHead":
+        """This head for another graph input size: the same (the embedding carries its own size)."""
+        return self
+
     def graph_inputs(self, text: LabelFeatures) -> dict[str, np.ndarray]:
         """The image graph's inputs besides the image: none (the text meets the embedding after the graph)."""
         return {}

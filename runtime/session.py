@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -31,14 +31,13 @@ from dex_edge.runtime.camera import LutCache, SessionCamera
 from dex_edge.runtime.decoder import (STATUS_NO_CAMERA, STATUS_NO_PROBE, STATUS_PENDING, STATUS_UNINFORMATIVE,
                                       CalibrationState, CameraDecoder, skill_reason)
 from dex_edge.runtime.errors import BundleError
+from dex_edge.runtime.lanes import LaneRequest, SizeLane, open_lane
 from dex_edge.runtime.manifest import Manifest
-from dex_edge.runtime.postprocess import Postprocessor
-from dex_edge.runtime.precision import PrecisionChoice, choose_precision, inference_precision
 from dex_edge.runtime.prediction import Prediction
-from dex_edge.runtime.preprocess import Preprocessor, check_image
-from dex_edge.runtime.segmentation import default_graph_inputs, segmentation_head
-from dex_edge.runtime.profiling import (ProfileReport, cpu_info, current_rss_mb, latency_stats, peak_rss_mb,
-                                        process_cpu_seconds)
+from dex_edge.runtime.preprocess import check_image
+from dex_edge.runtime.segmentation import segmentation_head
+from dex_edge.runtime.sizes import AUTO, AUTO_RULE, auto_size, size_label, sizes_text
+from dex_edge.runtime.profiling import ProfileReport
 
 __all__ = ["Session", "Prediction"]
 
@@ -61,7 +60,16 @@ class Session:
                 "onnxruntime" or "openvino".
     precision:  "fp32" | "fp16" | "bf16" | "int8" — which of the bundle's graphs to run; "auto": the fastest of
                 the bundle's gated graphs on this CPU by a short interleaved timed probe (≤ 1 s, cached; see
-                :mod:`runtime.precision`), reported in ``info()["precision_choice"]``.
+                :mod:`runtime.precision`), reported in ``info()["precision_choice"]``; multi-size bundles choose
+                per size (each size's graphs compete, probed when that size first loads, cached per size).
+    size:       multi-size bundles (``dex-export --size 266x266,392x392``): None = the default size (the first
+                exported); ``(H, W)`` or ``"HxW"`` = that size, which the bundle must have (else BundleError
+                naming ``size`` and the sizes it has); ``"auto"`` = per image, the smallest size (by H·W) at
+                which the bundle's resize rule (squash / letterbox) puts the image content at least at its own
+                size in both dimensions (no downscaling), else the largest size. The default size loads at start;
+                other sizes load when first used (hash-checked, warmed up). ``info()["size"]`` says which sizes
+                are loaded and why. The camera decode (first frame, ``calibrate``) uses the affinities of the
+                size the probe was fitted at (``probe.input_size``).
     threads:    intra-op threads (None: the backend's default, one per physical core; capped at the machine's
                 logical CPUs, with a note in ``info()["notes"]``).
     camera:     None (the bundle's camera, if any), a calib ``CameraModel`` (taken to be calibrated at the size
@@ -106,82 +114,78 @@ class Session:
     def __init__(self, bundle_dir: str | os.PathLike, backend: str = "auto", precision: str = "fp32",
                  threads: int | None = None, camera: Any = None, variant: str = "dex", *,
                  backend_options: dict[str, Any] | None = None, verify: bool = True,
-                 intrinsics: Any = None, auto_decode: bool = True) -> None:
+                 intrinsics: Any = None, auto_decode: bool = True, size: Any = None) -> None:
         t0 = time.perf_counter()
         self.threads = _check_threads(threads)
-        self.precision = precision
         self.variant = variant
         self.bundle = Bundle.open(bundle_dir, verify=verify)
         self.bundle_dir: Path = self.bundle.dir
         self.manifest: Manifest = self.bundle.manifest
-        self.precision_choice: PrecisionChoice | None = None
-        if precision == "auto":
-            self._backend = self._choose_precision(backend, variant, backend_options)
-        else:
-            self.backend_name, self.graph = self.bundle.pick_backend(backend, variant, precision)
-            self._backend = self.bundle.load_backend(self.graph, self.backend_name, self.threads,
-                                                     inference_precision(self.backend_name, self.graph),
-                                                     backend_options)
-        self.inference_precision = inference_precision(self.backend_name, self.graph)
+        self.size_request = size
+        self._auto_size = isinstance(size, str) and size.strip().lower() == AUTO
+        first = self.bundle.sizes[0] if self._auto_size else self.bundle.resolve_size(size)  # bad size: refused now
+        self._request = LaneRequest(backend, precision, self.threads, variant, backend_options)
+        self.output_plan = self.bundle.output_plan(variant)
+        self.primary_output, self.primary_kind = self.output_plan.primary.name, self.output_plan.primary.kind
+        self._luts = LutCache()
+        self._heads: list[Any] = []  # segmentation: the head of the first lane (its text encoder is shared)
+        self._lanes: dict[tuple[int, int], SizeLane] = {}
+        self._lanes_lock = threading.Lock()
+        lane = self._lane(first, "auto: loaded at start (the default size); others on first use" if self._auto_size
+                          else ("the default size" if size is None else f"size={size!r}"))
+        self.graph, self.backend_name, self._backend = lane.graph, lane.backend_name, lane.backend
+        self.precision, self.precision_choice = lane.graph.precision, lane.precision_choice
+        self.inference_precision = lane.inference_precision
+        self.export_hw, self._pre, self._post = lane.size, lane.pre, lane.post
         self.notes: list[str] = [n for n in (self._backend.threads_note,) if n]
         self._input_name = self.bundle.input.name
-        if self._input_name not in self._backend.input_names:
-            raise BundleError(f"{self.bundle_dir / self.graph.file}: graph inputs {self._backend.input_names} lack "
-                              f"the manifest's input.name {self._input_name!r}")
-        self.output_plan = self.bundle.output_plan(variant)
-        missing = [n for n in self.output_plan.names() if n not in self._backend.output_names]
-        if missing:
-            raise BundleError(f"{self.bundle_dir / self.graph.file}: graph outputs {self._backend.output_names} "
-                              f"lack {missing}, which the manifest lists for the {variant} graph")
-        self.primary_output, self.primary_kind = self.output_plan.primary.name, self.output_plan.primary.kind
-        self.export_hw = self.bundle.input.size
-        self._pre = Preprocessor(self.export_hw, self.bundle.input.resize, self.bundle.input.pad_value)
-        self._luts = LutCache()
-        # segmentation bundles: tokenizer + text graph (warmed up on the default labels, cached per label list)
-        self._post = Postprocessor(self.output_plan, self._luts,
-                                   segmentation_head(self.bundle, self.output_plan, self.backend_name, self.threads,
-                                                     backend_options))
         self._decoder = CameraDecoder.from_bundle(self.bundle, intrinsics) if self.manifest.probe else None
+        self._probe_hw = self._probe_lane_size()
         self.auto_decode = bool(auto_decode)
         self._decoded: CalibrationState | None = None
         self._decode_lock = threading.Lock()
         if self.manifest.lut_file:  # fail closed at load, not on the first frame that needs it
             self.bundle.file(self.manifest.lut_file)
         self.set_camera(camera)
-        self.first_inference_ms = self._warm_up()
+        self.first_inference_ms = lane.first_inference_ms
         self.load_ms = (time.perf_counter() - t0) * 1e3 - self.first_inference_ms
 
-    def _choose_precision(self, backend: str, variant: str, options: dict[str, Any] | None) -> Any:
-        """``precision="auto"``: time the bundle's gated graphs here and keep the fastest (runtime.precision)."""
-        hw = self.bundle.input.size
-        x = np.empty((1, 3) + hw, dtype=np.float32)
-        x[0] = np.asarray(self.bundle.input.pad_value, np.float32).reshape(3, 1, 1)
+    # --- sizes --------------------------------------------------------------------------------------------
+    def _head_for(self, backend: str, size: tuple[int, int]) -> Any:
+        """The segmentation head at ``size`` (None for other bundles); the text graph loads once per Session."""
+        if not self._heads:
+            self._heads.append(segmentation_head(self.bundle, self.output_plan, backend, self.threads,
+                                                 self._request.options))
+        head = self._heads[0]
+        return None if head is None else head.at_size(size)
 
-        def load(g: Any, name: str) -> Any:
-            return self.bundle.load_backend(g, name, self.threads, inference_precision(name, g), options)
+    def _lane(self, size: tuple[int, int], why: str) -> SizeLane:
+        """The loaded lane of ``size``, opened (lazily, once, thread-safely) on first use."""
+        lane = self._lanes.get(size)
+        if lane is None:
+            with self._lanes_lock:
+                lane = self._lanes.get(size)
+                if lane is None:
+                    lane = self._lanes[size] = open_lane(self.bundle, size, self._request, self.output_plan,
+                                                         self._luts, self._head_for, why)
+        return lane
 
-        self.precision_choice, self.graph, loaded = choose_precision(
-            self.bundle, variant, self.bundle.backends_for(backend), self.threads, load, self.bundle.input.name, x,
-            request=backend, extra_inputs=default_graph_inputs(self.bundle, self.bundle.backends_for(backend)[0],
-                                                               self.threads))
-        self.backend_name, self.precision = self.precision_choice.backend, self.graph.precision
-        return loaded
+    def _lane_for(self, image_hw: tuple[int, int]) -> SizeLane:
+        """The lane an image of ``image_hw`` runs on: the Session's size, or for ``size="auto"`` the rule's."""
+        if not self._auto_size:
+            return self._lanes[self.export_hw]
+        hw = auto_size(image_hw, self.bundle.sizes, self.bundle.input.resize)
+        return self._lane(hw, f"auto: first needed by a {image_hw[0]}x{image_hw[1]} image")
 
-    def _warm_up(self) -> float:
-        """The first inference (allocations, kernel selection) happens here, not in the user's first run; its
-        outputs are checked against the output plan once, so ``run`` never has to look at shapes."""
-        x = np.empty((1, 3) + self.export_hw, dtype=np.float32)
-        x[0] = self._pre.pad_value.reshape(3, 1, 1)
-        feed = self._post.graph_inputs(self._post.prepare(None))  # class logits: the default labels' features
-        t = time.perf_counter()
-        outs = self._backend.run({self._input_name: x, **feed})
-        ms = (time.perf_counter() - t) * 1e3
-        for spec in self.output_plan.outputs:
-            shape = np.asarray(outs[spec.name]).shape
-            if spec.spatial and (len(shape) != 4 or shape[-2:] != self.export_hw):
-                raise BundleError(f"{self.bundle_dir / self.graph.file}: output {spec.name!r} has shape {shape}, "
-                                  f"but the manifest describes a (B, C, {self.export_hw[0]}, {self.export_hw[1]}) map")
-        return ms
+    def _probe_lane_size(self) -> tuple[int, int] | None:
+        """The size the probe was fitted at, if the bundle has graphs of it; else the Session's size, noted."""
+        hw = self.bundle.probe_size
+        if hw is None or hw in self.bundle.sizes:
+            return hw
+        self.notes.append(f"the probe was fitted at {size_label(hw)}, which this bundle has no graph of "
+                          f"(it has {sizes_text(self.bundle.sizes)}); the camera is decoded from "
+                          f"{size_label(self.export_hw)} affinities, so k may be off")
+        return self.export_hw
 
     # --- camera -------------------------------------------------------------------------------------------
     def set_camera(self, camera: Any, width: int | None = None, height: int | None = None,
@@ -224,23 +228,32 @@ class Session:
         self._luts.set(SessionCamera(st.camera, st.size, "decoded"))
         self._decoded = st
 
-    def _first_frame(self, outs: dict[str, np.ndarray], w: int, h: int, b: int) -> list[str]:
-        """The first frame of a session with a probe and no camera: decode the camera from its affinities and
-        use it (this frame already gets depth). Returns the frame's notes."""
+    def _first_frame(self, affinity_of: Callable[[], np.ndarray], w: int, h: int) -> list[str]:
+        """The first frame of a session with a probe and no camera: decode the camera from its affinities at the
+        probe's size (``affinity_of()``) and use it (this frame already gets depth). Returns the frame's notes."""
         if self._decode_due():
             with self._decode_lock:  # concurrent first frames: one decodes, the others see it done
                 if self._decode_due():
-                    self._use_decoded(self._decoder.decode(np.asarray(outs["affinity"])[b], w, h))
+                    self._use_decoded(self._decoder.decode(affinity_of(), w, h))
                     return [_NOTE_DECODED]
         elif self.auto_decode and self._decoder is not None and self._decoder.refusal and self._luts.camera is None:
             return [self._decoder.refusal]
         return []
 
+    def _probe_affinity(self, lane: SizeLane, outs: dict[str, np.ndarray], b: int, image: np.ndarray, bgr: bool,
+                        input_range: Sequence[float] | None) -> Callable[[], np.ndarray]:
+        """The affinities the probe decodes for batch item ``b``: this run's when it ran at the probe's size,
+        else one run of the probe-size graph on the image (first frame only)."""
+        if lane.size == self._probe_hw:
+            return lambda: np.asarray(outs["affinity"])[b]
+        return lambda: self.affinity(image, bgr, input_range, size=self._probe_hw)[0]
+
     def calibrate(self, frames: Sequence[np.ndarray], bgr: bool = False) -> CalibrationState:
         """Decode the camera from the mean Extender affinity of ``frames`` (one size) with the bundle's probe, use
-        it from now on, and return the :class:`~dex_edge.runtime.decoder.CalibrationState`. Raises ProbeError
-        without a probe. Decodes even with an uninformative probe (you asked); the state then has
-        ``informative=False`` and the reason."""
+        it from now on, and return the :class:`~dex_edge.runtime.decoder.CalibrationState`. The affinities come
+        from the graph of the size the probe was fitted at (``probe.input_size``, loaded if need be), whatever
+        size the Session runs. Raises ProbeError without a probe. Decodes even with an uninformative probe (you
+        asked); the state then has ``informative=False`` and the reason."""
         if self._decoder is None:
             raise ProbeError(f"{self.bundle_dir}: the bundle has no probe (fit one with `dex-calib fit`), so the "
                              "camera cannot be decoded")
@@ -250,7 +263,7 @@ class Session:
         sizes = {tuple(np.asarray(f).shape[:2]) for f in frames}
         if len(sizes) != 1:
             raise DexError(f"calibrate: frames must share one size, got {sorted(sizes)}")
-        affs = np.stack([self.affinity(f, bgr=bgr)[0] for f in frames])
+        affs = np.stack([self.affinity(f, bgr=bgr, size=self._probe_hw)[0] for f in frames])
         h, w = sizes.pop()
         st = self._decoder.decode(affs, w, h)
         self._use_decoded(st)
@@ -284,28 +297,42 @@ class Session:
                                 status=source, reason=reason, **(sk if source == "decoded" else {}))
 
     # --- running ------------------------------------------------------------------------------------------
-    def _infer(self, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None, text: Any = None):
+    def _infer(self, lane: SizeLane, image: np.ndarray, bgr: bool, input_range: Sequence[float] | None,
+               text: Any = None):
         """``text``: the frame's prepared label features (their graph inputs, if any, are fed with the image)."""
         t0 = time.perf_counter()
         vr, warning = check_image(image, input_range)
-        x, plan = self._pre(image, bgr=bgr, value_range=vr)
+        x, plan = lane.pre(image, bgr=bgr, value_range=vr)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: x, **self._post.graph_inputs(text)})
+        outs = lane.backend.run({self._input_name: x, **lane.post.graph_inputs(text)})
         return outs, plan, warning, t0, t1, time.perf_counter()
 
-    def affinity(self, image: np.ndarray, bgr: bool = False,
-                 input_range: Sequence[float] | None = None) -> tuple[np.ndarray, float]:
-        """The mean Extender affinities of one image, (L, M) float64, and the inference time (ms). Never decodes
-        a camera or post-processes (what probe fitting and ``calibrate`` need)."""
+    def _image_lane(self, image: Any, input_range: Sequence[float] | None, size: Any = None) -> SizeLane:
+        """The lane for ``image``: ``size`` when given, else the Session's (for ``size="auto"`` the rule's, the
+        image checked first so a bad image is named before any graph loads)."""
+        if size is not None:
+            return self._lane(self.bundle.resolve_size(size), f"size={size!r} asked by a call")
+        if not self._auto_size:
+            return self._lanes[self.export_hw]
+        check_image(image, input_range)
+        return self._lane_for((int(image.shape[0]), int(image.shape[1])))
+
+    def affinity(self, image: np.ndarray, bgr: bool = False, input_range: Sequence[float] | None = None,
+                 size: Any = None) -> tuple[np.ndarray, float]:
+        """The mean Extender affinities of one image, (L, M) float64, and the inference time (ms), at ``size``
+        (None: the size :meth:`run` would use). Never decodes a camera or post-processes (what probe fitting
+        and ``calibrate`` need)."""
         if self.output_plan.affinity is None:
             raise BundleError(f"{self.bundle_dir}: the {self.variant} graph has no 'affinity' output; decoding and "
                               "probe fitting need a DEX graph")
-        outs, _plan, _w, _t0, t1, t2 = self._infer(image, bgr, input_range, self._post.prepare(None))
+        lane = self._image_lane(image, input_range, size)
+        outs, _plan, _w, _t0, t1, t2 = self._infer(lane, image, bgr, input_range, self._post.prepare(None))
         return np.asarray(outs[self.output_plan.affinity.name][0], dtype=np.float64), (t2 - t1) * 1e3
 
     def run(self, image: np.ndarray, labels: str | Sequence[str] | None = None, bgr: bool = False,
             input_range: Sequence[float] | None = None) -> Prediction:
-        """One H×W×3 image → :class:`Prediction` at the image's size.
+        """One H×W×3 image → :class:`Prediction` at the image's size (run at the Session's size; with
+        ``size="auto"`` at the size the rule picks for this image's size).
 
         ``image``: uint8 RGB (0–255), or float with ``input_range=(0, 1)`` / ``(0, 255)``; ``bgr=True`` for
         OpenCV (BGR) frames. ``labels`` (segmentation bundles only): the classes to label, a list of strings or
@@ -315,11 +342,13 @@ class Session:
         tt = time.perf_counter()
         text = self._post.prepare(labels)
         tt = (time.perf_counter() - tt) * 1e3
-        outs, plan, warning, t0, t1, t2 = self._infer(image, bgr, input_range, text)
-        notes = self._first_frame(outs, plan.src_w, plan.src_h, 0)
+        lane = self._image_lane(image, input_range)
+        outs, plan, warning, t0, t1, t2 = self._infer(lane, image, bgr, input_range, text)
+        notes = self._first_frame(self._probe_affinity(lane, outs, 0, image, bgr, input_range), plan.src_w,
+                                  plan.src_h)
         if warning:
             notes.append(warning)
-        pred = self._post(outs, plan, 0, notes, text)
+        pred = lane.post(outs, plan, 0, notes, text)
         t3 = time.perf_counter()
         pred.timings_ms = {"pre": (t1 - t0) * 1e3, "infer": (t2 - t1) * 1e3, "post": (t3 - t2) * 1e3}
         if text is not None:
@@ -340,20 +369,22 @@ class Session:
         same = all(isinstance(im, np.ndarray) for im in images) and len({im.shape[:2] for im in images}) == 1
         if len(images) == 1 or self.bundle.input.batch != "dynamic" or not same:
             return [self.run(im, labels, bgr=bgr, input_range=input_range) for im in images]
+        lane = self._image_lane(images[0], input_range)
         t0 = time.perf_counter()
         xs, warnings, plan = [], [], None
         for im in images:
             vr, warning = check_image(im, input_range)
-            x, plan = self._pre(im, bgr=bgr, value_range=vr)
+            x, plan = lane.pre(im, bgr=bgr, value_range=vr)
             xs.append(x.copy())
             warnings.append(warning)
         t1 = time.perf_counter()
-        outs = self._backend.run({self._input_name: np.concatenate(xs, axis=0), **self._post.graph_inputs(text)})
+        outs = lane.backend.run({self._input_name: np.concatenate(xs, axis=0), **lane.post.graph_inputs(text)})
         t2 = time.perf_counter()
         preds = []
-        for i in range(len(images)):
-            notes = self._first_frame(outs, plan.src_w, plan.src_h, i) + ([warnings[i]] if warnings[i] else [])
-            preds.append(self._post(outs, plan, i, notes, text))  # type: ignore[arg-type]
+        for i, im in enumerate(images):
+            notes = self._first_frame(self._probe_affinity(lane, outs, i, im, bgr, input_range), plan.src_w,
+                                      plan.src_h) + ([warnings[i]] if warnings[i] else [])
+            preds.append(lane.post(outs, plan, i, notes, text))  # type: ignore[arg-type]
         t3 = time.perf_counter()
         n = len(images)
         for p in preds:
@@ -394,6 +425,7 @@ class Session:
             "threads": self.threads,
             "threads_effective": self._backend.threads_effective,
             "export_size": {"height": self.export_hw[0], "width": self.export_hw[1]},
+            "size": self._size_info(),
             "resize": self.bundle.input.resize,
             "inputs": list(self._backend.input_names),
             "outputs": list(self._backend.output_names),
@@ -414,59 +446,22 @@ class Session:
             "notes": list(self.notes),
         }
 
+    def _size_info(self) -> dict[str, Any]:
+        """Which sizes the bundle has, what was asked, the auto rule, and every loaded size with why."""
+        req = self.size_request
+        return {"request": req if req is None or isinstance(req, str) else list(req),
+                "default": list(self.bundle.sizes[0]), "sizes": [list(s) for s in self.bundle.sizes],
+                "rule": AUTO_RULE if self._auto_size else None,
+                "probe_size": None if self._probe_hw is None else list(self._probe_hw),
+                "loaded": [lane.to_dict() for lane in list(self._lanes.values())]}
+
     def profile(self, image: np.ndarray, runs: int = 100, warmup: int = 10, bgr: bool = False,
                 input_range: Sequence[float] | None = None, progress: bool = False) -> ProfileReport:
-        """Time ``runs`` calls of :meth:`run` on ``image`` after ``warmup`` untimed ones → :class:`ProfileReport`."""
-        if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
-            raise DexError(f"runs: expected a positive integer, got {runs!r}")
-        if isinstance(warmup, bool) or not isinstance(warmup, (int, np.integer)) or warmup < 0:
-            raise DexError(f"warmup: expected a non-negative integer, got {warmup!r}")
-        check_image(image, input_range)
-        bar = None
-        if progress:
-            from tqdm import tqdm
+        """Time ``runs`` calls of :meth:`run` on ``image`` after ``warmup`` untimed ones → :class:`ProfileReport`
+        (:func:`~dex_edge.runtime.profiling.profile_session`)."""
+        from dex_edge.runtime.profiling import profile_session
 
-            bar = tqdm(total=warmup + runs, desc="profile", unit="run", file=sys.stderr)
-        for _ in range(warmup):
-            self.run(image, bgr=bgr, input_range=input_range)
-            if bar is not None:
-                bar.update()
-        total = np.empty(runs)
-        stages = {k: np.empty(runs) for k in ("pre", "infer", "post")}
-        rss0 = current_rss_mb()
-        c0, w0 = process_cpu_seconds(), time.perf_counter()
-        for i in range(runs):
-            t = time.perf_counter()
-            p = self.run(image, bgr=bgr, input_range=input_range)
-            total[i] = (time.perf_counter() - t) * 1e3
-            for k in stages:
-                stages[k][i] = p.timings_ms[k]
-            if bar is not None:
-                bar.update()
-        wall = time.perf_counter() - w0
-        cpu_s = process_cpu_seconds() - c0
-        if bar is not None:
-            bar.close()
-        ci = cpu_info()
-        versions = {"python": sys.version.split()[0], "numpy": np.__version__}
-        try:
-            import cv2
-
-            versions["opencv"] = cv2.__version__
-        except ImportError:  # pragma: no cover
-            pass
-        versions[self.backend_name] = self._backend.version
-        return ProfileReport(
-            backend=self.backend_name, backend_version=self._backend.version, graph_id=self.graph.id,
-            graph_file=self.graph.file, precision=self.precision, inference_precision=self.inference_precision,
-            threads=self.threads, threads_effective=self._backend.threads_effective, export_size=self.export_hw,
-            image_size=(int(image.shape[0]), int(image.shape[1])), runs=int(runs), warmup=int(warmup),
-            load_ms=self.load_ms, first_inference_ms=self.first_inference_ms, duration_s=wall,
-            latency=latency_stats(total), stages={k: latency_stats(v) for k, v in stages.items()},
-            throughput_fps=runs / wall if wall > 0 else float("inf"),
-            cpu_usage_percent=100.0 * cpu_s / wall / (ci.logical_cores or 1) if wall > 0 else 0.0,
-            rss_before_mb=rss0, rss_after_mb=(rss1 := current_rss_mb()), peak_rss_mb=max(peak_rss_mb(), rss1), cpu=ci,
-            versions=versions, notes=list(self.notes))
+        return profile_session(self, image, runs, warmup, bgr, input_range, progress)
 
     def __repr__(self) -> str:
         return (f"Session({str(self.bundle_dir)!r}, backend={self.backend_name!r}, precision={self.precision!r}, "
