@@ -21,14 +21,14 @@ import torch
 from dex_edge.export import formats as F
 from dex_edge.export.backbones.base import BackboneAdapter
 from dex_edge.calib.cliutil import check_interrupted
-from dex_edge.export.bundle_writer import (PACKAGE_VERSION, BundleContents, check_out, clean_stale, outputs_meaning,
+from dex_edge.export.bundle_writer import (PACKAGE_VERSION, check_out, clean_stale, export_contents, outputs_meaning,
                                            owned_tempdir, write_bundle)
 from dex_edge.export.errors import ExportError, ParityGateError
 from dex_edge.export.graph import INPUT_NAME, export_form, graph_spec, run_reference
 from dex_edge.export.parity import ParityResult, evaluate, gate_images, to_nchw_float
 from dex_edge.export.recipes import BuildContext, Recipe, plan
 from dex_edge.export.segmentation import text_side_for
-from dex_edge.runtime.profiling import cpu_info
+from dex_edge.export.sizes import check_sizes, export_sizes, size_tags
 
 __all__ = ["ExportOptions", "ExportReport", "GraphReport", "export_bundle", "PACKAGE_VERSION"]
 
@@ -42,7 +42,7 @@ class ExportOptions:
     variant: str | None = None
     weights: str | None = None
     ckpt: str | None = None
-    size: tuple[int, int] | None = None  # (H, W)
+    size: tuple[int, int] | tuple[tuple[int, int], ...] | None = None  # (H, W), or several (the first: default)
     camera: str | None = None
     formats: tuple[str, ...] = ("onnx", "openvino")
     precisions: tuple[str, ...] = ("fp32",)
@@ -75,9 +75,11 @@ class GraphReport:
     status: str  # "ok" | "FAILED"
     note: str = ""
     seconds: float = 0.0
+    input_size: tuple[int, int] | None = None  # (H, W) the graph takes
 
     def to_dict(self) -> dict:
         return {"variant": self.variant, "format": self.format, "precision": self.precision, "file": self.file,
+                "input_size": None if self.input_size is None else list(self.input_size),
                 "size_bytes": self.size_bytes, "size_mb": round(self.size_bytes / 1e6, 3), "status": self.status,
                 "note": self.note, "seconds": round(self.seconds, 3),
                 "parity": self.parity.to_dict() if self.parity else None}
@@ -101,13 +103,15 @@ class ExportReport:
     def table(self) -> str:
         """format | precision | file | size MB | max-rel | cosine | δ1 | argmax | status (one row per graph;
         δ1 for depth outputs, argmax: the label agreement of a segmentation embedding)."""
-        head = ("variant", "format", "precision", "file", "size MB", "max-rel", "cosine", "δ1", "argmax", "status")
+        head = ("variant", "input", "format", "precision", "file", "size MB", "max-rel", "cosine", "δ1", "argmax",
+                "status")
         rows = [head]
         for g in self.graphs:
             p = g.parity.primary_metrics if g.parity else None
             worst_rel = max((o.max_rel for o in g.parity.outputs.values()), default=float("nan")) if g.parity else None
             worst_cos = min((o.cosine for o in g.parity.outputs.values()), default=float("nan")) if g.parity else None
-            rows.append((g.variant, g.format, g.precision, g.file, f"{g.size_bytes / 1e6:.2f}",
+            hw = f"{g.input_size[0]}x{g.input_size[1]}" if g.input_size else "-"
+            rows.append((g.variant, hw, g.format, g.precision, g.file, f"{g.size_bytes / 1e6:.2f}",
                          f"{worst_rel:.2e}" if worst_rel is not None else "-",
                          f"{worst_cos:.7f}" if worst_cos is not None else "-",
                          f"{p.delta1:.4f}" if p is not None and p.delta1 is not None and p.argmax_agreement is None
@@ -255,12 +259,20 @@ class _Variant:
     refs: list[dict[str, np.ndarray]]
     primary: str
     kind: str  # the primary output's kind ("range" for DEX graphs)
+    size: tuple[int, int] = (0, 0)  # (H, W) of this pass
+    stem: str = ""  # work-file prefix: the name at the default size, name_HxW at another (unique files)
+    id_suffix: str = ""  # graph-id suffix: "" at the default size, "-HxW" at another (old ids unchanged)
     fp32_onnx: str = ""
     fp32_result: ParityResult | None = None
     fp32_note: str = ""
     fp32_seconds: float = 0.0
     folded: bool = False
     text: Any = None  # segmentation: export.segmentation.TextSide (default labels' features for the argmax gate)
+
+    @property
+    def label(self) -> str:
+        """The variant's name in progress lines (with the size when it is not the default)."""
+        return self.name + (" " + self.id_suffix[1:] if self.id_suffix else "")
 
     def feed(self) -> dict[str, np.ndarray]:
         """The graph's inputs besides the image (a class-logits graph: the default labels' class features)."""
@@ -276,12 +288,12 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
                  prog: _Progress) -> None:
     """The fp32 ONNX graph every recipe starts from: exported, gated, optionally simplified (kept only when it
     passes and is not larger), saved as ``{variant}_fp32.onnx`` in ``work``."""
-    with prog.stage(f"{v.name}: ONNX export ({opts.exporter}, opset {opts.opset})"):
+    with prog.stage(f"{v.label}: ONNX export ({opts.exporter}, opset {opts.opset})"):
         t0 = time.perf_counter()
         with export_form(adapter, stack, v.name) as g:
             v.folded = g.spec.normalization_folded
             extra = tuple((n, torch.from_numpy(a), {0: "labels"}) for n, a in v.feed().items())
-            gf = F.export_onnx(g, tensors[0], work, f"{v.name}_raw.onnx", g.spec.output_names, opset=opts.opset,
+            gf = F.export_onnx(g, tensors[0], work, f"{v.stem}_raw.onnx", g.spec.output_names, opset=opts.opset,
                                exporter=opts.exporter, dynamic_batch=opts.batch == "dynamic", extra_inputs=extra,
                                dynamic_output_axes={v.primary: {1: "labels"}} if extra else None)
         chosen = work / gf.main
@@ -290,8 +302,8 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
         v.fp32_seconds = time.perf_counter() - t0
     note = "onnxsim skipped (--no-simplify)"
     if opts.simplify:
-        with prog.stage(f"{v.name}: onnxsim"):
-            simp = work / f"{v.name}_sim.onnx"
+        with prog.stage(f"{v.label}: onnxsim"):
+            simp = work / f"{v.stem}_sim.onnx"
             ok, why = F.simplify_onnx(chosen, simp, quiet=opts.quiet)
             note = f"onnxsim not applied: {why}"
             if ok:
@@ -304,7 +316,7 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
                     note = "onnxsim output was larger; unsimplified graph kept"
                 else:
                     chosen, res, note = simp, res_sim, "onnxsim applied"
-    final = work / f"{v.name}_fp32.onnx"
+    final = work / f"{v.stem}_fp32.onnx"
     for fname in F.onnx_files(chosen):
         if fname != chosen.name:
             shutil.copy2(chosen.parent / fname, work / fname)
@@ -315,7 +327,7 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
 def _build_and_gate(recipe: Recipe, v: _Variant, ctx: BuildContext, inputs, opts: ExportOptions,
                     prog: _Progress) -> tuple[GraphReport, dict]:
     """Build one recipe's graph, gate it, and return its report row and manifest entry."""
-    with prog.stage(f"{v.name}: {recipe.format} {recipe.precision}"):
+    with prog.stage(f"{v.label}: {recipe.format} {recipe.precision}"):
         t0 = time.perf_counter()
         gfiles, note = recipe.build(ctx)
         if (recipe.format, recipe.precision) == ("onnx", "fp32"):
@@ -329,48 +341,12 @@ def _build_and_gate(recipe: Recipe, v: _Variant, ctx: BuildContext, inputs, opts
     size = F.total_size(ctx.work, gfiles.files)
     row = GraphReport(v.name, recipe.format, recipe.precision, gfiles.main, size, res,
                       "ok" if res.passed else "FAILED", note if res.passed else note + "; " + "; ".join(res.failures),
-                      secs)
-    entry = {"id": f"{v.name}-{recipe.format}-{recipe.precision}", "variant": v.name, "format": recipe.format,
-             "precision": recipe.precision, "file": gfiles.main, "weights": gfiles.weights,
+                      secs, input_size=v.size)
+    entry = {"id": f"{v.name}-{recipe.format}-{recipe.precision}{v.id_suffix}", "variant": v.name,
+             "format": recipe.format, "precision": recipe.precision, "file": gfiles.main, "weights": gfiles.weights,
              "inference_precision": recipe.inference_precision, "files": gfiles.files, "size_bytes": size,
-             "note": note, "parity": res.to_dict()}
+             "note": note, "parity": res.to_dict(), "input_size": list(v.size)}
     return row, entry
-
-
-def _contents(opts: ExportOptions, adapter, stack, ck_meta: dict, probe, camera, hw: tuple[int, int],
-              folded: bool, meanings: dict, failed: list[GraphReport]) -> BundleContents:
-    from dex_edge.export.checkpoint import ExtenderMeta
-
-    h, w = hw
-    ext = None
-    if stack is not None:
-        ext = {"layers": list(stack.layers), "num_extenders": int(stack.num_extenders), "rank": int(stack.rank),
-               "dims": [int(stack.dims[i]) for i in stack.layers],
-               "layout": sorted(set(stack.layouts.values()))[0] if len(set(stack.layouts.values())) == 1
-               else "mixed", "layouts": [stack.layouts[i] for i in stack.layers],
-               "parameters": int(sum(p.numel() for p in stack.parameters())), "checkpoint": ck_meta or None}
-        if not stack.uniform_num_extenders:  # M differs per layer (VNL, SED): num_extenders is the largest
-            ext["num_extenders_per_layer"] = [stack.num_extenders_per_layer[i] for i in stack.layers]
-    inp = {"name": INPUT_NAME, "layout": "NCHW", "color": "RGB", "dtype": "float32", "value_range": [0, 255],
-           "height": h, "width": w, "batch": 1 if opts.batch == "1" else "dynamic", "resize": "squash",
-           "normalization": {"mean": list(adapter.mean), "std": list(adapter.std), "folded_into_graph": True,
-                             "where": "patch-embedding conv" if folded else "explicit Sub/Mul at the input"}}
-    settings = {"backbone": opts.backbone or "tiny (demo)", "variant": opts.variant, "weights": opts.weights,
-                "ckpt": opts.ckpt, "size": [h, w], "formats": list(opts.formats), "precisions": list(opts.precisions),
-                "opset": opts.opset, "exporter": opts.exporter, "simplify": opts.simplify,
-                "with_base": opts.with_base, "batch": opts.batch, "gate_inputs": opts.gate_inputs,
-                "camera": opts.camera, "machine": cpu_info().machine,
-                "cpu": cpu_info().isa(),
-                "keep_passing": opts.keep_passing,
-                "labels": opts.labels if isinstance(opts.labels, (str, type(None))) else list(opts.labels),
-                "failed_graphs": [dict(g.to_dict(), parity=None, failures=g.parity.failures if g.parity else [])
-                                  for g in failed]}
-    return BundleContents(
-        backbone=adapter.describe(), input=inp, outputs_by_variant=meanings, extenders=ext, export_settings=settings,
-        camera=camera, stack=stack,
-        extender_meta=None if stack is None else ExtenderMeta.for_adapter(adapter, stack,
-                                                                          training=(ck_meta or {}).get("training")),
-        probe=probe, probe_source="demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}")
 
 
 def _read_camera(path: str | None):
@@ -402,10 +378,52 @@ def _variant_kind(adapter: BackboneAdapter, name: str, spec: Any) -> str:
     return "range" if name == "dex" and adapter.output_kind != "embedding" else adapter.output_kind
 
 
+def _export_size(opts: ExportOptions, model: tuple, text: Any, recipes: list[Recipe], hw: tuple[int, int],
+                 default_hw: tuple[int, int], work: Path, prog: _Progress, report: ExportReport, entries: list[dict],
+                 meanings: dict) -> bool:
+    """Every variant × recipe at one input size ``hw``: gate inputs and torch references at that size, the fp32
+    ONNX graph, each recipe built and gated (rows into ``report``, manifest entries into ``entries``; the outputs'
+    meanings at the default size into ``meanings``). Returns whether the normalisation was folded."""
+    adapter, stack, names = model
+    h, w = hw
+    stem_of, suffix = size_tags(hw, default_hw)
+    at = "" if hw == default_hw else f" {h}x{w}"
+    with prog.stage(f"gate inputs{at}"):
+        inputs = [to_nchw_float(x) for x in gate_images(h, w, opts.gate_inputs, seed=opts.seed)]
+        tensors = [torch.from_numpy(x) for x in inputs]
+    calib: list[np.ndarray] = []
+
+    def calibration() -> list[np.ndarray]:  # made once per size, only when an INT8 recipe asks
+        if not calib:
+            calib.extend(calibration_inputs(opts, h, w))
+        return calib
+
+    folded = False
+    for name in names:
+        spec = graph_spec(adapter, name, False)
+        cf = None if spec.class_features_input is None else torch.from_numpy(text.features)
+        with prog.stage(f"{name}{at}: torch reference ({len(inputs)} inputs)"):
+            refs = [{k: t.detach().numpy() for k, t in r.items()}
+                    for r in run_reference(adapter, stack, name, tensors, cf)]
+        if hw == default_hw:
+            meanings[name] = outputs_meaning(adapter, stack, name, h, w, spec.output_names)
+        v = _Variant(name, refs, spec.primary, _variant_kind(adapter, name, spec), size=hw, stem=stem_of(name),
+                     id_suffix=suffix, text=text)
+        _export_fp32(opts, adapter, stack, v, tensors, inputs, work, prog)
+        folded = v.folded
+        ctx = BuildContext(work, v.stem, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration)
+        for recipe in recipes:
+            row, entry = _build_and_gate(recipe, v, ctx, inputs, opts, prog)
+            report.graphs.append(row)
+            entries.append(entry)
+    return folded
+
+
 def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None) -> ExportReport:
     """Run the whole export. Raises :class:`ExportError` subclasses for user mistakes and failed gates
     (``ParityGateError`` carries the report in ``.report``); nothing is written unless every gate passes (or,
-    with ``keep_passing``, at least one graph passed: the failed ones are left out and listed)."""
+    with ``keep_passing``, at least one graph passed: the failed ones are left out and listed). Several
+    ``opts.size`` sizes: one graph per size for every variant × recipe, each gated at its own size."""
     prog = _Progress(opts.quiet)
     t_start = time.perf_counter()
     out = Path(opts.out)
@@ -421,44 +439,24 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
         adapter.model.eval()
         if stack is not None:
             stack.eval()
-    h, w = opts.size if opts.size else tuple(adapter.default_size)
-    adapter.check_size(h, w)
-    from dex_edge.export.memory import check_export_memory
-
-    check_export_memory(adapter, h, w)  # refuse a size that cannot fit, before the reference and the export
+    sizes = export_sizes(opts.size, tuple(adapter.default_size))
+    check_sizes(adapter, sizes)  # each size valid and fitting in memory, before the reference and the export
     text = text_side_for(adapter, opts.labels, opts.precisions)  # labels checked and encoded before long work
+    if text is not None and len(sizes) > 1:
+        raise ExportError(f"--size: {len(sizes)} sizes given; segmentation backbones export one size per bundle "
+                          "for now (export each size to its own --out)")
     names = (["dex"] if stack is not None else []) + (["base"] if opts.with_base or stack is None else [])
 
     clean_stale(Path(__import__("tempfile").gettempdir()), "dex-export-work-")
     work = owned_tempdir("dex-export-work-")
     report = ExportReport(out=str(out), ok=False)
     try:
-        with prog.stage("gate inputs"):
-            inputs = [to_nchw_float(x) for x in gate_images(h, w, opts.gate_inputs, seed=opts.seed)]
-            tensors = [torch.from_numpy(x) for x in inputs]
-        calib: list[np.ndarray] = []
-
-        def calibration() -> list[np.ndarray]:  # made once, only when an INT8 recipe asks
-            if not calib:
-                calib.extend(calibration_inputs(opts, h, w))
-            return calib
-
-        entries, meanings, folded = [], {}, False
-        for name in names:
-            spec = graph_spec(adapter, name, False)
-            cf = None if spec.class_features_input is None else torch.from_numpy(text.features)
-            with prog.stage(f"{name}: torch reference ({len(inputs)} inputs)"):
-                refs = [{k: t.detach().numpy() for k, t in r.items()}
-                        for r in run_reference(adapter, stack, name, tensors, cf)]
-            meanings[name] = outputs_meaning(adapter, stack, name, h, w, spec.output_names)
-            v = _Variant(name, refs, spec.primary, _variant_kind(adapter, name, spec), text=text)
-            _export_fp32(opts, adapter, stack, v, tensors, inputs, work, prog)
-            folded = v.folded
-            ctx = BuildContext(work, name, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration)
-            for recipe in recipes:
-                row, entry = _build_and_gate(recipe, v, ctx, inputs, opts, prog)
-                report.graphs.append(row)
-                entries.append(entry)
+        entries: list[dict] = []
+        meanings: dict = {}
+        folded = False
+        for hw in sizes:
+            folded = _export_size(opts, (adapter, stack, names), text, recipes, hw, sizes[0], work, prog, report,
+                                  entries, meanings) or folded
         if text is not None:
             from dex_edge.export.segmentation import export_text_side
 
@@ -470,7 +468,9 @@ def export_bundle(opts: ExportOptions, log: Callable[[str], None] | None = None)
             _refuse(report, failed, opts.keep_passing, t_start)
         kept = [e for e, g in zip(entries, report.graphs) if g.status == "ok"]
         with prog.stage("write bundle"):
-            contents = _contents(opts, adapter, stack, ck_meta, probe, camera, (h, w), folded, meanings, failed)
+            contents = export_contents(opts, adapter, stack, ck_meta, probe, camera, sizes, folded, meanings,
+                                       [g.to_dict() | {"parity": None, "failures": g.parity.failures if g.parity else []}
+                                        for g in failed])
             if text is not None:
                 contents.segmentation, contents.extra_files = text.section(adapter), text.files
                 report.graphs += text.rows

@@ -177,8 +177,52 @@ class BundleContents:
     extender_meta: Any = None   # its ExtenderMeta
     probe: Any = None           # calib.probe.Probe or None
     probe_source: str = ""
+    probe_input_size: tuple[int, int] | None = None  # (H, W) the probe was fitted at, when known
     segmentation: dict | None = None  # the manifest's segmentation section (text graphs, tokenizer, labels)
     extra_files: tuple[str, ...] = ()  # files in the work directory the segmentation section names
+
+
+def export_contents(opts: Any, adapter: Any, stack: Any, ck_meta: dict, probe: Any, camera: Any,
+                    sizes: list[tuple[int, int]], folded: bool, meanings: dict, failed: list[dict]) -> "BundleContents":
+    """What ``dex-export`` (options ``opts``: an ``export.api.ExportOptions``) puts in a bundle besides the graphs:
+    the backbone's description, the input section (default size first, every size in ``input.sizes``), the
+    Extender section, the export settings (``failed``: the report rows of graphs left out), camera, probe."""
+    from dex_edge.export.checkpoint import ExtenderMeta
+    from dex_edge.export.graph import INPUT_NAME
+    from dex_edge.export.sizes import probe_fit_size
+    from dex_edge.runtime.profiling import cpu_info
+
+    h, w = sizes[0]
+    ext = None
+    if stack is not None:
+        ext = {"layers": list(stack.layers), "num_extenders": int(stack.num_extenders), "rank": int(stack.rank),
+               "dims": [int(stack.dims[i]) for i in stack.layers],
+               "layout": sorted(set(stack.layouts.values()))[0] if len(set(stack.layouts.values())) == 1
+               else "mixed", "layouts": [stack.layouts[i] for i in stack.layers],
+               "parameters": int(sum(p.numel() for p in stack.parameters())), "checkpoint": ck_meta or None}
+        if not stack.uniform_num_extenders:  # M differs per layer (VNL, SED): num_extenders is the largest
+            ext["num_extenders_per_layer"] = [stack.num_extenders_per_layer[i] for i in stack.layers]
+    inp = {"name": INPUT_NAME, "layout": "NCHW", "color": "RGB", "dtype": "float32", "value_range": [0, 255],
+           "height": h, "width": w, "batch": 1 if opts.batch == "1" else "dynamic", "resize": "squash",
+           "normalization": {"mean": list(adapter.mean), "std": list(adapter.std), "folded_into_graph": True,
+                             "where": "patch-embedding conv" if folded else "explicit Sub/Mul at the input"},
+           "sizes": [list(hw) for hw in sizes]}
+    settings = {"backbone": opts.backbone or "tiny (demo)", "variant": opts.variant, "weights": opts.weights,
+                "ckpt": opts.ckpt, "size": [h, w], "sizes": [list(hw) for hw in sizes], "formats": list(opts.formats), "precisions": list(opts.precisions),
+                "opset": opts.opset, "exporter": opts.exporter, "simplify": opts.simplify,
+                "with_base": opts.with_base, "batch": opts.batch, "gate_inputs": opts.gate_inputs,
+                "camera": opts.camera, "machine": cpu_info().machine,
+                "cpu": cpu_info().isa(),
+                "keep_passing": opts.keep_passing,
+                "labels": opts.labels if isinstance(opts.labels, (str, type(None))) else list(opts.labels),
+                "failed_graphs": failed}
+    return BundleContents(
+        backbone=adapter.describe(), input=inp, outputs_by_variant=meanings, extenders=ext, export_settings=settings,
+        camera=camera, stack=stack,
+        extender_meta=None if stack is None else ExtenderMeta.for_adapter(adapter, stack,
+                                                                          training=(ck_meta or {}).get("training")),
+        probe=probe, probe_source="demo assets" if opts.backbone is None else f"checkpoint {opts.ckpt}",
+        probe_input_size=probe_fit_size(opts))
 
 
 def _write_parts(tmp: Path, c: BundleContents) -> dict[str, Any]:
@@ -201,6 +245,8 @@ def _write_parts(tmp: Path, c: BundleContents) -> dict[str, Any]:
         c.probe.check_matches(c.stack.layers, c.stack.num_extenders, where="--ckpt probe")
         save_probe(tmp / "probe.npz", c.probe)
         fields["probe"] = dict(c.probe.manifest_entry("probe.npz"), source=c.probe_source)
+        if c.probe_input_size is not None:
+            fields["probe"]["input_size"] = [int(c.probe_input_size[0]), int(c.probe_input_size[1])]
     return fields
 
 

@@ -28,7 +28,7 @@ parity gates (against torch fp32 on >= 4 fisheye inputs at the export size):
 """ + EXIT_CODES_HELP + "\n"
 
 
-def _size(s: str) -> tuple[int, int]:
+def _one_size(s: str) -> tuple[int, int]:
     try:
         h, w = (int(v) for v in s.lower().split("x"))
     except ValueError:
@@ -37,6 +37,16 @@ def _size(s: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"height and width must be positive, got {s!r}")
     return h, w
 
+
+def _size(s: str) -> tuple[int, int] | tuple[tuple[int, int], ...]:
+    """``518x518`` → (518, 518); ``266x266,392x392`` → ((266, 266), (392, 392)) (the first is the default)."""
+    parts = [p.strip() for p in s.split(",") if p.strip()]
+    if len(parts) <= 1:
+        return _one_size(s)
+    sizes = tuple(_one_size(p) for p in parts)
+    if len(set(sizes)) != len(sizes):
+        raise argparse.ArgumentTypeError(f"a size is given twice in {s!r}")
+    return sizes
 
 
 def _gate_inputs(s: str) -> int:
@@ -58,8 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", help="variant of the family (e.g. vits14, v2-small, dpt-large, vit, cnn)")
     p.add_argument("--weights", help="backbone weights: a local directory/file, or a hub id (needs network)")
     p.add_argument("--ckpt", help="Extender checkpoint (ext.pt or ext.safetensors); omitted: base graph only")
-    p.add_argument("--size", type=_size, help="export size HxW (default: the backbone's); patch-14 encoders "
-                                              "need multiples of 14")
+    p.add_argument("--size", type=_size, help="export size HxW (default: the backbone's), or several "
+                                              "(266x266,392x392,518x518: one graph per size, each gated at its "
+                                              "size; the first is the default); patch-14 encoders need "
+                                              "multiples of 14")
     p.add_argument("--camera", help="camera calibration file; its LUT at native resolution goes in the bundle")
     p.add_argument("--formats", type=_csv, default=("onnx", "openvino"), help="onnx,openvino (default both)")
     p.add_argument("--precision", type=_csv, default=("fp32",), help="fp32[,fp16,bf16,int8] (default fp32)")
