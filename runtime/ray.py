@@ -161,7 +161,7 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
             save: Sequence[str] = DEFAULT_SAVE, formats: Sequence[str] = MAP_FORMATS, viz: str = "range",
             viz_range: tuple[float, float] | None = None, points_stride: int = 1, camera: Any = None,
             backend: str = "auto", precision: str = "fp32", variant: str = "dex", threads: int = 1,
-            every: int = 1, start: str | None = None, end: str | None = None, resume: bool = False,
+            size: Any = None, every: int = 1, start: str | None = None, end: str | None = None, resume: bool = False,
             actors: int | None = None, num_cpus: float | None = None, batch_size: int = 4,
             address: str | None = None, init_kwargs: dict[str, Any] | None = None,
             progress: bool = False) -> RunSummary:
@@ -181,6 +181,8 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
     frange = FrameRange(every, None if start is None else FramePosition.parse(start, "--start"),
                         None if end is None else FramePosition.parse(end, "--end"))
     b = Bundle.open(bundle, verify=False)  # refuse a bad bundle here; every worker verifies the hashes
+    if size is not None and not (isinstance(size, str) and size.strip().lower() == "auto"):
+        b.resolve_size(size, arg="--size")  # a size the bundle lacks is refused before Ray starts
     if options.needs_camera() and camera is None and b.camera is None and not b.manifest.probe:
         raise DexError(f"--save {','.join(options.needs_camera())} needs a camera: give --camera FILE (the bundle "
                        "has none and no probe to decode one)")
@@ -205,7 +207,7 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
     ctx.enable_progress_bars = bool(progress)
     ds = ray.data.from_items([_row(r) for r in todo])
     session_kwargs = {"backend": backend, "precision": precision, "threads": threads, "camera": camera,
-                      "variant": variant}
+                      "variant": variant, "size": size}
     opt_dict = {"save": options.save, "formats": options.formats, "viz": options.viz,
                 "viz_range": options.viz_range, "points_stride": options.points_stride, "every": options.every}
     ctor = {"bundle": os.fspath(bundle), "out": os.fspath(out_dir), "options": opt_dict,

@@ -85,6 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--threads", type=int_at_least(1), default=None,
                    help="intra-op threads (default: the backend's; with --ray 1 per actor)")
     g.add_argument("--variant", default="dex", choices=["dex", "base"], help="dex (range) or base graph")
+    g.add_argument("--size", default=None, metavar="HxW|auto",
+                   help="multi-size bundles: the input size to run (HxW, one the bundle has), or auto (per image: "
+                        "the smallest size that does not downscale it, else the largest); default: the bundle's "
+                        "default size")
     g.add_argument("--labels", metavar="NAMES",
                    help="segmentation bundles: comma-separated labels (default: the bundle's default labels)")
     g = p.add_argument_group("frames")
@@ -185,7 +189,8 @@ def _check_camera(session: Any, options: Any) -> None:
 def _session_info(session: Any) -> dict[str, Any]:
     i = session.info()
     return {k: i[k] for k in ("bundle", "backend", "backend_version", "precision", "variant", "threads",
-                              "threads_effective", "camera", "load_ms", "first_inference_ms", "precision_choice")}
+                              "threads_effective", "camera", "load_ms", "first_inference_ms", "precision_choice",
+                              "size")}
 
 
 def _run_local(args: argparse.Namespace, options: Any, out: Path) -> Any:
@@ -198,7 +203,7 @@ def _run_local(args: argparse.Namespace, options: Any, out: Path) -> Any:
     if args.rerun_save:
         check_writable_file(args.rerun_save, "--rerun-save")
     session = Session(args.bundle, backend=args.backend, precision=args.precision, threads=args.threads,
-                      camera=args.camera, variant=args.variant)
+                      camera=args.camera, variant=args.variant, size=args.size)
     options = _segmentation_options(session, options, args.save is not None)
     _check_camera(session, options)
     logger = None
@@ -243,7 +248,7 @@ def _run_ray(args: argparse.Namespace, options: Any, out: Path) -> Any:
 
     return predict(args.bundle, args.sources, out, save=options.save, formats=options.formats, viz=options.viz,
                    viz_range=options.viz_range, points_stride=options.points_stride, camera=args.camera,
-                   backend=args.backend, precision=args.precision, variant=args.variant,
+                   backend=args.backend, precision=args.precision, variant=args.variant, size=args.size,
                    threads=args.threads or 1, every=args.every, start=args.start, end=args.end,
                    resume=args.resume, actors=args.ray_actors, num_cpus=args.ray_cpus, batch_size=args.ray_batch,
                    address=args.ray, progress=not args.quiet)
