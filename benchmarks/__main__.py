@@ -34,6 +34,9 @@ SUITE: dict[str, tuple[str, list[str], list[str], list[str]]] = {
                      ["--model", "vnl", "--runs", "10"], ["cnn_extender_cost_vnl-tiny"]),
     # segmentation: text-side start-up, label change, numpy head at 480x640 (+ a ViT-B/32-sized text tower)
     "seg_startup": ("benchmarks.seg_startup", [], ["--full-text"], ["seg_startup"]),
+    # speed-accuracy of input size x precision x backend on the ground-truth world (multi-size demo bundle)
+    "size_accuracy": ("benchmarks.size_accuracy", ["--views", "12", "--rounds", "30"],
+                      ["--views", "48", "--rounds", "80"], ["size_accuracy"]),
 }
 
 

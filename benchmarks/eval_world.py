@@ -85,8 +85,9 @@ def kitti360_mei():
 
 
 # ----------------------------------------------------------------------------------------------- rendering
-def render_set(camera, n: int, seed: int, cameras_per_view=None):
-    """n held-out views (scene ``Scene.random(scene_seed(seed, i))``) through ``camera`` (or cameras_per_view[i])."""
+def render_set(camera, n: int, seed: int, cameras_per_view=None, size: tuple[int, int] = SIZE):
+    """n held-out views (scene ``Scene.random(scene_seed(seed, i))``) through ``camera`` (or cameras_per_view[i]),
+    ``size`` (W, H) pixels (default the demo's working size; the camera must be calibrated at that size)."""
     from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
 
     out = []
@@ -94,7 +95,7 @@ def render_set(camera, n: int, seed: int, cameras_per_view=None):
         cam = cameras_per_view[i] if cameras_per_view is not None else camera
         scene = Scene.random(scene_seed(seed, i))
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
-        r = render(scene, cam, SIZE[0], SIZE[1], pose)
+        r = render(scene, cam, size[0], size[1], pose)
         out.append({"rgb": r.rgb, "range": r.range, "valid": r.valid & np.isfinite(r.range)})
     return out
 
