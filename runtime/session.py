@@ -140,6 +140,7 @@ class Session:
         self.notes: list[str] = [n for n in (self._backend.threads_note,) if n]
         self._input_name = self.bundle.input.name
         self._decoder = CameraDecoder.from_bundle(self.bundle, intrinsics) if self.manifest.probe else None
+        self._probe_note: str | None = None
         self._probe_hw = self._probe_lane_size()
         self.auto_decode = bool(auto_decode)
         self._decoded: CalibrationState | None = None
@@ -182,9 +183,10 @@ class Session:
         hw = self.bundle.probe_size
         if hw is None or hw in self.bundle.sizes:
             return hw
-        self.notes.append(f"the probe was fitted at {size_label(hw)}, which this bundle has no graph of "
-                          f"(it has {sizes_text(self.bundle.sizes)}); the camera is decoded from "
-                          f"{size_label(self.export_hw)} affinities, so k may be off")
+        self._probe_note = (f"the probe was fitted at {size_label(hw)}, which this bundle has no graph of (it has "
+                            f"{sizes_text(self.bundle.sizes)}); the camera is decoded from "
+                            f"{size_label(self.export_hw)} affinities, so k may be off")
+        self.notes.append(self._probe_note)
         return self.export_hw
 
     # --- camera -------------------------------------------------------------------------------------------
@@ -225,6 +227,8 @@ class Session:
                 and self._decoded is None and self._luts.camera is None)
 
     def _use_decoded(self, st: CalibrationState) -> None:
+        if self._probe_note:  # decoded at another size than the probe's: say so
+            st.notes.append(self._probe_note)
         self._luts.set(SessionCamera(st.camera, st.size, "decoded"))
         self._decoded = st
 

@@ -227,3 +227,21 @@ def test_dex_run_size_passes_through(bundles, tmp_path, capsys):
                  "onnxruntime", "--json", "--quiet"])
     err = capsys.readouterr().err
     assert code != 0 and "size: 99x99 is not a size" in err and "56x84, 84x126" in err
+
+
+def test_probe_fitted_at_a_size_the_bundle_lacks_is_noted(bundles, tmp_path):
+    """A probe whose fitted size has no graph here decodes at the Session's size, and says so (load notes and
+    the decoded state's notes) instead of silently decoding off-size affinities."""
+    import shutil
+
+    multi, _ = bundles
+    b = tmp_path / "b"
+    shutil.copytree(multi, b)
+    raw = json.loads((b / "manifest.json").read_text())
+    raw["probe"]["input_size"] = [28, 42]          # manifest.json itself is not hash-listed: an edit is valid
+    (b / "manifest.json").write_text(json.dumps(raw))
+    s = Session(b, backend="onnxruntime", threads=1)
+    assert s.info()["size"]["probe_size"] == list(SMALL)
+    assert any("probe was fitted at 28x42" in n and "56x84 affinities" in n for n in s.notes)
+    st = s.calibrate([_img(56, 84)])
+    assert any("probe was fitted at 28x42" in n for n in st.notes)
