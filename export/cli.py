@@ -42,7 +42,7 @@ def _size(s: str) -> tuple[int, int] | tuple[tuple[int, int], ...]:
     """``518x518`` → (518, 518); ``266x266,392x392`` → ((266, 266), (392, 392)) (the first is the default)."""
     parts = [p.strip() for p in s.split(",") if p.strip()]
     if len(parts) <= 1:
-        return _one_size(s)
+        return _one_size(parts[0] if parts else s)
     sizes = tuple(_one_size(p) for p in parts)
     if len(set(sizes)) != len(sizes):
         raise argparse.ArgumentTypeError(f"a size is given twice in {s!r}")
