@@ -18,7 +18,9 @@
    Ratio = dex-run fps / Session fps (goal ≥ 0.9); RSS growth =
    the RSS trend over the run (:func:`rss_trend_pct`: the slope of RSS sampled every 10 frames while the queues
    are full, frames 30 … end − 10), with the band the samples span (goal < 2 %). CPU ms per frame (process CPU time / frames, all threads)
-   shows what decoding and encoding add to inference: the part that needs spare cores to be hidden.
+   shows what decoding and encoding add to inference: the part that needs spare cores to be hidden; "cores
+   dex-run kept busy" (its CPU ms per frame × fps) shows whether they were there (near 1.0 on a 2-core machine
+   means another job held the second core, and nothing could overlap).
 3. **Ray**: ``--ray-frames`` frames of the video as PNGs; local ``dex-run --threads 1`` against
    ``runtime.ray.predict`` with 2 actors × 1 thread on ``ray.init(num_cpus=2)``, interleaved. Ray's start-up
    (``ray.init``, actor creation and Session loads) is reported apart from its steady rate (frames / the span
@@ -159,11 +161,13 @@ def video_rows(raw: dict) -> list:
             d["rss_growth_pct"] = rss_trend_pct(d["rss_samples"], d["frames"])
         ratios = [x["ratio"] for x in rs]
         band = [m for x in rs for _, m in x["dex_run"]["rss_samples"][:-1]]
-        rows.append([name, f"{np.median([x['session']['fps'] for x in rs]):.2f}",
+        bundle, _, outputs = name.partition(" | ")
+        rows.append([bundle, outputs or "default", f"{np.median([x['session']['fps'] for x in rs]):.2f}",
                      f"{np.median([x['dex_run']['fps'] for x in rs]):.2f}",
                      f"{np.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f})",
                      f"{np.median([x['session']['cpu_ms_per_frame'] for x in rs]):.0f} / "
                      f"{np.median([x['dex_run']['cpu_ms_per_frame'] for x in rs]):.0f}",
+                     f"{np.median([x['dex_run']['cpu_ms_per_frame'] * x['dex_run']['fps'] / 1e3 for x in rs]):.2f}",
                      f"{max(x['dex_run']['rss_growth_pct'] for x in rs):+.2f} % ({min(band):.0f}-{max(band):.0f} MB)",
                      f"{min(x['session']['load'] for x in rs):.1f}-{max(x['dex_run']['load'] for x in rs):.1f}"])
     return rows
@@ -258,8 +262,8 @@ def paper_scale(per_actor_fps: float, startup_s: float, frames: int = 200_000, c
     return rows
 
 
-HEAD = ["bundle | outputs", "Session fps", "dex-run fps", "ratio (min-max)", "CPU ms/frame Session / dex-run",
-        "RSS trend (band)", "load avg"]
+HEAD = ["bundle", "outputs", "Session fps", "dex-run fps", "ratio (min-max)", "CPU ms/frame Session / dex-run",
+        "cores dex-run kept busy", "RSS trend (band)", "load avg"]
 
 
 def report(extra: dict, frames: int, ray_frames: int) -> tuple[list, str]:
@@ -291,17 +295,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", choices=["demo", "vits_like"], help="one bundle only")
     ap.add_argument("--outputs", default=",".join(OUTPUTS),
                     help=f"comma list of output configurations (default all: {', '.join(OUTPUTS)})")
-    ap.add_argument("--retable", action="store_true", help="rebuild the tables from results/run_bench.json")
+    ap.add_argument("--bundle", action="append", default=[], metavar="NAME=DIR",
+                    help="measure this bundle instead of the built-in two (repeatable), e.g. a real-size one")
+    ap.add_argument("--end", type=int, metavar="N", help="dex-run only the first N frames (--end N; slow bundles)")
+    ap.add_argument("--name", default="run_bench", help="result name: results/NAME.json and NAME.md")
+    ap.add_argument("--retable", action="store_true", help="rebuild the tables from results/NAME.json")
     args = ap.parse_args(argv)
     from dex_edge.calib.atomic import write_text_atomic
 
     if args.retable:
-        doc = json.loads((RESULTS / "run_bench.json").read_text())
+        doc = json.loads((RESULTS / f"{args.name}.json").read_text())
         extra = {k: v for k, v in doc.items() if k not in ("name", "command", "table")}
         rows, md = report(extra, doc["video"]["frames"], doc.get("ray_frames", args.ray_frames))
         extra.pop("machine")
-        write_result("run_bench", HEAD, rows, extra, quiet=True)
-        write_text_atomic(RESULTS / "run_bench.md", md)
+        write_result(args.name, HEAD, rows, extra, quiet=True)
+        write_text_atomic(RESULTS / f"{args.name}.md", md)
         print(md)
         return 0
     from benchmarks.make_run_assets import fisheye_camera
@@ -311,14 +319,22 @@ def main(argv: list[str] | None = None) -> int:
     video = make_video(args.frames)
     camera = str(CACHE / "camera_1280x800.json")
     write_camera_json(camera, fisheye_camera(W, H), W, H)
-    bs = bundles()
+    if args.bundle:
+        bad = [b for b in args.bundle if "=" not in b]
+        if bad:
+            ap.error(f"--bundle {bad[0]!r}: expected NAME=DIR")
+        bs = {b.split("=", 1)[0]: Path(b.split("=", 1)[1]) for b in args.bundle}
+    else:
+        bs = bundles()
     if args.only:
         bs = {args.only: bs[args.only]}
+    if args.end:
+        OUTPUTS.update({k: v + ["--end", str(args.end)] for k, v in OUTPUTS.items()})
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     bad = [o for o in outputs if o not in OUTPUTS]
     if bad or not outputs:
         ap.error(f"--outputs {args.outputs!r}: expected a comma list of {', '.join(OUTPUTS)}")
-    extra: dict = {"video": {"frames": args.frames, "size": [W, H], "outputs": {o: OUTPUTS[o] for o in outputs}},
+    extra: dict = {"video": {"frames": args.end or args.frames, "size": [W, H], "outputs": {o: OUTPUTS[o] for o in outputs}},
                    "loadavg_start": os.getloadavg(), "ray_frames": args.ray_frames}
     _, extra["raw"] = bench_video(video, bs, camera, args.rounds, args.runs, outputs)
     if not args.skip_ray:
@@ -326,10 +342,10 @@ def main(argv: list[str] | None = None) -> int:
                                     args.rounds)
     extra["loadavg_end"] = os.getloadavg()
     extra["machine"] = machine()
-    rows, md = report(extra, args.frames, args.ray_frames)
+    rows, md = report(extra, args.end or args.frames, args.ray_frames)
     extra.pop("machine")
-    write_result("run_bench", HEAD, rows, extra, quiet=True)
-    write_text_atomic(RESULTS / "run_bench.md", md)
+    write_result(args.name, HEAD, rows, extra, quiet=True)
+    write_text_atomic(RESULTS / f"{args.name}.md", md)
     print(md)
     return 0
 
