@@ -19,7 +19,7 @@ token count.
    out of this part. The figure (``results/lens_diagnostic.png``) draws, per size and layer, the two Extenders
    whose (θ bin × k1 tercile) means vary most, against θ, one colour per k1 tercile, ±2 standard errors over
    samples.
-2. **Held-out R² of k1** (split by source image, ridge on standardised features with its penalty chosen by
+2. **Held-out R² of k1** (split by source image, ridge on standardised features (scales floored, lens_stats) with its penalty chosen by
    grouped 5-fold CV on the training part; ``benchmarks.lens_stats``) from: the mean affinities (L·M, the
    paper's probe input), per-radius-bin affinities (mean over the patch tokens in 4 equal bins of normalised
    radius r / half-diagonal, L·M·4), the backbone's last-block tokens without Extenders (mean over all tokens,
@@ -99,7 +99,8 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
 
 
 # --- inputs -------------------------------------------------------------------------------------------------------
-def make_warps(sources: list[np.ndarray], ks: np.ndarray, size_hw: tuple[int, int], convention_name: str) -> Warps:
+def make_warps(sources: list[np.ndarray], ks: np.ndarray, size_hw: tuple[int, int], convention_name: str,
+               progress=lambda it, **kw: it) -> Warps:
     """Sample i: source ``i % len(sources)`` warped with ``ks[i]`` at ``size_hw`` (the shared sampler)."""
     from dex_edge.calib.probe.intrinsics import DEFAULT_THETA_EDGE_DEG
     from dex_edge.calib.cameras import Pinhole
@@ -107,7 +108,7 @@ def make_warps(sources: list[np.ndarray], ks: np.ndarray, size_hw: tuple[int, in
 
     h, w = size_hw
     imgs, valid, cams = [], [], []
-    for i, k in enumerate(ks):
+    for i, k in enumerate(progress(ks, desc=f"warp {h}x{w}")):
         src = sources[i % len(sources)]
         if convention_name == "edge_theta":
             s = synthetic_fisheye(src, k, (w, h), PROBE_FIT_CONVENTION)
@@ -262,7 +263,10 @@ def feature_sets(rec: SizeRecord) -> dict[str, np.ndarray]:
         "backbone last block, per radius bin (4D)": radial_pool(rec.base_tokens[:, 1:], rec.radius).reshape(S, -1),
         "DEX last block, mean (D)": rec.dex_tokens.mean(1),
         "DEX last block, per radius bin (4D)": radial_pool(rec.dex_tokens[:, 1:], rec.radius).reshape(S, -1),
-        "warp valid mask per token (no network)": rec.patch_valid,
+        "per-token affinities (L*N*M)": rec.token_affinity.reshape(S, -1),
+        "backbone last block, per token (N*D)": rec.base_tokens[:, 1:].reshape(S, -1),
+        "warp valid fraction per radius bin (4, no network)": radial_pool(rec.patch_valid, rec.radius),
+        "warp valid mask per token (N, no network)": rec.patch_valid,
     }
 
 
@@ -284,30 +288,56 @@ def probe_rows(rec: SizeRecord, k1: np.ndarray, groups: np.ndarray, heldout: flo
 
 
 # --- figure -------------------------------------------------------------------------------------------------------
-def _curves(rec: SizeRecord, layer: int, k1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(bin-mean θ in degrees (B,), mean over samples of the per-sample bin mean (3, B, M), its standard error)."""
+def _curves(rec: SizeRecord, layer: int, k1: np.ndarray, coord: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per bin of ``coord`` ("theta": the token's θ, 8 quantile bins; "radius": its normalised pixel radius):
+    (bin-mean coordinate (B,) (θ in degrees), the mean over samples of each sample's bin mean per k1 tercile
+    (3, B, M), its standard error over samples)."""
     S, _, N, M = rec.token_affinity.shape
     keep = _included(rec)
     sample = np.repeat(np.arange(S)[:, None], N, 1)[keep]
-    tb = st.quantile_bins(rec.theta[keep], THETA_BINS)
-    theta_deg = np.degrees([rec.theta[keep][tb == b].mean() for b in range(THETA_BINS)])
+    x = rec.theta[keep] if coord == "theta" else np.broadcast_to(rec.radius, (S, N))[keep]
+    nb = THETA_BINS if coord == "theta" else RADIUS_BINS_TABLE
+    tb = st.quantile_bins(x, nb)
+    xs = np.array([x[tb == b].mean() for b in range(nb)])
     v = rec.token_affinity[:, layer][keep]
-    sums = np.zeros((S, THETA_BINS, M))
-    counts = np.zeros((S, THETA_BINS))
+    sums = np.zeros((S, nb, M))
+    counts = np.zeros((S, nb))
     np.add.at(sums, (sample, tb), v)
     np.add.at(counts, (sample, tb), 1.0)
     per = np.where(counts[..., None] > 0, sums / np.maximum(counts, 1.0)[..., None], np.nan)
     tercile = st.quantile_bins(k1, 3)
     n = np.stack([(counts[tercile == t] > 0).sum(0) for t in range(3)])
-    with warnings.catch_warnings():  # a (tercile, θ bin) without tokens (strong lenses fold early) stays NaN
+    with warnings.catch_warnings():  # a (tercile, bin) without tokens (strong lenses fold early) stays NaN
         warnings.simplefilter("ignore", RuntimeWarning)
         mean = np.stack([np.nanmean(per[tercile == t], axis=0) for t in range(3)])
         sd = np.stack([np.nanstd(per[tercile == t], axis=0) for t in range(3)])
-    se = sd / np.sqrt(np.maximum(n, 1))[..., None]
-    return theta_deg, mean, se
+    return (np.degrees(xs) if coord == "theta" else xs), mean, sd / np.sqrt(np.maximum(n, 1))[..., None]
+
+
+_COLOURS = ("#1b9e77", "#d95f02", "#7570b3")
+
+
+def _panel(ax, rec: SizeRecord, layer: int, k1: np.ndarray, coord: str, top: np.ndarray | None) -> np.ndarray:
+    """One panel: the ``top`` two Extenders (chosen here from the θ curves when None) per k1 tercile."""
+    xs, mean, se = _curves(rec, layer, k1, coord)
+    if top is None:
+        top = np.argsort(-np.nanvar(mean.reshape(-1, mean.shape[-1]), axis=0))[:2]
+    for rank, m in enumerate(top):
+        for t in range(3):
+            ax.plot(xs, mean[t, :, m], "-" if rank == 0 else "--", color=_COLOURS[t], lw=1.4)
+            ax.fill_between(xs, mean[t, :, m] - 2 * se[t, :, m], mean[t, :, m] + 2 * se[t, :, m],
+                            color=_COLOURS[t], alpha=0.15, lw=0)
+    gh, gw = rec.grid_hw
+    ax.set_title(f"{rec.size_hw[0]}x{rec.size_hw[1]} ({gh}x{gw} tok), layer {layer}\n"
+                 f"E{top[0]} solid, E{top[1]} dashed", fontsize=8)
+    ax.set_xlabel("token ray angle θ (deg)" if coord == "theta" else "token radius r / half-diagonal", fontsize=8)
+    ax.tick_params(labelsize=7)
+    return top
 
 
 def write_figure(records: list[SizeRecord], k1: np.ndarray, path: Path) -> None:
+    """Per size two rows of panels (one per layer): affinity against θ, then the same Extenders against the
+    token's pixel radius."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,34 +345,22 @@ def write_figure(records: list[SizeRecord], k1: np.ndarray, path: Path) -> None:
 
     L = records[0].token_affinity.shape[1]
     edges = np.quantile(k1, [0, 1 / 3, 2 / 3, 1])
-    colours = ("#1b9e77", "#d95f02", "#7570b3")
-    fig, axes = plt.subplots(len(records), L, figsize=(3.2 * L, 3.0 * len(records)), squeeze=False)
+    fig, axes = plt.subplots(2 * len(records), L, figsize=(3.2 * L, 2.9 * 2 * len(records)), squeeze=False)
     for r, rec in enumerate(records):
         for li in range(L):
-            ax = axes[r, li]
-            th, mean, se = _curves(rec, li, k1)
-            top = np.argsort(-np.nanvar(mean.reshape(-1, mean.shape[-1]), axis=0))[:2]
-            for rank, m in enumerate(top):
-                for t in range(3):
-                    ls = "-" if rank == 0 else "--"
-                    ax.plot(th, mean[t, :, m], ls, color=colours[t], lw=1.4)
-                    ax.fill_between(th, mean[t, :, m] - 2 * se[t, :, m], mean[t, :, m] + 2 * se[t, :, m],
-                                    color=colours[t], alpha=0.15, lw=0)
-            gh, gw = rec.grid_hw
-            ax.set_title(f"{rec.size_hw[0]}x{rec.size_hw[1]} ({gh}x{gw} tok), layer {li}\n"
-                         f"E{top[0]} solid, E{top[1]} dashed", fontsize=8)
-            ax.set_xlabel("token ray angle θ (deg)", fontsize=8)
-            if li == 0:
-                ax.set_ylabel("mean per-token affinity", fontsize=8)
-            ax.tick_params(labelsize=7)
-    handles = [plt.Line2D([], [], color=colours[t], lw=2) for t in range(3)]
+            top = _panel(axes[2 * r, li], rec, li, k1, "theta", None)
+            _panel(axes[2 * r + 1, li], rec, li, k1, "radius", top)
+        for row in (2 * r, 2 * r + 1):
+            axes[row, 0].set_ylabel("mean per-token affinity", fontsize=8)
+    handles = [plt.Line2D([], [], color=_COLOURS[t], lw=2) for t in range(3)]
     labels = [f"k1 tercile {t + 1}: [{edges[t]:.2f}, {edges[t + 1]:.2f}]" for t in range(3)]
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=9, frameon=False)
-    fig.suptitle("Per-token Extender affinity vs θ, by k1 tercile (bands: ±2 s.e. over samples). "
-                 "Curves that coincide: the Extender does not see k1 at that θ.", fontsize=10)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.suptitle("Per-token Extender affinity by k1 tercile (bands: ±2 s.e. over samples), against the token's "
+                 "ray angle θ and, below each, against its pixel radius.\nCurves that coincide: the Extender does "
+                 "not see k1 there.", fontsize=10)
+    fig.tight_layout(rect=(0, 0.03, 1, 0.96))
     tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=100)
     plt.close(fig)
     tmp.replace(path)
 
@@ -394,12 +412,13 @@ def main(argv: list[str] | None = None) -> int:
     t0, c0 = time.time(), time.process_time()
     big_h, big_w = max(h for h, _ in sizes), max(w for _, w in sizes)
     src = (max(2 * big_w, 4 * sizes[0][1]), max(2 * big_h, 4 * sizes[0][0]))
-    sources = list(tqdm(builtin_images(a.images, seed=a.seed, size=src), desc="render", total=a.images))
+    print(f"rendering {a.images} perspective sources at {src[0]}x{src[1]} ...", file=sys.stderr, flush=True)
+    sources = builtin_images(a.images, seed=a.seed, size=src)
     ks = sample_kb(a.seed, a.samples).k
     k1, groups = ks[:, 0], np.arange(a.samples) % a.images
     records, layer_tab, probe_tab, detail = [], [], [], {}
     for hw in sizes:
-        rec = run_size(adapter, stack, make_warps(sources, ks, hw, a.convention), a.batch, tqdm)
+        rec = run_size(adapter, stack, make_warps(sources, ks, hw, a.convention, tqdm), a.batch, tqdm)
         lr, ld = layer_rows(rec, k1, a.seed)
         pr, pd = probe_rows(rec, k1, groups, a.heldout, a.seed)
         layer_tab += lr

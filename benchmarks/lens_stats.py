@@ -5,7 +5,7 @@ answer (``tests/test_lens_diagnostic.py``).
   explains) and :func:`partial_binned_r2` (share of what one binning leaves that a second one explains within
   its bins), with :func:`quantile_bins` to make the bins.
 - Held-out prediction of a scalar (k1) from a feature matrix: :func:`grouped_split` (whole groups, i.e. source
-  images, held out), :func:`grouped_folds`, a standardised ridge (:class:`RidgeModel`, :func:`fit_ridge`) whose
+  images, held out), :func:`grouped_folds`, a ridge on standardised features (:class:`RidgeModel`, :func:`fit_ridge`) whose
   penalty is chosen by grouped cross-validation on the training part (:func:`select_alpha`), and
   :func:`heldout_r2`, the skill against the training-mean predictor (so the mean-k1 baseline is 0 by definition).
   :func:`evaluate_features` chains them and adds a 95 % interval by resampling held-out groups.
@@ -96,7 +96,7 @@ def grouped_folds(groups: np.ndarray, folds: int, seed: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RidgeModel:
-    """y ≈ y_mean + ((X - x_mean) / x_scale) @ w, fitted on standardised features."""
+    """y ≈ y_mean + ((X - x_mean) / x_scale) @ w, fitted on standardised features (:func:`_standardise`)."""
 
     x_mean: np.ndarray
     x_scale: np.ndarray
@@ -108,25 +108,40 @@ class RidgeModel:
         return self.y_mean + ((np.asarray(X, np.float64) - self.x_mean) / self.x_scale) @ self.w
 
 
+#: a column's scale is at least this fraction of the root mean column variance (see :func:`_standardise`)
+SCALE_FLOOR = 0.1
+
+
 def _standardise(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre every column and divide it by its standard deviation, floored at :data:`SCALE_FLOOR` × the root mean
+    column variance: without the floor a near-constant column (a token whose affinity to an Extender is ~1e-6 on
+    the training images) would become the largest feature and a held-out image's 1e-2 in it a huge prediction."""
     mu = X.mean(0)
     sd = X.std(0)
-    sd = np.where(sd > 1e-12 * max(1.0, float(np.abs(X).max(initial=0.0))), sd, 1.0)  # constant columns stay 0
+    rms = float(np.sqrt(np.mean(sd * sd)))
+    sd = np.maximum(sd, SCALE_FLOOR * rms) if rms > 0 else np.ones_like(sd)
     return (X - mu) / sd, mu, sd
 
 
 def fit_ridge_path(X: np.ndarray, y: np.ndarray, alphas: Sequence[float]) -> list[RidgeModel]:
-    """One :class:`RidgeModel` per relative penalty (penalty ``alpha * n`` on standardised X), from one SVD."""
+    """One :class:`RidgeModel` per relative penalty (penalty ``alpha * n`` on the standardised X), from one decomposition."""
     X = np.asarray(X, np.float64)
     y = np.asarray(y, np.float64).reshape(-1)
     if X.ndim != 2 or X.shape[0] != y.size or y.size < 2:
         raise DexError(f"fit_ridge: X {X.shape} and y ({y.size},) must be (n, p) and (n,) with n >= 2")
     Z, mu, sd = _standardise(X)
     ym = float(y.mean())
-    U, s, Vt = np.linalg.svd(Z, full_matrices=False)
-    uty = U.T @ (y - ym)
-    n = y.size
-    return [RidgeModel(mu, sd, Vt.T @ (s / (s * s + a * n) * uty), ym, float(a)) for a in alphas]
+    n, p = Z.shape
+    if p <= n:  # primal: Z = U diag(s) Vᵀ, w = V diag(s / (s² + λ)) Uᵀ y
+        U, s, Vt = np.linalg.svd(Z, full_matrices=False)
+        uty = U.T @ (y - ym)
+        return [RidgeModel(mu, sd, Vt.T @ (s / (s * s + a * n) * uty), ym, float(a)) for a in alphas]
+    # dual (more features than samples, e.g. per-token maps): Z Zᵀ = Q diag(e) Qᵀ, w = Zᵀ Q diag(1/(e + λ)) Qᵀ y;
+    # the same estimator, from an n×n eigenproblem instead of an n×p SVD
+    e, Q = np.linalg.eigh(Z @ Z.T)
+    e = np.maximum(e, 0.0)
+    qty = Q.T @ (y - ym)
+    return [RidgeModel(mu, sd, Z.T @ (Q @ (qty / (e + a * n))), ym, float(a)) for a in alphas]
 
 
 def fit_ridge(X: np.ndarray, y: np.ndarray, alpha: float) -> RidgeModel:

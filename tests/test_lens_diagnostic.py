@@ -71,6 +71,14 @@ def test_ridge_path_reaches_least_squares_and_the_mean():
     assert np.allclose(tiny.predict(X), ols, atol=1e-9)
     # penalty 1e12·n: the coefficients shrink by s²/(s² + 1e12 n) <= ~1e-11, predictions equal the mean to 1e-9
     assert np.allclose(huge.predict(X), y.mean(), atol=1e-9)
+    # more features than samples: the dual (n×n eigenproblem) path must give the ridge of the normal equations
+    rng = np.random.default_rng(7)
+    Xw, yw = rng.normal(size=(40, 120)), rng.normal(size=40)
+    m = st.fit_ridge(Xw, yw, 0.1)
+    Z = (Xw - Xw.mean(0)) / Xw.std(0)   # N(0,1) columns: every sd is within 0.5..1.5, the 0.1 floor is idle
+    w = np.linalg.solve(Z.T @ Z + 0.1 * 40 * np.eye(120), Z.T @ (yw - yw.mean()))
+    # both float64 solves of a system with condition number <= (max e + 4)/4 ~ 1e2: agreement to 1e-10
+    assert np.allclose(m.w, w, atol=1e-10)
 
 
 def test_grouped_split_and_folds_keep_source_images_whole():
@@ -145,3 +153,14 @@ def test_recomputed_token_affinity_matches_the_extenders_own_mean():
             # fused form folds S in float64 first (differences ~1e-7 in the logits): 1e-6
             assert torch.allclose(a.mean(1), module.last_affinity, atol=1e-6)
             assert torch.allclose(a.sum(-1), torch.ones(2, 11), atol=1e-6)
+
+
+def test_near_constant_columns_cannot_dominate_the_prediction():
+    # one informative column and one that is 1e-9 on the training rows but 1e-2 on a held-out row: with plain
+    # standardisation that row would predict ~1e7 × the slope; with the floor (0.1 × the RMS column sd) the
+    # column's standardised value is at most 1e-2 / (0.1 · 0.7) ≈ 0.14, so the prediction moves by < 1
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=200)
+    X = np.column_stack([x, 1e-9 * rng.normal(size=200)])
+    m = st.fit_ridge(X, 2.0 * x, 1e-6)
+    assert abs(m.predict(np.array([[0.0, 1e-2]]))[0] - m.predict(np.array([[0.0, 0.0]]))[0]) < 1.0
