@@ -5,28 +5,30 @@ runs on synthetic KB fisheye warps of perspective renders, made exactly as ``dex
 ``benchmarks.lens_decode`` make them (``runtime.probe_fit.builtin_images``, ``calib.warp.sample_kb`` in the paper's
 ranges, ``calib.warp.synthetic_fisheye`` with the edge-θ convention; ``--convention fill`` uses dex-train's rule
 instead). Sample i warps source image ``i % images`` with its own k. For every requested size the same
-(image, k) pairs are warped directly at that size from the same source render, so the sizes differ only in
-token count.
+(image, k) pairs are warped directly at that size from the same source render (rendered at 2x the largest
+size), so the sizes differ only in token count. ``--mask-circle`` blacks out everything outside the inscribed
+circle, identically for every k, so that the picture's border (where the warp runs out of source image or past
+the KB fold, which moves with k) cannot tell k; only the distortion of the content can.
 
 1. **Per-token affinity.** A forward hook on every Extender recomputes its per-token softmax from the module's own
    S (``E W1ᵀ W2 / √D``) and the hook's input; its mean over tokens is checked against the module's
    ``last_affinity`` (what the probe reads). Each patch token gets the ray angle θ of the warp's camera at its
    centre pixel. Per layer the table gives the share of the per-token affinity variance (the M-vector, pooled)
    explained by the per-θ-bin mean (8 quantile bins), by the per-radius-bin mean (8 bins of the token's pixel
-   radius: where in the image, the position embedding's view) and how much of what θ (or radius) leaves the k1
-   tercile explains within the bin, beside the same number with k1 shuffled across samples (the chance level of
-   that partial R²). Tokens whose patch is mostly outside the warped image (black) or past the KB fold are left
-   out of this part. The figure (``results/lens_diagnostic.png``) draws, per size and layer, the two Extenders
-   whose (θ bin × k1 tercile) means vary most, against θ, one colour per k1 tercile, ±2 standard errors over
-   samples.
-2. **Held-out R² of k1** (split by source image, ridge on standardised features (scales floored, lens_stats) with its penalty chosen by
-   grouped 5-fold CV on the training part; ``benchmarks.lens_stats``) from: the mean affinities (L·M, the
-   paper's probe input), per-radius-bin affinities (mean over the patch tokens in 4 equal bins of normalised
-   radius r / half-diagonal, L·M·4), the backbone's last-block tokens without Extenders (mean over all tokens,
-   and the same 4-bin pooling of the patch tokens: the ceiling of a probe on this backbone), the DEX model's
-   last-block tokens pooled alike, and the warp's valid mask per token (no network: how much of k the black
-   border alone gives away). R² is the skill over the training-mean predictor, so the mean-k1 baseline is 0;
-   its 95 % interval resamples held-out images.
+   radius: where in the picture it is, what the position embedding tells it) and how much of what θ (or radius)
+   leaves the k1 tercile explains within the bin, beside the same number with k1 shuffled across samples (its
+   chance level). Tokens with less than half their patch inside the warped picture, or past the KB fold, are
+   left out of this part. The figure (``results/lens_diagnostic.png``) draws, per size and layer, the two
+   Extenders whose (θ bin × k1 tercile) means vary most, one colour per k1 tercile, ±2 standard errors over
+   samples: against θ, and below, the same Extenders against the token's pixel radius.
+2. **Held-out R² of k1** (split by source image; ridge on standardised features, ``benchmarks.lens_stats``, its
+   penalty chosen by grouped 5-fold CV on the training part) from: the mean affinities (L·M, the paper's probe
+   input), per-radius-bin affinities (mean over the patch tokens in 4 equal bins of r / half-diagonal, L·M·4),
+   the full per-token affinity map (L·N·M), the backbone's last-block tokens without Extenders (mean over all
+   tokens; the same 4-bin pooling; every patch token, N·D: the ceiling of a linear probe on this backbone), the
+   DEX model's last-block tokens pooled alike, and, with no network, the warp's valid fraction per radius bin and
+   per token (how much of k the picture's border alone gives away). R² is the skill over the training-mean
+   predictor, so the mean-k1 baseline is 0 by definition; its 95 % interval resamples held-out images.
 3. **Token count.** Default sizes: 84x126 (the demo's trained size, 6x9 = 54 tokens, 3:2) and 168x252
    (12x18 = 216 tokens, the same 3:2 field at twice the linear resolution, 4x the tokens). 168x252 is the
    smallest size that doubles the grid in both directions (H and W must be multiples of 14; 126x189 is not),
@@ -38,6 +40,7 @@ token count.
    paper's ~30x45 grid (420x630) would multiply the extrapolation, not answer the question more cleanly.
 
     python -m benchmarks.lens_diagnostic [--samples 1000] [--images 100] [--sizes 84x126,168x252] [--seed 0]
+                                         [--convention edge_theta|fill] [--mask-circle] [--out F.json --figure F.png]
 """
 from __future__ import annotations
 
@@ -100,8 +103,9 @@ def parse_sizes(text: str) -> list[tuple[int, int]]:
 
 # --- inputs -------------------------------------------------------------------------------------------------------
 def make_warps(sources: list[np.ndarray], ks: np.ndarray, size_hw: tuple[int, int], convention_name: str,
-               progress=lambda it, **kw: it) -> Warps:
-    """Sample i: source ``i % len(sources)`` warped with ``ks[i]`` at ``size_hw`` (the shared sampler)."""
+               progress=lambda it, **kw: it, mask_circle: bool = False) -> Warps:
+    """Sample i: source ``i % len(sources)`` warped with ``ks[i]`` at ``size_hw`` (the shared sampler);
+    ``mask_circle``: then :func:`apply_circle_mask`."""
     from dex_edge.calib.probe.intrinsics import DEFAULT_THETA_EDGE_DEG
     from dex_edge.calib.cameras import Pinhole
     from dex_edge.calib.warp import PROBE_FIT_CONVENTION, FisheyeConvention, synthetic_fisheye
@@ -118,7 +122,21 @@ def make_warps(sources: list[np.ndarray], ks: np.ndarray, size_hw: tuple[int, in
         imgs.append(np.clip(s.image, 0, 255).astype(np.uint8))
         valid.append(s.valid)
         cams.append(s.camera)
-    return Warps(size_hw, np.stack(imgs), np.stack(valid), cams)
+    out = Warps(size_hw, np.stack(imgs), np.stack(valid), cams)
+    return apply_circle_mask(out) if mask_circle else out
+
+
+def apply_circle_mask(warps: Warps) -> Warps:
+    """Black out (and mark invalid) every pixel outside the inscribed circle, the same disk for every k, so the
+    border of the picture no longer depends on the lens. Raises when a pixel inside the disk has no content."""
+    h, w = warps.size_hw
+    yy, xx = np.mgrid[0:h, 0:w]
+    inside = np.hypot(xx - (w - 1) / 2.0, yy - (h - 1) / 2.0) <= min(w, h) / 2.0 - 0.5
+    holes = int((~warps.valid[:, inside]).sum())
+    if holes:
+        raise SystemExit(f"--mask-circle: {holes} pixels inside the inscribed circle have no content in some warp")
+    images = np.where(inside[None, :, :, None], warps.images, 0).astype(np.uint8)
+    return Warps(warps.size_hw, images, np.broadcast_to(inside, warps.valid.shape).copy(), warps.cameras)
 
 
 def token_geometry(warps: Warps, patch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -298,7 +316,7 @@ def _curves(rec: SizeRecord, layer: int, k1: np.ndarray, coord: str) -> tuple[np
     x = rec.theta[keep] if coord == "theta" else np.broadcast_to(rec.radius, (S, N))[keep]
     nb = THETA_BINS if coord == "theta" else RADIUS_BINS_TABLE
     tb = st.quantile_bins(x, nb)
-    xs = np.array([x[tb == b].mean() for b in range(nb)])
+    xs = np.array([x[tb == b].mean() if (tb == b).any() else np.nan for b in range(nb)])  # ties: empty bins
     v = rec.token_affinity[:, layer][keep]
     sums = np.zeros((S, nb, M))
     counts = np.zeros((S, nb))
@@ -381,6 +399,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--heldout", type=float, default=0.25, help="fraction of source images held out")
     ap.add_argument("--convention", choices=("edge_theta", "fill"), default="edge_theta",
                     help="edge_theta: dex-calib fit's warps (default); fill: dex-train's (image circle filled)")
+    ap.add_argument("--mask-circle", action="store_true",
+                    help="black out everything outside the inscribed circle (the same for every k): removes the "
+                         "lens-dependent picture border, so only the distortion of the content can tell k")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the machine is shared)")
     ap.add_argument("--out", help="result JSON (default results/lens_diagnostic.json)")
@@ -418,7 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     k1, groups = ks[:, 0], np.arange(a.samples) % a.images
     records, layer_tab, probe_tab, detail = [], [], [], {}
     for hw in sizes:
-        rec = run_size(adapter, stack, make_warps(sources, ks, hw, a.convention, tqdm), a.batch, tqdm)
+        warps = make_warps(sources, ks, hw, a.convention, tqdm, a.mask_circle)
+        rec = run_size(adapter, stack, warps, a.batch, tqdm)
         lr, ld = layer_rows(rec, k1, a.seed)
         pr, pd = probe_rows(rec, k1, groups, a.heldout, a.seed)
         layer_tab += lr
@@ -436,7 +458,8 @@ def main(argv: list[str] | None = None) -> int:
     print(table(LAYER_HEADERS, layer_tab) + "\n")
     extra = {"layer_table": {"headers": LAYER_HEADERS, "rows": layer_tab}, "sizes": detail,
              "samples": a.samples, "images": a.images, "seed": a.seed, "heldout": a.heldout,
-             "convention": a.convention, "source_size_wh": list(src), "figure": str(fig),
+             "convention": a.convention, "mask_circle": a.mask_circle, "source_size_wh": list(src),
+             "figure": str(fig),
              "model": meta["training"].get("kind"), "torch_threads": a.threads,
              "wall_s": round(time.time() - t0, 1), "cpu_s": round(time.process_time() - c0, 1),
              "what": "R2 of k1 = 1 - SSE/SSE(training-mean k1) on held-out source images; layer table: variance "

@@ -5,9 +5,9 @@ answer (``tests/test_lens_diagnostic.py``).
   explains) and :func:`partial_binned_r2` (share of what one binning leaves that a second one explains within
   its bins), with :func:`quantile_bins` to make the bins.
 - Held-out prediction of a scalar (k1) from a feature matrix: :func:`grouped_split` (whole groups, i.e. source
-  images, held out), :func:`grouped_folds`, a ridge on standardised features (:class:`RidgeModel`, :func:`fit_ridge`) whose
-  penalty is chosen by grouped cross-validation on the training part (:func:`select_alpha`), and
-  :func:`heldout_r2`, the skill against the training-mean predictor (so the mean-k1 baseline is 0 by definition).
+  images, held out), :func:`grouped_folds`, a ridge on standardised features (:class:`RidgeModel`,
+  :func:`fit_ridge`) whose penalty is chosen by grouped cross-validation on the training part
+  (:func:`select_alpha`), and :func:`heldout_r2`, the skill against the training-mean predictor (so the mean-k1 baseline is 0 by definition).
   :func:`evaluate_features` chains them and adds a 95 % interval by resampling held-out groups.
 """
 from __future__ import annotations
@@ -124,7 +124,8 @@ def _standardise(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def fit_ridge_path(X: np.ndarray, y: np.ndarray, alphas: Sequence[float]) -> list[RidgeModel]:
-    """One :class:`RidgeModel` per relative penalty (penalty ``alpha * n`` on the standardised X), from one decomposition."""
+    """One :class:`RidgeModel` per relative penalty (penalty ``alpha * n`` on the standardised X), from one
+    decomposition."""
     X = np.asarray(X, np.float64)
     y = np.asarray(y, np.float64).reshape(-1)
     if X.ndim != 2 or X.shape[0] != y.size or y.size < 2:

@@ -164,3 +164,21 @@ def test_near_constant_columns_cannot_dominate_the_prediction():
     X = np.column_stack([x, 1e-9 * rng.normal(size=200)])
     m = st.fit_ridge(X, 2.0 * x, 1e-6)
     assert abs(m.predict(np.array([[0.0, 1e-2]]))[0] - m.predict(np.array([[0.0, 0.0]]))[0]) < 1.0
+
+
+def test_circle_mask_is_the_same_disk_for_every_warp_and_refuses_holes():
+    from benchmarks.lens_diagnostic import Warps, apply_circle_mask
+
+    h, w = 28, 42
+    imgs = np.full((2, h, w, 3), 200, np.uint8)
+    valid = np.ones((2, h, w), bool)
+    valid[1, 0, :] = False                                       # the top row lies outside the disk: allowed
+    m = apply_circle_mask(Warps((h, w), imgs, valid, [None, None]))
+    assert (m.valid[0] == m.valid[1]).all() and m.valid[0, h // 2, w // 2] and not m.valid[0, 0, 0]
+    assert (m.images[~m.valid] == 0).all() and (m.images[m.valid] == 200).all()
+    # disk of radius min(w, h)/2 - 0.5 = 13.5 px about (20.5, 13.5): rows 0 and 27 touch it only at the centre
+    assert int(m.valid[0].sum()) == int((np.hypot(*np.mgrid[0:h, 0:w][::-1] - np.array([20.5, 13.5])[:, None, None])
+                                         <= 13.5).sum())
+    valid[0, h // 2, w // 2] = False                             # a hole inside the disk: refused
+    with pytest.raises(SystemExit, match="inscribed circle"):
+        apply_circle_mask(Warps((h, w), imgs, valid, [None, None]))
