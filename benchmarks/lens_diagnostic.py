@@ -25,8 +25,8 @@ the KB fold, which moves with k) cannot tell k; only the distortion of the conte
    penalty chosen by grouped 5-fold CV on the training part) from: the mean affinities (L·M, the paper's probe
    input), per-radius-bin affinities (mean over the patch tokens in 4 equal bins of r / half-diagonal, L·M·4),
    the full per-token affinity map (L·N·M), the backbone's last-block tokens without Extenders (mean over all
-   tokens; the same 4-bin pooling; every patch token, N·D: the ceiling of a linear probe on this backbone), the
-   DEX model's last-block tokens pooled alike, and, with no network, the warp's valid fraction per radius bin and
+   tokens; the same 4-bin pooling; every patch token, N·D: the ceiling of a linear probe on this backbone; and
+   the first block's tokens, closer to the pixels, 4-bin pooled and per token), the DEX model's last-block tokens pooled alike, and, with no network, the warp's valid fraction per radius bin and
    per token (how much of k the picture's border alone gives away). R² is the skill over the training-mean
    predictor, so the mean-k1 baseline is 0 by definition; its 95 % interval resamples held-out images.
 3. **Token count.** Default sizes: 84x126 (the demo's trained size, 6x9 = 54 tokens, 3:2) and 168x252
@@ -77,7 +77,7 @@ class SizeRecord:
     """What one size measured. Per patch token n: ``token_affinity`` (S, L, N, M), ``theta`` (S, N) rad (NaN past
     the fold), ``patch_valid`` (S, N) fraction of the patch inside the warp, ``radius`` (N,) r / half-diagonal.
     Per sample: ``mean_affinity`` (S, L, M) (the module's, class token included), last-block tokens of the base
-    model and of the DEX model (S, 1+N, D)."""
+    model and of the DEX model and first-block tokens of the base model (S, 1+N, D)."""
 
     size_hw: tuple[int, int]
     grid_hw: tuple[int, int]
@@ -88,6 +88,7 @@ class SizeRecord:
     radius: np.ndarray
     base_tokens: np.ndarray
     dex_tokens: np.ndarray
+    base_first_tokens: np.ndarray
 
 
 def parse_sizes(text: str) -> list[tuple[int, int]]:
@@ -171,12 +172,13 @@ def _token_affinity(ext, x):
 
 
 class _Recorder:
-    """Forward hooks: every Extender's per-token affinity, and the last block's output tokens."""
+    """Forward hooks: every Extender's per-token affinity, the first and the last block's output tokens."""
 
-    def __init__(self, stack, last_block) -> None:
-        self.stack, self.affinity, self.last_tokens = stack, {}, None
+    def __init__(self, stack, first_block, last_block) -> None:
+        self.stack, self.affinity, self.last_tokens, self.first_tokens = stack, {}, None, None
         self.handles = [e.register_forward_hook(self._ext_hook(i)) for i, e in stack.items()]
         self.handles.append(last_block.register_forward_hook(self._block_hook))
+        self.handles.append(first_block.register_forward_hook(self._first_hook))
 
     def _ext_hook(self, layer: int):
         def hook(module, args, output):
@@ -185,6 +187,9 @@ class _Recorder:
 
     def _block_hook(self, module, args, output):
         self.last_tokens = output[0] if isinstance(output, (tuple, list)) else output
+
+    def _first_hook(self, module, args, output):
+        self.first_tokens = output[0] if isinstance(output, (tuple, list)) else output
 
     def remove(self) -> None:
         for h in self.handles:
@@ -202,9 +207,9 @@ def run_size(adapter, stack, warps: Warps, batch: int, progress) -> SizeRecord:
     patch = adapter.model.patch
     mean = torch.tensor(adapter.mean).view(1, 3, 1, 1)
     std = torch.tensor(adapter.std).view(1, 3, 1, 1)
-    last_block = adapter.sites()[-1].module
-    affs, means, base, dex = [], [], [], []
-    rec = _Recorder(stack, last_block)
+    sites = adapter.sites()
+    affs, means, base, dex, first = [], [], [], [], []
+    rec = _Recorder(stack, sites[0].module, sites[-1].module)
     try:
         for s0 in progress(range(0, len(warps.images), batch), desc=f"{h}x{w}"):
             x = torch.from_numpy(warps.images[s0:s0 + batch]).permute(0, 3, 1, 2).float() / 255.0
@@ -212,6 +217,7 @@ def run_size(adapter, stack, warps: Warps, batch: int, progress) -> SizeRecord:
             with torch.no_grad():
                 adapter.forward(x)  # base: nothing attached
                 base.append(rec.last_tokens.numpy().copy())
+                first.append(rec.first_tokens.numpy().copy())
                 rec.affinity.clear()
                 with attach(adapter, stack):
                     adapter.forward(x)
@@ -227,7 +233,7 @@ def run_size(adapter, stack, warps: Warps, batch: int, progress) -> SizeRecord:
         rec.remove()
     theta, pvalid, radius = token_geometry(warps, patch)
     return SizeRecord((h, w), (h // patch, w // patch), np.concatenate(affs), np.concatenate(means), theta, pvalid,
-                      radius, np.concatenate(base), np.concatenate(dex))
+                      radius, np.concatenate(base), np.concatenate(dex), np.concatenate(first))
 
 
 # --- analysis -----------------------------------------------------------------------------------------------------
@@ -283,6 +289,9 @@ def feature_sets(rec: SizeRecord) -> dict[str, np.ndarray]:
         "DEX last block, per radius bin (4D)": radial_pool(rec.dex_tokens[:, 1:], rec.radius).reshape(S, -1),
         "per-token affinities (L*N*M)": rec.token_affinity.reshape(S, -1),
         "backbone last block, per token (N*D)": rec.base_tokens[:, 1:].reshape(S, -1),
+        "backbone first block, per radius bin (4D)": radial_pool(rec.base_first_tokens[:, 1:], rec.radius
+                                                                 ).reshape(S, -1),
+        "backbone first block, per token (N*D)": rec.base_first_tokens[:, 1:].reshape(S, -1),
         "warp valid fraction per radius bin (4, no network)": radial_pool(rec.patch_valid, rec.radius),
         "warp valid mask per token (N, no network)": rec.patch_valid,
     }
