@@ -235,8 +235,8 @@ class OverheadReport:
         plt.close(fig)
 
 
-def _input(bundle: Bundle, image: str | None) -> np.ndarray:
-    h, w = bundle.input.size
+def _input(bundle: Bundle, image: str | None, hw: tuple[int, int]) -> np.ndarray:
+    h, w = hw
     if image is None:
         rng = np.random.default_rng(0)
         return np.ascontiguousarray(rng.uniform(0, 255, (1, 3, h, w)).astype(np.float32))
@@ -335,21 +335,23 @@ def _variant_result(b: Bundle, variant: str, ld: _Loaded, samples: list[float], 
 def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precisions: list[str] | None = None,
                    runs: int = 50, warmup: int = 5, threads: int | None = None, image: str | None = None,
                    matmul_peak: bool = True, progress: Callable[[str], None] | None = None,
-                   max_runs: int | None = None) -> OverheadReport:
+                   max_runs: int | None = None, size: Any = None) -> OverheadReport:
     """Time base vs DEX graphs of ``bundle`` for each backend × precision (see the module docstring); ``max_runs``:
-    keep adding pairs while the interval is noisy, up to this many."""
+    keep adding pairs while the interval is noisy, up to this many; ``size``: which input size of a multi-size
+    bundle ((H, W) or "HxW"; None: the default size)."""
     from dex_edge.runtime.backends import BACKEND_FORMAT
 
     b = Bundle.open(bundle)
     m = b.manifest
     backends = _check_bundle(b, backends, runs)
     precisions = precisions or ["fp32"]
-    x, feed = _input(b, image), b.input.name
+    hw = b.resolve_size(size)
+    x, feed = _input(b, image, hw), b.input.name
     log = progress or (lambda s: None)
     peak = measure_matmul_peak(threads=threads) if matmul_peak else None
     gflops: dict[str, float | None] = {}
     for variant in ("base", "dex"):  # FLOPs are a property of the fp32 ONNX graph (other precisions compute the same)
-        g = m.find_graph(variant, "onnx", "fp32")
+        g = m.find_graph(variant, "onnx", "fp32", hw)
         if g is not None:
             from dex_edge.runtime.flops import count_flops
 
@@ -358,7 +360,7 @@ def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precis
     skipped: list[str] = []
     for backend in backends:
         for prec in precisions:
-            pair = {v: m.find_graph(v, BACKEND_FORMAT[backend], prec) for v in ("base", "dex")}
+            pair = {v: m.find_graph(v, BACKEND_FORMAT[backend], prec, hw) for v in ("base", "dex")}
             if None in pair.values():
                 skipped.append(f"{backend} {prec}: no base+DEX pair in the bundle")
                 log(skipped[-1] + ", skipped")
@@ -383,7 +385,7 @@ def profile_bundle(bundle: str | Path, backends: list[str] | None = None, precis
                           f"the bundle has {', '.join(f'{f} {p}' for f, p in have)}")
     ext = m.extenders or {}
     n_params = int(ext.get("parameters") or 0)
-    return OverheadReport(bundle=str(bundle), skipped=skipped, backbone=m.backbone, input_size=b.input.size,
+    return OverheadReport(bundle=str(bundle), skipped=skipped, backbone=m.backbone, input_size=hw,
                           extender_parameters=n_params, extender_bytes=4 * n_params,
                           extender_layers=len(ext.get("layers", [])), num_extenders=int(ext.get("num_extenders", 0)),
                           results=results, cpu=cpu_info(), matmul_peak=peak, peak_rss_mb=peak_rss_mb())

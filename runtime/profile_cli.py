@@ -45,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int_at_least(1),
                    help="intra-op threads (default: the backend's own choice; capped at the logical CPUs)")
     p.add_argument("--image", help="input image (resized to the export size); default: seeded noise")
+    p.add_argument("--size", metavar="HxW", help="which input size of a multi-size bundle (default: its default size)")
     p.add_argument("--no-peak", action="store_true", help="skip the matmul-peak microbenchmark")
     p.add_argument("--json", metavar="FILE", help="write the full report (with every sample) as JSON; '-' = stdout")
     p.add_argument("--plot", metavar="FILE.png", help="write a PNG of the latency distributions")
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         log = (lambda s: None) if quiet else (lambda s: print(f"[dex-profile] {s}", file=sys.stderr, flush=True))
         rep = profile_bundle(args.bundle, backends=args.backends, precisions=args.precision, runs=args.runs,
                              warmup=args.warmup, threads=args.threads, image=args.image,
-                             matmul_peak=not args.no_peak, progress=log, max_runs=args.max_runs)
+                             matmul_peak=not args.no_peak, progress=log, max_runs=args.max_runs, size=args.size)
         if args.plot:
             rep.plot(args.plot)
         if args.json and not json_stdout:

@@ -245,3 +245,21 @@ def test_probe_fitted_at_a_size_the_bundle_lacks_is_noted(bundles, tmp_path):
     assert any("probe was fitted at 28x42" in n and "56x84 affinities" in n for n in s.notes)
     st = s.calibrate([_img(56, 84)])
     assert any("probe was fitted at 28x42" in n for n in st.notes)
+
+
+def test_dex_profile_times_the_requested_size(tmp_path):
+    """dex-profile --size: the base/DEX pair of that size is timed and its FLOPs counted (a ViT's FLOPs grow at
+    least with the token count: 54 tokens at 84x126 against 24 at 56x84, so >= 2.25x; attention makes it more)."""
+    from dex_edge.runtime.overhead import profile_bundle
+
+    b = tmp_path / "b"
+    export_bundle(ExportOptions(out=b, size=(SMALL, BIG), formats=("onnx",), with_base=True, quiet=True))
+    reps = {hw: profile_bundle(b, backends=["onnxruntime"], runs=4, warmup=1, threads=1, matmul_peak=False,
+                               size=hw) for hw in (None, f"{BIG[0]}x{BIG[1]}")}
+    small, big = reps[None], reps[f"{BIG[0]}x{BIG[1]}"]
+    assert tuple(small.input_size) == SMALL and tuple(big.input_size) == BIG
+    r_small, r_big = small.results[0], big.results[0]
+    assert r_big.dex.file == f"dex_{BIG[0]}x{BIG[1]}_fp32.onnx" and r_small.dex.file == "dex_fp32.onnx"
+    assert r_big.dex.gflop / r_small.dex.gflop >= 54 / 24
+    with pytest.raises(BundleError, match="size"):
+        profile_bundle(b, backends=["onnxruntime"], runs=2, matmul_peak=False, size=(99, 99))
