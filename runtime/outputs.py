@@ -16,8 +16,8 @@ labels   segmentation bundles: ``NAME.labels.png``, the colour-coded labels with
 ======== ============================================================================================
 
 ``--formats png,npy`` (default both) chooses which of the two map files range and depth get; ``--png-level``
-(zlib level 0-9, default 1: OpenCV's fastest compressing level) trades PNG size for encoding time (0 stores the
-pixels uncompressed: several times faster to write, several times larger). A killed run leaves
+(zlib level 0-9, default 1: the fastest compressing level, with the SUB row filter) trades PNG size for encoding
+time (0 stores the pixels unfiltered and uncompressed: several times faster to write, several times larger). A killed run leaves
 only whole files (temp files are dot-files beside their target, removed by :func:`remove_stale_temps` when a run
 resumes); an MP4 appears under its name only when its video has been processed to the end.
 """
@@ -139,12 +139,26 @@ def as_float32_map(values_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(valid, values_m, np.nan).astype(np.float32)
 
 
+def png_params(level: int) -> list[int]:
+    """OpenCV's PNG parameters for zlib ``level``: the SUB row filter when compressing (on a 1280x800 16-bit range
+    map it encodes about 2x faster than OpenCV's default adaptive filter choice for the same size; measured by
+    ``benchmarks/run_bench.py``'s outputs), no filter when storing (level 0: filtering would only cost time).
+    OpenCV builds without ``IMWRITE_PNG_FILTER`` get their default filter."""
+    import cv2
+
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE if level == 0 else cv2.IMWRITE_PNG_FILTER_SUB]
+    return params
+
+
 def write_png(path: Path, img: np.ndarray, level: int = PNG_LEVEL_DEFAULT) -> None:
-    """``img`` (H, W) uint16 / uint8 or (H, W, 3) BGR uint8 → a PNG at ``path``, atomically, zlib ``level``."""
+    """``img`` (H, W) uint16 / uint8 or (H, W, 3) BGR uint8 → a PNG at ``path``, atomically, zlib ``level``
+    (:func:`png_params`)."""
     import cv2
 
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(os.fspath(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, int(level)]):
+        if not cv2.imwrite(os.fspath(tmp), img, png_params(level)):
             raise OSError(f"{path}: OpenCV could not write the PNG")
 
 
