@@ -17,7 +17,6 @@ Torch-free: numpy, OpenCV, calib, and onnxruntime / openvino imported when a Ses
 from __future__ import annotations
 
 import os
-import sys
 import threading
 import time
 from pathlib import Path
