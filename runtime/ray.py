@@ -28,6 +28,7 @@ only when :func:`predict` runs (extra ``ray``: ``pip install 'dex-edge[ray]'``).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import time
@@ -157,8 +158,11 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
             size: Any = None, every: int = 1, start: str | None = None, end: str | None = None, resume: bool = False,
             actors: int | None = None, num_cpus: float | None = None, batch_size: int = 4,
             address: str | None = None, init_kwargs: dict[str, Any] | None = None,
-            progress: bool = False) -> RunSummary:
+            progress: bool = False, options: OutputOptions | None = None) -> RunSummary:
     """Run ``bundle`` over ``sources`` on Ray and write the local path's files into ``out``.
+
+    What is written: ``options`` (an :class:`OutputOptions`, as dex-run builds it), or, without it, the output
+    keywords ``save`` … ``png_level`` and ``every``, which build one.
 
     ``threads``: intra-op threads of each actor's Session; ``num_cpus``: CPUs Ray reserves per actor (default
     ``threads``); ``actors``: how many (default: the cluster's CPUs // ``num_cpus``); ``batch_size``: frames per
@@ -168,9 +172,11 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
     :class:`~dex_edge.runtime.pipeline.RunSummary` (``extra["ray"]``: actors, worker pids, start-up seconds)."""
     from dex_edge.runtime.bundle import Bundle
 
-    options = OutputOptions(save=tuple(save), formats=tuple(formats), viz=viz,
-                            viz_range=None if viz_range is None else tuple(viz_range), points_stride=points_stride,
-                            every=every, png_level=png_level)
+    if options is None:
+        options = OutputOptions(save=tuple(save), formats=tuple(formats), viz=viz,
+                                viz_range=None if viz_range is None else tuple(viz_range),
+                                points_stride=points_stride, every=every, png_level=png_level)
+    every = options.every
     frange = FrameRange(every, None if start is None else FramePosition.parse(start, "--start"),
                         None if end is None else FramePosition.parse(end, "--end"))
     b = Bundle.open(bundle, verify=False)  # refuse a bad bundle here; every worker verifies the hashes
@@ -201,9 +207,7 @@ def predict(bundle: str | os.PathLike, sources: Sequence[str], out: str | os.Pat
     ds = ray.data.from_items([_row(r) for r in todo])
     session_kwargs = {"backend": backend, "precision": precision, "threads": threads, "camera": camera,
                       "variant": variant, "size": size}
-    opt_dict = {"save": options.save, "formats": options.formats, "viz": options.viz,
-                "viz_range": options.viz_range, "points_stride": options.points_stride, "every": options.every,
-                "png_level": options.png_level}
+    opt_dict = {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}  # every field, one owner
     ctor = {"bundle": os.fspath(bundle), "out": os.fspath(out_dir), "options": opt_dict,
             "session_kwargs": session_kwargs}
     result = ds.map_batches(FramePredictor, fn_constructor_kwargs=ctor, batch_size=batch_size, batch_format="numpy",

@@ -251,11 +251,9 @@ def _run_ray(args: argparse.Namespace, options: Any, out: Path) -> Any:
         raise DexError("--ray needs Ray Data: pip install 'dex-edge[ray]' (ray[data])") from None
     from dex_edge.runtime.ray import predict
 
-    return predict(args.bundle, args.sources, out, save=options.save, formats=options.formats, viz=options.viz,
-                   viz_range=options.viz_range, points_stride=options.points_stride, png_level=options.png_level,
-                   camera=args.camera, backend=args.backend, precision=args.precision, variant=args.variant,
-                   size=args.size,
-                   threads=args.threads or 1, every=args.every, start=args.start, end=args.end,
+    return predict(args.bundle, args.sources, out, options=options, camera=args.camera, backend=args.backend,
+                   precision=args.precision, variant=args.variant, size=args.size,
+                   threads=args.threads or 1, start=args.start, end=args.end,
                    resume=args.resume, actors=args.ray_actors, num_cpus=args.ray_cpus, batch_size=args.ray_batch,
                    address=args.ray, progress=not args.quiet)
 
