@@ -1,11 +1,14 @@
-"""Convert a backbone checkpoint that only full unpickling can read into a ``.safetensors`` file dex-edge loads.
+"""Convert a backbone checkpoint that dex-edge refuses to load (it pickles more than tensors) into a
+``.safetensors`` file it loads.
 
     python -m dex_edge.export.convert_checkpoint vnl nyu_rawdata.pth vnl_nyu.safetensors
 
-THIS UNPICKLES the input file with Python's full pickle machinery (and ``dill``, which VNL's checkpoints were
-written with), so a malicious file runs code on your machine. Run it only on a file you trust, in an environment
-you are willing to expose to it (e.g. a throwaway container), once; then use the ``.safetensors`` it writes
-everywhere else. dex-edge itself never does this: ``create_backbone("vnl", weights=...)`` reads weights-only.
+The input is read by dex-edge's own data-only unpickler in placeholder mode
+(:func:`dex_edge.export.backbones.legacy_torch.read_torch_data`, zip and legacy formats): tensors are rebuilt
+from their raw bytes, and every other global the pickle names (a training state's scheduler lambdas that ``dill``
+stored as code, any ``__reduce__`` payload) becomes an inert placeholder. Nothing the file names is imported and
+no code from it runs, so ``dill`` is not needed. The command lists what it replaced; only the state dict, checked
+strictly against the architecture, is written.
 
 Families: ``vnl`` (upstream ``{'model_state_dict': ...}`` with ``depth_model.*`` names; the state dict is checked
 strictly against the ``nyu`` or ``tiny`` architecture before anything is written).
@@ -29,26 +32,19 @@ class ConversionError(BackboneError):
     """The input is not a checkpoint of the named family (it was read, but its tensors do not fit)."""
 
 
-def _unpickle(path: Path):
-    """Full unpickling (see the module docstring). dill is imported first when installed: its pickles name
-    ``dill._dill`` functions, which plain pickle then finds."""
-    import torch
+def _read(path: Path) -> tuple[object, list[str]]:
+    """The checkpoint's object and the globals replaced by placeholders (see the module docstring)."""
+    from dex_edge.export.backbones.legacy_torch import LegacyFormatError, read_torch_data
+    from dex_edge.export.backbones.weights import allowed_globals
 
     try:
-        import dill  # noqa: F401 - registers nothing, but makes dill._dill importable for the unpickler
-    except ImportError:
-        dill = None  # noqa: F841
-    try:
-        return torch.load(str(path), map_location="cpu", weights_only=False)
-    except ModuleNotFoundError as e:
-        raise BackboneError(f"{path}: unpickling needs the module {e.name!r}; install it (for VNL: pip install "
-                            "dill) and run the conversion again") from None
-    except Exception as e:  # noqa: BLE001 - any reader failure means the file is not a checkpoint
-        raise BackboneError(f"{path}: cannot be read as a torch checkpoint ({type(e).__name__}: {e})") from None
+        return read_torch_data(path, allowed_globals())
+    except (LegacyFormatError, OSError) as e:
+        raise BackboneError(f"{path}: cannot be read as a torch checkpoint ({e})") from None
 
 
 def convert_vnl(src: Path, dst: Path, variant: str | None = None) -> dict:
-    """Unpickle ``src``, check its VNL state dict strictly, write ``dst`` (.safetensors) atomically."""
+    """Read ``src`` (data only), check its VNL state dict strictly, write ``dst`` (.safetensors) atomically."""
     import torch
     from safetensors.torch import save_file
 
@@ -57,7 +53,7 @@ def convert_vnl(src: Path, dst: Path, variant: str | None = None) -> dict:
     from dex_edge.export.backbones.vnl_net import VNLNet
     from dex_edge.export.backbones.vnl_weights import check_state_dict, unwrap_state_dict
 
-    obj = _unpickle(src)
+    obj, replaced = _read(src)
     try:
         sd = unwrap_state_dict(obj, str(src))
     except BackboneError as e:
@@ -78,7 +74,8 @@ def convert_vnl(src: Path, dst: Path, variant: str | None = None) -> dict:
                                                    "converted_by": "dex_edge.export.convert_checkpoint"})
         return {"ok": True, "family": "vnl", "variant": v, "src": str(src), "out": str(dst),
                 "tensors": len(tensors), "parameters": int(sum(t.numel() for t in tensors.values()
-                                                                if t.is_floating_point()))}
+                                                                if t.is_floating_point())),
+                "replaced_by_placeholders": replaced}
     raise ConversionError(f"{src}: not a VNL checkpoint of variant {' or '.join(tried)}: " + " | ".join(errors))
 
 
@@ -86,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dex_edge.export.convert_checkpoint", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("family", choices=FAMILIES, help="backbone family of the checkpoint")
-    p.add_argument("src", help="checkpoint to convert (a pickle; it WILL be unpickled: trusted files only)")
+    p.add_argument("src", help="checkpoint to convert (read data-only: nothing in it runs)")
     p.add_argument("out", help="the .safetensors file to write")
     p.add_argument("--variant", choices=("nyu", "tiny"), help="architecture variant to check against "
                                                           "(default: whichever fits)")
@@ -112,15 +109,16 @@ def main(argv: list[str] | None = None) -> int:
         return fail(f"{out}: the output name must end in .safetensors", 2)
     if out.exists() and not args.force:
         return fail(f"{out}: already exists; pass --force to replace it", 2)
-    if not args.quiet:
-        print(f"note: unpickling {src} with full pickle (it can run code stored in the file); do this only for "
-              "a file you trust", file=sys.stderr)
     try:
         res = convert_vnl(src, out, args.variant)
     except ConversionError as e:
         return fail(str(e), 1)
     except DexError as e:
         return fail(str(e), 2)
+    if res["replaced_by_placeholders"] and not args.quiet:
+        print(f"note: {src} pickles {len(res['replaced_by_placeholders'])} global(s) that are not tensor data; "
+              f"they were replaced by placeholders, nothing from the file ran: "
+              f"{', '.join(res['replaced_by_placeholders'])}", file=sys.stderr)
     if args.json:
         print(json.dumps(res))
     elif not args.quiet:

@@ -397,7 +397,7 @@ def test_pickles_that_would_run_code_are_refused_before_anything_runs(tmp_path):
         build_vnl("tiny", weights=str(evil))
     msg = str(ei.value)
     assert "evil.pth: refused to load" in msg and "io.open" in msg and "never unpickles" in msg
-    assert "python -m dex_edge.export.convert_checkpoint vnl" in msg and "DOES unpickle" in msg
+    assert "python -m dex_edge.export.convert_checkpoint vnl" in msg and "nothing from the file runs" in msg
     assert not marker.exists()
     # upstream's training checkpoint under old PyTorch: the scheduler's lr_lambda, pickled by value by dill
     lam = tmp_path / "train_state.pth"
@@ -414,20 +414,32 @@ def test_pickles_that_would_run_code_are_refused_before_anything_runs(tmp_path):
     assert not marker.exists()
 
 
-def test_conversion_command_unpickles_a_trusted_file_once(tmp_path):
+def test_conversion_command_reads_the_tensors_and_runs_nothing(tmp_path):
+    """The file holds dill-pickled scheduler lambdas *and* a payload that would create a file if unpickled: the
+    conversion writes the exact tensors, names what it replaced, and the payload never runs."""
     dill = pytest.importorskip("dill")
     sd = _tiny_sd()
+    marker = tmp_path / "ran"
     src = tmp_path / "train_state.pth"
-    torch.save(_upstream_container(sd, scheduler={"lr_lambdas": [lambda epoch: 0.9 ** epoch]}), src,
-               pickle_module=dill)
+    torch.save(_upstream_container(sd, scheduler={"lr_lambdas": [lambda epoch: 0.9 ** epoch]},
+                                   hook=_Marker(marker)), src, pickle_module=dill)
     out = tmp_path / "vnl_tiny.safetensors"
     cmd = [sys.executable, "-m", "dex_edge.export.convert_checkpoint", "vnl", str(src), str(out), "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert res["ok"] and res["variant"] == "tiny" and res["tensors"] == len(sd)
-    assert "unpickling" in r.stderr and "trust" in r.stderr
+    assert {"io.open", "dill._dill._create_function"} <= set(res["replaced_by_placeholders"])
+    assert "placeholders" in r.stderr and "io.open" in r.stderr
+    assert not marker.exists()                                                      # the payload never ran
     assert _same_weights(build_vnl("tiny", weights=str(out)).model, sd)
+    old = tmp_path / "old.pth"                                                      # the legacy format too
+    torch.save(_upstream_container(sd, hook=_Marker(marker)), old, _use_new_zipfile_serialization=False)
+    r_old = subprocess.run(cmd[:4] + [str(old), str(tmp_path / "old.safetensors"), "--json"], capture_output=True,
+                           text=True, timeout=300)
+    assert r_old.returncode == 0 and "io.open" in json.loads(r_old.stdout)["replaced_by_placeholders"]
+    assert not marker.exists()
+    assert _same_weights(build_vnl("tiny", weights=str(tmp_path / "old.safetensors")).model, sd)
     r2 = subprocess.run(cmd, capture_output=True, text=True, timeout=300)          # no silent overwrite
     assert r2.returncode == 2 and json.loads(r2.stdout)["ok"] is False and "--force" in r2.stderr
     junk = tmp_path / "junk.pth"
@@ -436,7 +448,7 @@ def test_conversion_command_unpickles_a_trusted_file_once(tmp_path):
                         text=True, timeout=300)
     assert r3.returncode == 1 and "not a VNL checkpoint" in json.loads(r3.stdout)["error"]
     h = subprocess.run(cmd[:3] + ["--help"], capture_output=True, text=True, timeout=300)
-    assert h.returncode == 0 and "UNPICKLES" in h.stdout and "exit codes" in h.stdout
+    assert h.returncode == 0 and "placeholder" in h.stdout and "exit codes" in h.stdout
 
 
 def test_pickle_module_is_not_used_by_the_loader(tmp_path, monkeypatch):

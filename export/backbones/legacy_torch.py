@@ -1,4 +1,5 @@
-"""Reading a legacy (pre-1.6, non-zip) ``torch.save`` file without executing any code stored in it.
+"""Reading ``torch.save`` files without executing any code stored in them: the legacy (pre-1.6) format, and, for
+the conversion command, the zip format too.
 
 Official checkpoints of older papers (VNL's, saved with dill under PyTorch 1.x) use the legacy format, which
 recent PyTorch refuses to read with ``weights_only=True`` at all. The format, as ``torch.serialization`` writes it:
@@ -11,11 +12,18 @@ little endian) and its raw little-endian bytes.
 describe tensor data (``collections.OrderedDict``, ``torch._utils._rebuild_tensor_v2`` / ``_rebuild_parameter``,
 the ``torch.*Storage`` types, ``_codecs.encode`` for latin-1 only: how protocol 2 stores bytes), rebuilding tensors itself from numpy buffers; any other global (``io.open``, a
 function pickled by dill, ...) is refused by name *before* anything from the file runs: :class:`UnsafeGlobal`.
+
+With ``placeholders=True`` (:func:`read_torch_data`, what ``python -m dex_edge.export.convert_checkpoint`` uses)
+such a global is not refused but replaced by an inert :class:`Placeholder` class: calling it, or building an
+object of it, only records the name and returns another placeholder, so a training state's pickled scheduler
+lambdas or any ``__reduce__`` payload come back as placeholders while the tensors come back whole. No global the
+file names is imported and no code from the file runs.
 """
 from __future__ import annotations
 
 import collections
 import pickle
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -88,11 +96,32 @@ _ALLOWED = {("collections", "OrderedDict"): collections.OrderedDict,
             ("torch._utils", "_rebuild_parameter"): _rebuild_parameter}
 
 
+class Placeholder:
+    """Stands in for a global the file names but that is not tensor data (placeholder mode only): constructing
+    or calling it accepts any arguments, keeps none of them and runs nothing."""
+
+    pickled_name = "?"
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __call__(self, *args: Any, **kwargs: Any) -> "Placeholder":
+        return Placeholder()
+
+    def __setstate__(self, state: Any) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return f"<placeholder for {self.pickled_name}>"
+
+
 class _Unpickler(pickle.Unpickler):
-    def __init__(self, f: Any, storages: dict[str, _Storage], extra: dict[str, Any]) -> None:
+    def __init__(self, f: Any, storages: dict[str, _Storage], extra: dict[str, Any],
+                 replaced: set[str] | None = None) -> None:
         super().__init__(f)
         self._storages = storages
         self._extra = extra
+        self._replaced = replaced  # placeholder mode when not None: the names replaced so far
 
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _ALLOWED:
@@ -101,6 +130,9 @@ class _Unpickler(pickle.Unpickler):
             return self._extra[f"{module}.{name}"]
         if module == "torch" and name in _STORAGE_DTYPES:
             return _StorageType(name)
+        if self._replaced is not None:
+            self._replaced.add(f"{module}.{name}")
+            return type(name, (Placeholder,), {"pickled_name": f"{module}.{name}"})
         raise UnsafeGlobal([f"{module}.{name}"])
 
     def persistent_load(self, pid: Any) -> Any:
@@ -155,26 +187,31 @@ def is_legacy_torch_file(path: str | Path) -> bool:
     return head[:2] == b"\x80\x02" and MAGIC_NUMBER.to_bytes(10, "little") in head
 
 
-def read_legacy_torch(path: str | Path, allowed: dict[str, Any] | None = None) -> Any:
+def read_legacy_torch(path: str | Path, allowed: dict[str, Any] | None = None,
+                      replaced: set[str] | None = None) -> Any:
     """The object stored in a legacy torch file, tensors rebuilt as CPU ``torch.Tensor``; no code from the file runs.
 
     ``allowed`` adds globals by pickled name (``"numpy.dtype"`` -> object), for data-only reconstructors a format
     needs (numpy scalars in an optimizer state).
 
-    Raises :class:`UnsafeGlobal` (names the global) for anything but tensor data, :class:`LegacyFormatError` for a
+    Raises :class:`UnsafeGlobal` (names the global) for anything but tensor data (with ``replaced``, a set: such
+    globals become placeholders instead and their names are added to it), :class:`LegacyFormatError` for a
     file that is not in this format or is truncated."""
     storages: dict[str, _Storage] = {}
     extra = dict(allowed or {})
     with open(path, "rb") as f:
+        def load() -> Any:
+            return _Unpickler(f, storages, extra, replaced).load()
+
         try:
-            if _Unpickler(f, storages, extra).load() != MAGIC_NUMBER:
+            if load() != MAGIC_NUMBER:
                 raise LegacyFormatError("no legacy torch magic number at the start")
-            version = _Unpickler(f, storages, extra).load()
+            version = load()
             if version != PROTOCOL_VERSION:
                 raise LegacyFormatError(f"protocol version {version!r}, expected {PROTOCOL_VERSION}")
-            _Unpickler(f, storages, extra).load()                       # sys_info: endianness, type sizes
-            obj = _Unpickler(f, storages, extra).load()
-            keys = _Unpickler(f, storages, extra).load()
+            load()                                                      # sys_info: endianness, type sizes
+            obj = load()
+            keys = load()
         except (EOFError, pickle.UnpicklingError, ValueError, TypeError) as e:
             if isinstance(e, (UnsafeGlobal, LegacyFormatError)):
                 raise
@@ -194,3 +231,49 @@ def read_legacy_torch(path: str | Path, allowed: dict[str, Any] | None = None) -
             dt = np.dtype(np.int16) if st.dtype == "bfloat16" else np.dtype(st.dtype).newbyteorder("<")
             st.data = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=False)
     return _resolve(obj)
+
+
+def _read_zip_torch(path: Path, allowed: dict[str, Any], replaced: set[str]) -> Any:
+    """The zip format (``torch.save`` since 1.6): ``<root>/data.pkl`` is the object pickle, each storage's raw
+    little-endian bytes are the record ``<root>/data/<key>``."""
+    with zipfile.ZipFile(path) as z:
+        pkl = [n for n in z.namelist() if n.endswith("/data.pkl") and n.count("/") == 1]
+        if len(pkl) != 1:
+            raise LegacyFormatError("a zip archive without exactly one <root>/data.pkl: not a torch.save file")
+        root = pkl[0].rsplit("/", 1)[0]
+        order = z.read(f"{root}/byteorder").decode().strip() if f"{root}/byteorder" in z.namelist() else "little"
+        if order != "little":
+            raise LegacyFormatError(f"byte order {order!r}: only little-endian files are read")
+        storages: dict[str, _Storage] = {}
+        with z.open(pkl[0]) as f:
+            try:
+                obj = _Unpickler(f, storages, dict(allowed), replaced).load()
+            except (EOFError, pickle.UnpicklingError, ValueError, TypeError) as e:
+                if isinstance(e, LegacyFormatError):
+                    raise
+                raise LegacyFormatError(f"cannot be parsed ({type(e).__name__}: {e})") from None
+        for key, st in storages.items():
+            try:
+                raw = z.read(f"{root}/data/{key}")
+            except KeyError:
+                raise LegacyFormatError(f"storage {key} is referenced but its record is missing") from None
+            if len(raw) != st.numel * _element_size(st.dtype):
+                raise LegacyFormatError(f"storage {key}: {len(raw)} of {st.numel * _element_size(st.dtype)} bytes")
+            dt = np.dtype(np.int16) if st.dtype == "bfloat16" else np.dtype(st.dtype).newbyteorder("<")
+            st.data = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=False)
+    return _resolve(obj)
+
+
+def read_torch_data(path: str | Path, allowed: dict[str, Any] | None = None) -> tuple[Any, list[str]]:
+    """Any ``torch.save`` file (zip or legacy) → (the object with its tensors, the globals replaced by
+    placeholders), in placeholder mode: nothing from the file is imported or run. Raises
+    :class:`LegacyFormatError` for a file in neither format or a truncated one."""
+    path = Path(path)
+    replaced: set[str] = set()
+    if zipfile.is_zipfile(path):
+        obj = _read_zip_torch(path, dict(allowed or {}), replaced)
+    elif is_legacy_torch_file(path):
+        obj = read_legacy_torch(path, allowed, replaced)
+    else:
+        raise LegacyFormatError("neither a zip-format nor a legacy torch.save file")
+    return obj, sorted(replaced)

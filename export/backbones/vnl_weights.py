@@ -11,7 +11,8 @@ code) can only be read by executing that code. So:
   one allow-list of every weights reader (:func:`dex_edge.export.backbones.weights.allowed_globals`: torch's
   weights-only types, numpy's scalar/dtype reconstructors for numbers such as a stored ``val_err``, inert
   training bookkeeping) is refused *before* loading, naming the globals, and the error gives the one conversion
-  command (:data:`CONVERT_COMMAND`), which the user runs where they trust the file; it unpickles. The legacy
+  command (:data:`CONVERT_COMMAND`), which reads the tensors with every other global replaced by an inert
+  placeholder (nothing from the file runs) and writes a ``.safetensors``. The legacy
   (pre-1.6) format, upstream's own file, is read by the data-only reader of
   :mod:`~dex_edge.export.backbones.legacy_torch` with the same allow-list.
 """
@@ -44,8 +45,8 @@ def _refusal(path: Path, globals_: Sequence[str]) -> BackboneError:
     return BackboneError(
         f"--weights {path}: refused to load: the pickle references {what}, which is not tensor data; reading it "
         "would execute code stored in the file (upstream saved it with dill). dex-edge never unpickles weights. "
-        f"Where you trust the file, convert it once with `{conversion_hint(path)}` (that command DOES unpickle "
-        "the file, with dill installed) and pass the .safetensors it writes")
+        f"Convert it once with `{conversion_hint(path)}` (that command reads only the tensors: the other globals "
+        "become inert placeholders and nothing from the file runs) and pass the .safetensors it writes")
 
 
 def read_torch_weights(path: Path) -> Any:
