@@ -180,9 +180,9 @@ OUTPUTS = {"default": [], "png-level-0": ["--png-level", "0"],
 
 
 def bench_video(video: Path, bs: dict[str, Path], camera: str, rounds: int, runs: int,
-                outputs: list[str]) -> tuple[list, dict]:
-    """Per round and bundle: the Session's own fps, then dex-run with each of ``outputs`` (keys of OUTPUTS),
-    each ratio against that round's Session fps."""
+                outputs: dict[str, list[str]]) -> tuple[list, dict]:
+    """Per round and bundle: the Session's own fps, then dex-run with each of ``outputs`` (name -> extra dex-run
+    arguments), each ratio against that round's Session fps."""
     import cv2
 
     ok, bgr = cv2.VideoCapture(str(video)).read()
@@ -192,7 +192,7 @@ def bench_video(video: Path, bs: dict[str, Path], camera: str, rounds: int, runs
         for name, b in bs.items():
             s = session_fps(b, frame, camera, runs)
             for o in outputs:
-                d = dex_run(b, [str(video)], CACHE / f"out_{name}", camera, OUTPUTS[o])
+                d = dex_run(b, [str(video)], CACHE / f"out_{name}", camera, outputs[o])
                 raw[f"{name} | {o}"].append({"session": s, "dex_run": d, "ratio": d["fps"] / s["fps"]})
                 print(f"round {r}: {name} | {o}: session {s['fps']:.2f} fps, dex-run {d['fps']:.2f} fps, ratio "
                       f"{d['fps'] / s['fps']:.2f}, RSS trend {d['rss_growth_pct']:+.2f} %, load "
@@ -328,15 +328,14 @@ def main(argv: list[str] | None = None) -> int:
         bs = bundles()
     if args.only:
         bs = {args.only: bs[args.only]}
-    if args.end:
-        OUTPUTS.update({k: v + ["--end", str(args.end)] for k, v in OUTPUTS.items()})
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     bad = [o for o in outputs if o not in OUTPUTS]
     if bad or not outputs:
         ap.error(f"--outputs {args.outputs!r}: expected a comma list of {', '.join(OUTPUTS)}")
-    extra: dict = {"video": {"frames": args.end or args.frames, "size": [W, H], "outputs": {o: OUTPUTS[o] for o in outputs}},
+    chosen = {o: OUTPUTS[o] + (["--end", str(args.end)] if args.end else []) for o in outputs}
+    extra: dict = {"video": {"frames": args.end or args.frames, "size": [W, H], "outputs": chosen},
                    "loadavg_start": os.getloadavg(), "ray_frames": args.ray_frames}
-    _, extra["raw"] = bench_video(video, bs, camera, args.rounds, args.runs, outputs)
+    _, extra["raw"] = bench_video(video, bs, camera, args.rounds, args.runs, chosen)
     if not args.skip_ray:
         _, extra["ray"] = bench_ray(video, bs.get("demo", next(iter(bs.values()))), camera, args.ray_frames,
                                     args.rounds)
