@@ -443,9 +443,13 @@ def main(argv: list[str] | None = None) -> int:
                                                              "training-distribution check (default 80)")
     p.add_argument("--no-bundles", action="store_true", help="skip the ONNX/OpenVINO bundle runs")
     p.add_argument("--work", default=None, help="folder for the exported bundle (default: a temp dir)")
+    p.add_argument("--out-dir", default=str(RESULTS), help="folder of eval_world.json/.md and world/ (figures, "
+                   "point clouds); default benchmarks/results")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
+    out_dir = Path(a.out_dir)
+    world = out_dir / "world"
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
@@ -518,14 +522,14 @@ def main(argv: list[str] | None = None) -> int:
         v0, p0 = views[0], preds[0]
         fig_rows.append({"label": cname, "rgb": v0["rgb"], "gt": v0["range"], "valid": v0["valid"], "preds": p0})
         gtv = v0["valid"] & lut.valid
-        write_ply(WORLD / "ply" / f"{cname}_gt.ply", (v0["range"][..., None] * lut.rays)[gtv], v0["rgb"][gtv])
+        write_ply(world / "ply" / f"{cname}_gt.ply", (v0["range"][..., None] * lut.rays)[gtv], v0["rgb"][gtv])
         for name, (R, pv) in p0.items():
             if name == "base_as_range":
                 continue
             m = gtv & pv
-            write_ply(WORLD / "ply" / f"{cname}_{name}.ply", (R[..., None] * lut.rays)[m], v0["rgb"][m])
-    fig = write_figure(WORLD / "fisheye_world.png", fig_rows)
-    doc["figure"] = str(fig.relative_to(ROOT))
+            write_ply(world / "ply" / f"{cname}_{name}.ply", (R[..., None] * lut.rays)[m], v0["rgb"][m])
+    fig = write_figure(world / "fisheye_world.png", fig_rows)
+    doc["figure"] = str(fig.relative_to(ROOT)) if fig.is_relative_to(ROOT) else str(fig)
     doc["figure_columns"] = ["input", "ground truth R", "base", "DEX", "undistortion", "|err| base", "|err| DEX",
                              "|err| undistortion"]
     # calibration decoding (Table 6): native KB renders with sampled k
@@ -569,8 +573,8 @@ def main(argv: list[str] | None = None) -> int:
     md = markdown_report(doc)
     from dex_edge.calib.atomic import write_text_atomic
 
-    write_text_atomic(RESULTS / "eval_world.json", json.dumps(doc, indent=2, default=str))
-    write_text_atomic(RESULTS / "eval_world.md", md)
+    write_text_atomic(out_dir / "eval_world.json", json.dumps(doc, indent=2, default=str))
+    write_text_atomic(out_dir / "eval_world.md", md)
     if a.json:
         print(json.dumps(doc, indent=2, default=str))
     elif not a.quiet:

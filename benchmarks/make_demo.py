@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-ASSETS = ROOT / "export" / "assets"
+from dex_edge.export.demo import ASSETS  # noqa: E402  ($DEX_EDGE_DEMO_ASSETS: build a candidate world elsewhere)
+
 TEACHER = ASSETS / "demo_teacher.safetensors"
 EXTENDERS = ASSETS / "demo_extenders.safetensors"
 PROBE_NPZ = ASSETS / "demo_probe.npz"
@@ -43,7 +44,7 @@ PROBE_NPZ = ASSETS / "demo_probe.npz"
 #: the demo's working size (W, H): 9 x 6 patches of 14 px, the 3:2 aspect of ScanNet++'s DSLR images
 DEMO_SIZE = (126, 84)
 RENDER_SIZE = DEMO_SIZE           # every render is made at the working size (the evaluation renders are too)
-TEACHER_FOV = (80.0, 100.0)       # horizontal FOV of the teacher's renders; the Extender images sit at 90°
+TEACHER_FOV = (80.0, 100.0)       # default horizontal FOV range of the teacher's renders (--teacher-fov)
 SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000, 600_000, 650_000
 
 
@@ -89,7 +90,13 @@ def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[
 
 def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
     w, h = RENDER_SIZE
-    return (work / f"teacher_train_{a.n_train}_{w}x{h}.npz", work / f"teacher_val_{a.n_val}_{w}x{h}.npz")
+    fov = "" if tuple(a.teacher_fov) == TEACHER_FOV else f"_fov{a.teacher_fov[0]:g}-{a.teacher_fov[1]:g}"
+    return (work / f"teacher_train_{a.n_train}_{w}x{h}{fov}.npz", work / f"teacher_val_{a.n_val}_{w}x{h}{fov}.npz")
+
+
+def _fov_folder(work: Path, name: str, a) -> Path:
+    """A render folder of the Extender images' FOV (the 90° default keeps the plain name)."""
+    return work / (name if a.ext_fov == 90.0 else f"{name}_fov{a.ext_fov:g}")
 
 
 def stage_render(work: Path, a) -> dict:
@@ -98,13 +105,13 @@ def stage_render(work: Path, a) -> dict:
 
     trp, vap = _teacher_paths(work, a)
     if not vap.exists():
-        render_dataset(vap, a.n_val, seed=SEED_VAL, size=RENDER_SIZE, fov_range=TEACHER_FOV, workers=a.workers,
-                       quiet=a.quiet, pose=DEMO_POSE)
+        render_dataset(vap, a.n_val, seed=SEED_VAL, size=RENDER_SIZE, fov_range=tuple(a.teacher_fov),
+                       workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
     if not trp.exists():
-        render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=RENDER_SIZE, fov_range=TEACHER_FOV,
+        render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=RENDER_SIZE, fov_range=tuple(a.teacher_fov),
                        workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
     return {"train": str(trp), "val": str(vap), "train_views": a.n_train, "val_views": a.n_val,
-            "size_wh": list(RENDER_SIZE), "fov_deg": list(TEACHER_FOV), "pose": DEMO_POSE, "workers": a.workers}
+            "size_wh": list(RENDER_SIZE), "fov_deg": list(a.teacher_fov), "pose": DEMO_POSE, "workers": a.workers}
 
 
 def stage_teacher(work: Path, a) -> dict:
@@ -112,31 +119,36 @@ def stage_teacher(work: Path, a) -> dict:
 
     from dex_edge.train.teacher import train_teacher
 
-    # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, two intra-op threads
+    # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, two intra-op threads; the
+    # training state is saved in the work folder every 250 steps and a later run continues from it
     tr, va = _teacher_paths(work, a)
+    state = work / (tr.stem + ".teacher.state")
     r = train_teacher(tr, va, TEACHER, steps=a.teacher_steps, batch=16, lr=a.teacher_lr, seed=0,
                       time_budget_s=a.teacher_budget_s, eval_every=250, size=DEMO_SIZE, threads=a.threads,
-                      jitter=0.15, quiet=a.quiet)
+                      jitter=0.15, quiet=a.quiet, ckpt_every=250, state=state, resume=state.is_file())
     return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s}
 
 
 def stage_images(work: Path, a) -> dict:
-    ext = render_png_folder(work / "ext_images", a.n_ext, SEED_EXT, DEMO_SIZE, "h", a.ext_fov, a.workers, a.quiet)
+    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, DEMO_SIZE, "h", a.ext_fov, a.workers, a.quiet)
     prb = render_png_folder(work / "probe_images", a.n_probe_images, SEED_PROBE, DEMO_SIZE, "half_short", 45.0,
                             a.workers, a.quiet)
-    return {"ext_images": str(ext), "probe_images": str(prb)}
+    return {"ext_images": str(ext), "probe_images": str(prb), "ext_fov_deg": a.ext_fov}
 
 
 def stage_extenders(work: Path, a) -> dict:
     from dex_edge.train.trainer import TrainConfig, train
 
-    # dex-train writes its checkpoint (and the .state file --resume reads) in the work folder; the finished
-    # checkpoint is then copied into the assets atomically
-    trained = work / EXTENDERS.name
-    cfg = TrainConfig(backbone="tiny", weights=str(TEACHER), images=str(work / "ext_images"), out=str(trained),
+    # dex-train writes its checkpoint (and the .state file it resumes from: a later run with the same settings
+    # continues) in the work folder, one per seed; the finished checkpoint is then copied into the assets atomically
+    trained = work / (EXTENDERS.stem + ("" if a.ext_seed == 0 else f"_s{a.ext_seed}") + EXTENDERS.suffix)
+    from dex_edge.train.state import state_path
+
+    cfg = TrainConfig(backbone="tiny", weights=str(TEACHER), images=str(_fov_folder(work, "ext_images", a)),
+                      out=str(trained),
                       layers=list(range(6)), num_extenders=12, rank=20, steps=a.ext_steps, batch=a.ext_batch,
-                      lr=a.ext_lr, seed=0, fov_deg=a.ext_fov, fill=tuple(a.ext_fill), k_ranges=a.ext_k_ranges,
-                      size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=bool(a.resume_ext), device="cpu",
+                      lr=a.ext_lr, seed=a.ext_seed, fov_deg=a.ext_fov, fill=tuple(a.ext_fill), k_ranges=a.ext_k_ranges,
+                      size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=bool(a.resume_ext) or state_path(trained).is_file(), device="cpu",
                       quiet=a.quiet)
     r = train(cfg)
     from dex_edge.calib.atomic import write_bytes_atomic
@@ -157,7 +169,7 @@ def heldout_consistency(work: Path, a, n: int = 64) -> dict:
     from dex_edge.train.data import PerspectiveDataset
     from dex_edge.train.trainer import evaluate
 
-    folder = render_png_folder(work / "heldout_ext", n, SEED_HELDOUT, DEMO_SIZE, "h", a.ext_fov, a.workers, True)
+    folder = render_png_folder(_fov_folder(work, "heldout_ext", a), n, SEED_HELDOUT, DEMO_SIZE, "h", a.ext_fov, a.workers, True)
     ck = load_extenders(EXTENDERS)
     ad = create_backbone("tiny", weights=str(TEACHER))
     ds = PerspectiveDataset(str(folder), size=DEMO_SIZE, fov_deg=a.ext_fov, seed=4242, fill=tuple(a.ext_fill),
@@ -231,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-val", type=int, default=200)
     p.add_argument("--teacher-steps", type=int, default=4500)
     p.add_argument("--teacher-lr", type=float, default=8e-4)
+    p.add_argument("--teacher-fov", type=_fov_range, default=TEACHER_FOV,
+                   help="LO,HI horizontal FOV range (deg) of the teacher's renders (default 80,100)")
     p.add_argument("--teacher-budget-s", type=float, default=1500.0, help="time cap of the teacher stage")
     p.add_argument("--n-ext", type=int, default=6000, help="Extender training images")
     p.add_argument("--ext-fov", type=float, default=90.0, help="horizontal FOV of the Extender images")
@@ -242,14 +256,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dex-train --fill: fraction of the fisheye circle the perspective FOV fills (default 0.5,1)")
     p.add_argument("--ext-k-ranges", type=parse_k_ranges, default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
     p.add_argument("--ext-batch", type=int, default=16)
-    p.add_argument("--resume-ext", action="store_true")
+    p.add_argument("--ext-seed", type=int, default=0, help="dex-train seed (its own checkpoint in --work per seed)")
+    p.add_argument("--resume-ext", action="store_true",
+                   help="kept for old scripts: the extenders stage resumes by itself when its state file exists")
     p.add_argument("--n-probe-images", type=int, default=120)
     p.add_argument("--n-probe", type=int, default=400, help="synthetic warps for the probe (80 %% fit, 20 %% held out)")
     p.add_argument("--probe-seed", type=int, default=0)
     p.add_argument("--ridge", type=float, default=1e-3)
+    p.add_argument("--results", default=str(ROOT / "benchmarks" / "results" / "make_demo.json"),
+                   help="the JSON record of stage times and metrics (default benchmarks/results/make_demo.json)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     return p
+
+
+def _fov_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected LO,HI degrees, e.g. 60,130") from None
+    if not 10.0 <= lo <= hi <= 170.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 10 <= LO <= HI <= 170 degrees")
+    return lo, hi
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -260,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
-    res_path = ROOT / "benchmarks" / "results" / "make_demo.json"
+    res_path = Path(a.results)
     doc = json.loads(res_path.read_text()) if res_path.exists() else {"name": "make_demo", "stages": {}}
     for name in [s.strip() for s in a.stages.split(",") if s.strip()]:
         if name not in STAGES:

@@ -19,6 +19,7 @@ the exported graph is then real and gated, its depth is not meaningful.
 """
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
@@ -29,7 +30,10 @@ from dex_edge.export.backbones.base import BackboneAdapter
 from dex_edge.export.extender import ExtenderStack
 
 DEMO_SEED = 0
-ASSETS = Path(__file__).resolve().parent / "assets"
+#: the demo's asset folder. ``$DEX_EDGE_DEMO_ASSETS`` points the demo (and every tool built on it: make_demo,
+#: eval_world, lens_headroom, ``dex-export``'s default model) at another folder, e.g. a candidate world's assets
+#: that are being evaluated before they replace the shipped ones. Read at import.
+ASSETS = Path(os.environ.get("DEX_EDGE_DEMO_ASSETS") or Path(__file__).resolve().parent / "assets")
 TEACHER_PATH = ASSETS / "demo_teacher.safetensors"
 EXTENDERS_PATH = ASSETS / "demo_extenders.safetensors"
 PROBE_PATH = ASSETS / "demo_probe.npz"

@@ -201,82 +201,119 @@ def save_state_fp16(model, path: str | os.PathLike) -> Path:
     return path
 
 
+def _teacher_batch(tr: dict, rng: np.random.Generator, batch: int, jitter: float, adapter):
+    """One training batch: sampled views, a random horizontal flip, the photometric jitter; (x, gt) tensors."""
+    import torch
+
+    idx = rng.integers(0, len(tr["rgb"]), batch)
+    rgb = tr["rgb"][idx]
+    gt = tr["depth"][idx].astype(np.float32)
+    if rng.random() < 0.5:
+        rgb, gt = rgb[:, :, ::-1], gt[:, :, ::-1]
+    if jitter > 0:
+        gain = rng.uniform(1 - jitter, 1 + jitter, (batch, 1, 1, 3)) * rng.uniform(1 - jitter, 1 + jitter,
+                                                                                       (batch, 1, 1, 1))
+        rgb = np.clip(rgb.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+    x = _normalise(np.ascontiguousarray(rgb), adapter)
+    return x, torch.from_numpy(np.ascontiguousarray(gt)).unsqueeze(1)
+
+
+def _adam_warmup_cosine(model, lr: float, steps: int):
+    """Adam and its schedule: 5 % linear warm-up, then cosine decay to 5 % of ``lr`` at ``steps``."""
+    import torch
+
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    warm = max(1, steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * (0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)) * 0.95 + 0.05))
+    return opt, sched
+
+
+def _eval_row(adapter, va: dict, step: int, ema: float, elapsed_s: float, quiet: bool) -> dict:
+    """The held-out check during training (first 64 validation views) as a history row."""
+    adapter.model.eval()
+    m = evaluate_teacher(adapter, {k: v[:64] for k, v in va.items() if k in ("rgb", "depth")})
+    adapter.model.train()
+    if not quiet:
+        print(f"step {step}: loss {ema:.4f} val AbsRel {m.abs_rel:.4f} d1 {m.delta1:.4f}", file=sys.stderr)
+    return {"step": step, "loss": ema, "val_abs_rel": m.abs_rel, "val_delta1": m.delta1, "elapsed_s": elapsed_s}
+
+
 def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out: str | os.PathLike,
                   steps: int = 3000, batch: int = 16, lr: float = 1e-3, seed: int = 0, time_budget_s: float | None = None,
                   eval_every: int = 500, threads: int | None = 1, size: tuple[int, int] | None = None,
-                  init: str | os.PathLike | None = None, jitter: float = 0.0, quiet: bool = False) -> TeacherResult:
+                  init: str | os.PathLike | None = None, jitter: float = 0.0, quiet: bool = False,
+                  ckpt_every: int = 0, state: str | os.PathLike | None = None, resume: bool = False) -> TeacherResult:
     """Train the default ``tiny`` ViT on the cached renders; write ``out`` (fp16 safetensors).
 
     Adam (lr with 5 % warm-up and cosine decay), random horizontal flips, and with ``jitter`` > 0 a photometric
     jitter per image (a gain in ``1 ± jitter`` per channel times one in ``1 ± jitter`` overall). Stops at ``steps`` or when
-    ``time_budget_s`` is spent (the schedule then keeps its length: the lr simply was not annealed fully).
+    ``time_budget_s`` is spent (the schedule then keeps its length: the lr simply was not annealed fully; the
+    budget counts the time of earlier sittings of a resumed run too).
     ``threads`` = 1 by default: on a shared, oversubscribed CPU one intra-op thread is several times faster than
     two spinning ones. ``size`` (W, H) resizes the cached views (see :func:`load_dataset`). ``init``: start from
-    these weights (a second phase; fresh Adam state and schedule) instead of the seeded initialisation."""
+    these weights (a second phase; fresh Adam state and schedule) instead of the seeded initialisation.
+    ``ckpt_every`` > 0 writes the training state (:mod:`train.teacher_state`) to ``state`` (default
+    ``<out>.state``) every that many steps and at the end; ``resume=True`` continues from it (bit-identical to an
+    uninterrupted run with the same threads; a state written with other arguments is refused)."""
     import torch
     from tqdm import tqdm
 
     from dex_edge.export.backbones import create_backbone
+    from dex_edge.train import teacher_state as ts
 
     if threads:
         torch.set_num_threads(int(threads))
     torch.manual_seed(seed)
+    state_file = Path(state) if state is not None else ts.teacher_state_path(out)
+    config = {"train_npz": str(train_npz), "val_npz": str(val_npz), "steps": steps, "batch": batch, "lr": lr,
+              "seed": seed, "size": list(size) if size is not None else None, "jitter": jitter,
+              "init": str(init) if init is not None else None}
+    st = ts.load_teacher_state(state_file, config) if resume else None   # checked before any long work
     tr = load_dataset(train_npz, size)
     va = load_dataset(val_npz, size)
     adapter = create_backbone("tiny", seed=seed, weights=str(init) if init is not None else None)
     model = adapter.model
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    warm = max(1, steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warm) * (0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)) * 0.95 + 0.05))
+    opt, sched = _adam_warmup_cosine(model, lr, steps)
     rng = np.random.default_rng(seed)
-    N = len(tr["rgb"])
-    hist = []
+    done, ema, hist, before_s = 0, None, [], 0.0
+    if st is not None:
+        r = ts.restore_teacher_state(st, model=model, opt=opt, sched=sched, rng=rng)
+        done, ema, hist, before_s = r["step"], r["ema"], r["history"], r["elapsed_s"]
     t0 = time.perf_counter()
-    ema = None
-    bar = tqdm(range(steps), disable=quiet, desc="teacher")
-    done = 0
+
+    def save_state() -> None:
+        ts.save_teacher_state(state_file, model=model, opt=opt, sched=sched, rng=rng, step=done, ema=ema,
+                              history=hist, elapsed_s=before_s + time.perf_counter() - t0, config=config)
+
+    bar = tqdm(range(done, steps), initial=done, total=steps, disable=quiet, desc="teacher")
     for step in bar:
-        idx = rng.integers(0, N, batch)
-        rgb = tr["rgb"][idx]
-        gt = tr["depth"][idx].astype(np.float32)
-        if rng.random() < 0.5:
-            rgb, gt = rgb[:, :, ::-1], gt[:, :, ::-1]
-        if jitter > 0:
-            gain = rng.uniform(1 - jitter, 1 + jitter, (batch, 1, 1, 3)) * rng.uniform(1 - jitter, 1 + jitter,
-                                                                                           (batch, 1, 1, 1))
-            rgb = np.clip(rgb.astype(np.float32) * gain, 0, 255).astype(np.uint8)
-        x = _normalise(np.ascontiguousarray(rgb), adapter)
-        g = torch.from_numpy(np.ascontiguousarray(gt)).unsqueeze(1)
-        pred = adapter.forward(x)[adapter.output_name]
-        loss = _loss(pred, g)
+        if time_budget_s is not None and before_s + time.perf_counter() - t0 > time_budget_s:
+            break
+        x, g = _teacher_batch(tr, rng, batch, jitter, adapter)
+        loss = _loss(adapter.forward(x)[adapter.output_name], g)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
         done = step + 1
-        loss = loss.detach()
-        ema = float(loss) if ema is None else 0.98 * ema + 0.02 * float(loss)
+        ema = float(loss.detach()) if ema is None else 0.98 * ema + 0.02 * float(loss.detach())
         bar.set_postfix(loss=f"{ema:.4f}")
         if eval_every and done % eval_every == 0:
-            model.eval()
-            m = evaluate_teacher(adapter, {k: v[:64] for k, v in va.items() if k in ("rgb", "depth")})
-            model.train()
-            hist.append({"step": done, "loss": ema, "val_abs_rel": m.abs_rel, "val_delta1": m.delta1,
-                         "elapsed_s": time.perf_counter() - t0})
-            if not quiet:
-                print(f"step {done}: loss {ema:.4f} val AbsRel {m.abs_rel:.4f} d1 {m.delta1:.4f}", file=sys.stderr)
-        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
-            break
-    train_s = time.perf_counter() - t0
+            hist.append(_eval_row(adapter, va, done, ema, before_s + time.perf_counter() - t0, quiet))
+        if ckpt_every and done % ckpt_every == 0:
+            save_state()
+    if ckpt_every:
+        save_state()
+    train_s = before_s + time.perf_counter() - t0
     model.eval()
     save_state_fp16(model, out)
     # evaluate what ships: reload the fp16 file
     shipped = create_backbone("tiny", weights=str(out))
     m = evaluate_teacher(shipped, va)
-    return TeacherResult(out=str(out), steps=done, batch=batch, train_views=N, val_views=len(va["rgb"]),
+    return TeacherResult(out=str(out), steps=done, batch=batch, train_views=len(tr["rgb"]), val_views=len(va["rgb"]),
                          size_wh=[int(tr["rgb"].shape[2]), int(tr["rgb"].shape[1])], train_s=train_s,
                          final_loss=float(ema if ema is not None else float("nan")), val=asdict(m), history=hist)
 
