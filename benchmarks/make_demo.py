@@ -46,6 +46,7 @@ DEMO_SIZE = (126, 84)
 RENDER_SIZE = DEMO_SIZE           # every render is made at the working size (the evaluation renders are too)
 TEACHER_FOV = (80.0, 100.0)       # default horizontal FOV range of the teacher's renders (--teacher-fov)
 SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000, 600_000, 650_000
+HELDOUT_VIEWS = 64                # perspective renders of the Extenders' held-out consistency check
 
 
 def _png_chunk(args: tuple) -> int:
@@ -94,6 +95,11 @@ def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
     return (work / f"teacher_train_{a.n_train}_{w}x{h}{fov}.npz", work / f"teacher_val_{a.n_val}_{w}x{h}{fov}.npz")
 
 
+def _seed_suffix(a) -> str:
+    """What names an Extender seed's files in the work folder (seed 0 keeps the plain names)."""
+    return "" if a.ext_seed == 0 else f"_s{a.ext_seed}"
+
+
 def _fov_folder(work: Path, name: str, a) -> Path:
     """A render folder of the Extender images' FOV (the 90° default keeps the plain name)."""
     return work / (name if a.ext_fov == 90.0 else f"{name}_fov{a.ext_fov:g}")
@@ -130,10 +136,14 @@ def stage_teacher(work: Path, a) -> dict:
 
 
 def stage_images(work: Path, a) -> dict:
-    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, DEMO_SIZE, "h", a.ext_fov, a.workers, a.quiet)
+    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, DEMO_SIZE, "h", a.ext_fov, a.workers,
+                            a.quiet)
     prb = render_png_folder(work / "probe_images", a.n_probe_images, SEED_PROBE, DEMO_SIZE, "half_short", 45.0,
                             a.workers, a.quiet)
-    return {"ext_images": str(ext), "probe_images": str(prb), "ext_fov_deg": a.ext_fov}
+    # the held-out consistency renders too, so that Extender seeds run side by side only read shared folders
+    held = render_png_folder(_fov_folder(work, "heldout_ext", a), HELDOUT_VIEWS, SEED_HELDOUT, DEMO_SIZE, "h",
+                             a.ext_fov, a.workers, a.quiet)
+    return {"ext_images": str(ext), "probe_images": str(prb), "heldout_images": str(held), "ext_fov_deg": a.ext_fov}
 
 
 def stage_extenders(work: Path, a) -> dict:
@@ -141,7 +151,7 @@ def stage_extenders(work: Path, a) -> dict:
 
     # dex-train writes its checkpoint (and the .state file it resumes from: a later run with the same settings
     # continues) in the work folder, one per seed; the finished checkpoint is then copied into the assets atomically
-    trained = work / (EXTENDERS.stem + ("" if a.ext_seed == 0 else f"_s{a.ext_seed}") + EXTENDERS.suffix)
+    trained = work / (EXTENDERS.stem + _seed_suffix(a) + EXTENDERS.suffix)
     from dex_edge.train.state import state_path
 
     cfg = TrainConfig(backbone="tiny", weights=str(TEACHER), images=str(_fov_folder(work, "ext_images", a)),
@@ -159,7 +169,7 @@ def stage_extenders(work: Path, a) -> dict:
     return out
 
 
-def heldout_consistency(work: Path, a, n: int = 64) -> dict:
+def heldout_consistency(work: Path, a, n: int = HELDOUT_VIEWS) -> dict:
     """dex-train's loss on ``n`` perspective renders of scenes no stage used, with and without the Extenders
     (one fixed KB warp per image): what the self-supervised objective itself says the Extenders gained."""
     import torch
@@ -199,7 +209,7 @@ def stage_probe(work: Path, a) -> dict:
     from dex_edge.runtime.images import list_images
     from dex_edge.runtime.probe_fit import collect_samples, fit_bundle_probe, read_bundle_extenders
 
-    bundle = work / "bundle_probe"
+    bundle = work / ("bundle_probe" + _seed_suffix(a))    # one per seed: seeds may run side by side
     export_demo_bundle(bundle, quiet=True)
     s = Session(bundle, backend="onnxruntime", threads=1, auto_decode=False)
     imgs = list_images(work / "probe_images")
