@@ -4,7 +4,8 @@ Which options each format accepts:
 
 | format   | precisions              | exporter options            | notes                                          |
 |----------|-------------------------|-----------------------------|------------------------------------------------|
-| onnx     | fp32, fp16, int8        | torchscript / dynamo, opset | onnxsim kept only if it passes the gate        |
+| onnx     | fp32, fp16, int8        | torchscript / dynamo, opset | onnxsim kept only if it passes the gate;       |
+|          |                         |                             | int8 = ORT static QDQ (or dynamic: tuning)     |
 | openvino | fp32, fp16, bf16, int8  | (from the ONNX file)        | fp32 saved uncompressed; bf16 = CPU inference  |
 |          |                         |                             | precision on the fp32 IR (AMX / avx512_bf16)   |
 
@@ -210,19 +211,127 @@ def silenced(quiet: bool):
         root.setLevel(level)
 
 
-def onnx_to_int8(src: Path, dst: Path, quiet: bool = False, float_scopes: list[str] | None = None) -> str:
-    """ONNX Runtime dynamic INT8 (ORT's recommendation for transformers): MatMul/Gemm weights in int8.
+#: ONNX Runtime INT8 settings :func:`onnx_to_int8` takes (``tuning``), with their defaults:
+#: ``mode`` "static" (QDQ graph, activation ranges calibrated offline) | "dynamic" (MatMul weights only,
+#: activation ranges computed at run time: the previous default); static only: ``activation_type`` "uint8"
+#: (U8S8: what ORT's x86 int8 GEMMs take natively, VPDPBUSD with VNNI) | "int8" (ORT's generic default, S8S8,
+#: which its CPU EP converts back to U8 at load); ``calibration`` "minmax" | "percentile" (99.999 %) | "entropy";
+#: ``per_channel`` (per-output-channel int8 weights, MatMul axis 1); ``activation_symmetric``;
+#: ``op_types`` the op types quantised (default MatMul with a constant weight, Conv, Gemm: the compute).
+ONNX_INT8_TUNING = {"mode": "static", "activation_type": "uint8", "calibration": "minmax", "per_channel": True,
+                    "activation_symmetric": False, "op_types": ("MatMul", "Conv", "Gemm")}
+_ONNX_INT8_CHOICES = {"mode": ("static", "dynamic"), "activation_type": ("uint8", "int8"),
+                      "calibration": ("minmax", "percentile", "entropy"), "per_channel": (True, False),
+                      "activation_symmetric": (True, False)}
 
-    Extender ops and softmaxes stay in float. Returns a note for the report.
-    """
-    from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    excluded = _quant_ignored_names_onnx(src, list(float_scopes or []))
-    with silenced(quiet):
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
-                         op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
-    return (f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax/head nodes kept in float"
-            f" (head: {', '.join(float_scopes or []) or 'none'})")
+def onnx_int8_settings(tuning: dict | None) -> dict:
+    """:data:`ONNX_INT8_TUNING` with ``tuning`` applied; unknown keys and values are refused, naming them."""
+    tuning = dict(tuning or {})
+    bad = sorted(set(tuning) - set(ONNX_INT8_TUNING))
+    if bad:
+        raise ExportError(f"onnx int8 tuning {bad}: expected keys among {', '.join(ONNX_INT8_TUNING)}")
+    for key, value in tuning.items():
+        allowed = _ONNX_INT8_CHOICES.get(key)
+        if allowed is not None and value not in allowed:
+            raise ExportError(f"onnx int8 tuning {key}={value!r}: expected one of {', '.join(map(str, allowed))}")
+    if "op_types" in tuning and (not tuning["op_types"] or isinstance(tuning["op_types"], str)):
+        raise ExportError(f"onnx int8 tuning op_types={tuning['op_types']!r}: expected a non-empty list of op types")
+    if tuning.get("mode") == "dynamic" and set(tuning) - {"mode"}:
+        raise ExportError(f"onnx int8 tuning {sorted(set(tuning) - {'mode'})}: only mode applies to mode=dynamic")
+    return {**ONNX_INT8_TUNING, **tuning}
+
+
+def onnx_to_int8(src: Path, dst: Path, quiet: bool = False, float_scopes: list[str] | None = None,
+                 calib_inputs: list[np.ndarray] | None = None, tuning: dict | None = None) -> str:
+    """ONNX Runtime INT8 of ``src`` into ``dst`` (``tuning``: see :data:`ONNX_INT8_TUNING`). Static (default):
+    ``quant_pre_process`` (symbolic shape inference + ORT's basic optimisation, as ORT recommends before static
+    quantisation), then a QDQ graph calibrated on ``calib_inputs`` ((1,3,H,W) float32). Dynamic: MatMul/Gemm
+    weights in int8. Either way the Extenders' ops, every Softmax and the adapter's float scopes stay float.
+    Returns a note for the report."""
+    settings = onnx_int8_settings(tuning)
+    scopes = list(float_scopes or [])
+    if settings["mode"] == "dynamic":
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        excluded = _quant_ignored_names_onnx(src, scopes)
+        with silenced(quiet):
+            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
+                             op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
+        return (f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax/head nodes kept in "
+                f"float (head: {', '.join(scopes) or 'none'})")
+    if not calib_inputs:
+        raise ExportError("onnx int8 mode=static needs calibration inputs (calib_inputs); none were given")
+    n_excluded = _ort_static_qdq(src, dst, quiet, scopes, calib_inputs, settings)
+    return (f"ORT static QDQ INT8 ({settings['activation_type']} activations, {settings['calibration']} calibration "
+            f"on {len(calib_inputs)} synthetic fisheye images, {'per-channel' if settings['per_channel'] else 'per-tensor'}"
+            f" int8 weights; {', '.join(settings['op_types'])}); {n_excluded} nodes kept in float: Extenders, every "
+            f"Softmax, attention's activation MatMuls, head ({', '.join(scopes) or 'none'})")
+
+
+def _activation_matmuls(onnx_path: Path) -> list[str]:
+    """MatMul nodes whose B input is not a weight (initializer): attention's Q·Kᵀ and softmax·V."""
+    import onnx
+
+    g = onnx.load(str(onnx_path), load_external_data=False).graph
+    weights = {t.name for t in g.initializer}
+    return [n.name for n in g.node if n.op_type == "MatMul" and n.input[1] not in weights]
+
+
+def _calibration_reader(input_name: str, inputs: list[np.ndarray]) -> Any:
+    """An ORT ``CalibrationDataReader`` over ``inputs`` fed to ``input_name``."""
+    from onnxruntime.quantization import CalibrationDataReader
+
+    class _Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._it = iter(inputs)
+
+        def get_next(self) -> dict | None:
+            x = next(self._it, None)
+            return None if x is None else {input_name: np.ascontiguousarray(x, dtype=np.float32)}
+
+        def rewind(self) -> None:
+            self._it = iter(inputs)
+
+    return _Reader()
+
+
+def _ort_static_qdq(src: Path, dst: Path, quiet: bool, scopes: list[str], calib_inputs: list[np.ndarray],
+                    settings: dict) -> int:
+    """quant_pre_process + quantize_static (QDQ) of ``src`` into ``dst``; returns how many nodes stayed float."""
+    import tempfile
+
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    inputs = [i.name for i in onnx.load(str(src), load_external_data=False).graph.input]
+    if len(inputs) != 1:
+        raise ExportError(f"onnx int8 mode=static calibrates the image input only; {src.name} has inputs "
+                          f"{inputs}: use tuning mode=dynamic for this graph")
+    methods = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+               "entropy": CalibrationMethod.Entropy}
+    act = {"uint8": QuantType.QUInt8, "int8": QuantType.QInt8}[settings["activation_type"]]
+    with tempfile.TemporaryDirectory(dir=dst.parent, prefix=".qdq_") as td, silenced(quiet):
+        pre = Path(td) / "pre.onnx"
+        try:
+            quant_pre_process(str(src), str(pre))
+        except Exception as e:
+            raise ExportError(f"ORT quant_pre_process of {src.name} failed: {type(e).__name__}: {e}") from e
+        # names after pre-processing: ORT's optimiser may rename the nodes it fuses
+        excluded = _quant_ignored_names_onnx(pre, scopes)
+        # ORT's QDQ quantiser ignores MatMulConstBOnly: attention's activation×activation MatMuls are named here,
+        # so that no Q/DQ pair lands on a Softmax output (softmax stays float end to end, as in the dynamic path)
+        excluded += _activation_matmuls(pre)
+        extra = {"MatMulConstBOnly": True, "WeightSymmetric": True,
+                 "ActivationSymmetric": settings["activation_symmetric"],
+                 "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1}}
+        quantize_static(str(pre), str(dst), _calibration_reader(inputs[0], calib_inputs),
+                        quant_format=QuantFormat.QDQ, op_types_to_quantize=list(settings["op_types"]),
+                        per_channel=settings["per_channel"], reduce_range=False, activation_type=act,
+                        weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
+                        calibrate_method=methods[settings["calibration"]], extra_options=extra)
+    return len(excluded)
 
 
 #: NNCF PTQ settings :func:`openvino_to_int8` takes (``tuning``): ``preset`` "performance" (symmetric

@@ -66,7 +66,8 @@ def _onnx_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
 
 def _onnx_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
     dst = ctx.work / f"{ctx.variant}_int8.onnx"
-    note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns))
+    note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns),
+                          calib_inputs=ctx.calibration_inputs())   # static QDQ (F.ONNX_INT8_TUNING)
     return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
 
 
