@@ -11,6 +11,11 @@ Only fp32 is exported through the gate; the other precisions are built with the 
 
 Beside each engine's p50 the table gives its speed-up over the same backend's fp32 graph (the issue-17 goal:
 best gated precision >= 2x fp32 on a CPU that has the instructions) and the gate the export recorded for it.
+
+ONNX Runtime INT8 has two rows: the recipe's static QDQ graph and ORT dynamic quantisation
+(``export.formats.onnx_to_int8(tuning={"mode": "dynamic"})``). ``--onnx-int8-sweep`` adds static QDQ rows with
+one setting of ``export.formats.ONNX_INT8_TUNING`` changed each (activation type, calibration method, per-tensor
+weights, symmetric activations), to choose the recipe's defaults by measurement.
 """
 from __future__ import annotations
 
@@ -26,6 +31,16 @@ from benchmarks.common import (random_extenders, runnable_precisions, small_dept
                                unidepthv2_random_weights, write_result)
 
 
+#: --onnx-int8-sweep rows: label -> ORT static QDQ tuning (one setting changed from export.formats.ONNX_INT8_TUNING)
+ONNX_INT8_SWEEP = {
+    " (static, int8 activations)": {"activation_type": "int8"},
+    " (static, percentile)": {"calibration": "percentile"},
+    " (static, entropy)": {"calibration": "entropy"},
+    " (static, per-tensor weights)": {"per_channel": False},
+    " (static, symmetric activations)": {"activation_symmetric": True},
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="tiny", choices=("tiny", "da-small", "unidepthv2-vits14"))
@@ -33,11 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--no-int8", action="store_true")
+    ap.add_argument("--onnx-int8-sweep", action="store_true", help="static QDQ rows with one setting changed each")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
 
     import torch
 
+    from dex_edge.export import formats as F
     from dex_edge.export.api import ExportOptions, calibration_inputs, export_bundle
     from dex_edge.export.recipes import RECIPES, BuildContext
     from dex_edge.export.backbones import create_backbone
@@ -78,14 +95,28 @@ def main(argv: list[str] | None = None) -> int:
         # failing precision would have cost and given (dex-export would not write it)
         ctx = BuildContext(td / "b", "dex", fp32_onnx, tuple(adapter.int8_float_patterns), True,
                            lambda: calibration_inputs(opts, *size))
-        graphs = [(e["format"], e["precision"], td / "b" / e["file"], e.get("inference_precision"))
+        graphs = [(e["format"], e["precision"], "", td / "b" / e["file"], e.get("inference_precision"))
                   for e in m.raw["graphs"] if e["variant"] == "dex"]
+        notes = {}
         for prec in precs:
             for fmt in ("onnx", "openvino"):
                 if prec == "fp32" or (fmt, prec) not in RECIPES:
                     continue
-                files, _ = RECIPES[(fmt, prec)].build(ctx)
-                graphs.append((fmt, prec, td / "b" / files.main, RECIPES[(fmt, prec)].inference_precision))
+                print(f"[latency_bench] building {fmt} {prec}", file=sys.stderr, flush=True)
+                files, notes[f"{fmt} {prec}"] = RECIPES[(fmt, prec)].build(ctx)
+                label = {("onnx", "int8"): " (static QDQ)", ("openvino", "int8"): " (NNCF PTQ)"}.get((fmt, prec), "")
+                graphs.append((fmt, prec, label, td / "b" / files.main, RECIPES[(fmt, prec)].inference_precision))
+        if "int8" in precs:
+            onnx_rows = {" (dynamic)": {"mode": "dynamic"}}
+            if a.onnx_int8_sweep:
+                onnx_rows.update(ONNX_INT8_SWEEP)
+            for label, tuning in onnx_rows.items():
+                print(f"[latency_bench] building onnx int8{label}", file=sys.stderr, flush=True)
+                dst = td / "b" / f"sweep{len(graphs)}.onnx"
+                notes[f"onnx int8{label}"] = F.onnx_to_int8(td / "b" / fp32_onnx, dst, quiet=True,
+                                                             float_scopes=list(adapter.int8_float_patterns),
+                                                             calib_inputs=ctx.calibration_inputs(), tuning=tuning)
+                graphs.append(("onnx", "int8", label, dst, None))
         engines = {}
         x = np.random.default_rng(0).uniform(0, 255, (1, 3, *size)).astype(np.float32)
         xt = torch.from_numpy(x)
@@ -97,10 +128,12 @@ def main(argv: list[str] | None = None) -> int:
                 return {"range": g(torch.from_numpy(inp))[0].numpy()}
 
         engines["torch eager fp32"] = torch_run
-        for fmt, prec, path, inf_prec in graphs:
+        kinds = {"torch eager fp32": ("torch", "fp32")}          # label -> (backend, precision)
+        for fmt, prec, label, path, inf_prec in graphs:
             name = {"onnx": "onnxruntime", "openvino": "openvino"}[fmt]
             be = load_backend(name, path, threads=a.threads, inference_precision=inf_prec)
-            engines[f"{name} {prec}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
+            engines[f"{name} {prec}{label}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
+            kinds[f"{name} {prec}{label}"] = (name, prec)
         for f in engines.values():  # warm-up
             f(x)
             f(x)
@@ -119,11 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         base = np.median(samples["torch eager fp32"])
         for n in names:
             st = latency_stats(samples[n])
-            fp32 = n.split()[0] + " fp32"
+            fp32 = kinds[n][0] + " fp32"
             vs_fp32 = np.median(samples[fp32]) / st.p50 if fp32 in samples and not n.startswith("torch") else None
             agree = [compare_arrays("range", r, engines[n](im)["range"], relative) for r, im in zip(refs, imgs)]
             d1 = min(p.delta1 or 0 for p in agree)
-            prec = n.split()[-1]
+            prec = kinds[n][1]
             need = GATES.get(prec, {}).get("delta1")
             verdict = "-" if n.startswith("torch") else (
                 "gated at export" if prec == "fp32" else
@@ -138,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch", "vs same-backend fp32",
                                         "max-rel vs torch", "δ1 vs torch (4 gate images)", "gate"], rows,
                  {"model": a.model, "size": list(size), "runs": a.runs, "threads": a.threads or "default",
-                  "export_s": export_s, "samples_ms": samples,
+                  "export_s": export_s, "samples_ms": samples, "notes": notes,
+                  "onnx_int8_sweep": {k: v for k, v in ONNX_INT8_SWEEP.items()} if a.onnx_int8_sweep else None,
                   "what": "graph call only, engines round-robin with rotating order; agreement on 4 gate images"},
                  out=a.out)
     return 0
