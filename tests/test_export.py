@@ -211,8 +211,8 @@ def test_unknown_backbone_error_type(tmp_path):
 
 
 def test_int8_both_formats_gated(tmp_path):
-    """INT8 through ORT dynamic quantisation and NNCF PTQ (calibrated on synthetic fisheye warps): gated on δ1,
-    Extender ops and softmaxes left in float, graphs smaller than fp32."""
+    """INT8 through ORT static QDQ and NNCF PTQ (both calibrated on synthetic fisheye warps): gated on δ1,
+    Extender ops and softmaxes left in float, graphs smaller than fp32; ORT dynamic stays one tuning away."""
     out = tmp_path / "q"
     rep = export_bundle(ExportOptions(out=out, precisions=("fp32", "int8"), calib_samples=4, quiet=True))
     by = {(g.format, g.precision): g for g in rep.graphs}
@@ -222,14 +222,37 @@ def test_int8_both_formats_gated(tmp_path):
         assert q.parity.primary_metrics.max_rel < 0.15  # the head stays float (it was 0.27 quantised)
         assert q.size_bytes < 0.6 * f.size_bytes
         assert "kept in float" in q.note
+    assert "static QDQ" in by[("onnx", "int8")].note
     import onnx
 
+    f32 = onnx.load(str(out / "dex_fp32.onnx"))
     g = onnx.load(str(out / "dex_int8.onnx"))
     ops = [n.op_type for n in g.graph.node]
-    assert "DynamicQuantizeLinear" in ops or "MatMulInteger" in ops
+    assert ops.count("QuantizeLinear") >= 20 and ops.count("DequantizeLinear") >= 20   # a real QDQ graph
+    assert "DynamicQuantizeLinear" not in ops and "MatMulInteger" not in ops
     assert sum(o == "Softmax" for o in ops) >= 6  # softmaxes (incl. the 6 Extenders') stay float
-    head = [n for n in g.graph.node if n.name.startswith("/model/out/")]
-    assert head and not any(n.op_type in ("MatMulInteger", "ConvInteger") for n in head)
+    # every Extender op of the fp32 graph is still there by name (quant_pre_process did not fuse it away) ...
+    ext = {n.name for n in f32.graph.node if "xtender" in n.name and n.op_type != "Constant"}
+    assert ext and ext <= {n.name for n in g.graph.node}
+    # ... and no Q/DQ node sits inside an Extender, on a Softmax's input or output, or on the head's input
+    producer = {o: n for n in g.graph.node for o in n.output}
+    qdq = ("QuantizeLinear", "DequantizeLinear")
+    for n in g.graph.node:
+        if n.op_type in qdq:
+            assert "xtender" not in n.name, n.name
+            continue
+        if n.op_type == "Softmax" or "xtender" in n.name or n.name.startswith("/model/out/"):
+            fed_by = [producer[i].op_type for i in n.input if i in producer]
+            assert not set(fed_by) & set(qdq), f"{n.name} ({n.op_type}) is fed by {fed_by}"
+    for n in g.graph.node:
+        if n.op_type == "QuantizeLinear":
+            src = producer.get(n.input[0])
+            assert src is None or (src.op_type != "Softmax" and "xtender" not in src.name), src.name
+    from dex_edge.export.formats import onnx_to_int8
+
+    note = onnx_to_int8(out / "dex_fp32.onnx", tmp_path / "dyn.onnx", quiet=True, tuning={"mode": "dynamic"})
+    dyn_ops = {n.op_type for n in onnx.load(str(tmp_path / "dyn.onnx")).graph.node}
+    assert "dynamic" in note and ("DynamicQuantizeLinear" in dyn_ops or "MatMulInteger" in dyn_ops)
 
 
 def test_dynamic_batch_is_gated_at_batch_two(tmp_path):

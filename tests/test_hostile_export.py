@@ -111,6 +111,37 @@ def test_int8_tuning_maps_onto_nncf_and_refuses_unknown_keys():
         _nncf_tuning(nncf, {"preset": "fast"})
 
 
+def test_onnx_int8_tuning_is_checked_before_work(tmp_path):
+    """Unknown ORT INT8 tuning keys and values, static-only keys with mode=dynamic, static without calibration
+    inputs and a graph with more than the image input are refused, naming what was expected, before quantising."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from dex_edge.export.formats import ONNX_INT8_TUNING, onnx_int8_settings, onnx_to_int8
+
+    assert onnx_int8_settings(None) == ONNX_INT8_TUNING and ONNX_INT8_TUNING["mode"] == "static"
+    assert onnx_int8_settings({"calibration": "entropy"})["calibration"] == "entropy"
+    with pytest.raises(ExportError, match=r"\['bogus'\]: expected keys among mode, activation_type"):
+        onnx_int8_settings({"bogus": 1})
+    with pytest.raises(ExportError, match=r"calibration='kl': expected one of minmax, percentile, entropy"):
+        onnx_int8_settings({"calibration": "kl"})
+    with pytest.raises(ExportError, match=r"\['per_channel'\]: only mode applies to mode=dynamic"):
+        onnx_int8_settings({"mode": "dynamic", "per_channel": False})
+    with pytest.raises(ExportError, match="op_types"):
+        onnx_int8_settings({"op_types": "MatMul"})
+    x, y = (helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 4]) for n in ("image", "class_features"))
+    z = helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, 4])
+    two_inputs = helper.make_model(helper.make_graph([helper.make_node("Add", ["image", "class_features"], ["out"])],
+                                                     "g", [x, y], [z]), opset_imports=[helper.make_opsetid("", 17)])
+    src = tmp_path / "two.onnx"
+    onnx.save(two_inputs, str(src))
+    with pytest.raises(ExportError, match="needs calibration inputs"):
+        onnx_to_int8(src, tmp_path / "q.onnx", quiet=True)
+    with pytest.raises(ExportError, match=r"two.onnx has inputs \['image', 'class_features'\]: use tuning mode"):
+        onnx_to_int8(src, tmp_path / "q.onnx", quiet=True, calib_inputs=[np.zeros((1, 4), np.float32)])
+    assert not (tmp_path / "q.onnx").exists()
+
+
 def test_a_missing_label_file_is_named_before_work(tmp_path, capsys):
     """``--labels @FILE`` is read before any backbone is built; a missing file is a usage error naming it."""
     lab = tmp_path / "labels.txt"
