@@ -18,7 +18,7 @@ examples:
              --ckpt ext.safetensors --precision fp32,fp16,int8 --out bundles/da2s
 
 which precisions each format offers:
-  onnx      fp32, fp16, int8 (ORT dynamic quantisation)
+  onnx      fp32, fp16, int8 (ORT static QDQ, calibrated on fisheye warps)
   openvino  fp32, fp16 (compressed weights), bf16 (CPU inference precision; needs AMX/avx512_bf16), int8 (NNCF)
 
 parity gates (against torch fp32 on >= 4 fisheye inputs at the export size):

@@ -65,9 +65,10 @@ def _onnx_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
 
 
 def _onnx_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    """ORT static QDQ with the defaults of F.ONNX_INT8_TUNING, calibrated on the fisheye set."""
     dst = ctx.work / f"{ctx.variant}_int8.onnx"
     note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns),
-                          calib_inputs=ctx.calibration_inputs())   # static QDQ (F.ONNX_INT8_TUNING)
+                          calib_inputs=ctx.calibration_inputs())
     return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
 
 
