@@ -222,7 +222,9 @@ def test_int8_both_formats_gated(tmp_path):
         assert q.parity.primary_metrics.max_rel < 0.15  # the head stays float (it was 0.27 quantised)
         assert q.size_bytes < 0.6 * f.size_bytes
         assert "kept in float" in q.note
-    assert "static QDQ" in by[("onnx", "int8")].note
+    manifest_note = next(e["note"] for e in read_manifest(out).raw["graphs"]
+                         if (e["format"], e["precision"]) == ("onnx", "int8"))
+    assert "static QDQ" in by[("onnx", "int8")].note and "static QDQ" in manifest_note
     import onnx
 
     f32 = onnx.load(str(out / "dex_fp32.onnx"))
