@@ -290,6 +290,12 @@ def _calibration_reader(input_name: str, inputs: list[np.ndarray]) -> Any:
             x = next(self._it, None)
             return None if x is None else {input_name: np.ascontiguousarray(x, dtype=np.float32)}
 
+        def __len__(self) -> int:
+            return len(inputs)
+
+        def set_range(self, start_index: int, end_index: int) -> None:   # ORT's strided calibration
+            self._it = iter(inputs[start_index:end_index])
+
         def rewind(self) -> None:
             self._it = iter(inputs)
 
@@ -325,7 +331,10 @@ def _ort_static_qdq(src: Path, dst: Path, quiet: bool, scopes: list[str], calib_
         excluded += _activation_matmuls(pre)
         extra = {"MatMulConstBOnly": True, "WeightSymmetric": True,
                  "ActivationSymmetric": settings["activation_symmetric"],
-                 "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1}}
+                 "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
+                 # one image per calibration pass, ranges/histograms merged by ORT: the histogram methods keep
+                 # every calibrated tensor of a pass (> 1 GB per 518² image on DA-small; 16 at once ran out)
+                 "CalibStridedMinMax": 1}
         quantize_static(str(pre), str(dst), _calibration_reader(inputs[0], calib_inputs),
                         quant_format=QuantFormat.QDQ, op_types_to_quantize=list(settings["op_types"]),
                         per_channel=settings["per_channel"], reduce_range=False, activation_type=act,
