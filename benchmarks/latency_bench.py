@@ -38,6 +38,7 @@ ONNX_INT8_SWEEP = {
     " (static, entropy)": {"calibration": "entropy"},
     " (static, per-tensor weights)": {"per_channel": False},
     " (static, symmetric activations)": {"activation_symmetric": True},
+    " (static, float outputs)": {"quantize_outputs": False},
 }
 
 

@@ -217,12 +217,14 @@ def silenced(quiet: bool):
 #: (U8S8: what ORT's x86 int8 GEMMs take natively, VPDPBUSD with VNNI) | "int8" (ORT's generic default, S8S8,
 #: which its CPU EP converts back to U8 at load); ``calibration`` "minmax" | "percentile" (99.999 %) | "entropy";
 #: ``per_channel`` (per-output-channel int8 weights, MatMul axis 1); ``activation_symmetric``;
+#: ``quantize_outputs`` (a Q/DQ pair on the quantised ops' outputs too: ORT fuses QLinearMatMul/QLinearConv;
+#: without, ORT fuses MatMulIntegerToFloat and the output stays float, as in the dynamic path);
 #: ``op_types`` the op types quantised (default MatMul with a constant weight, Conv, Gemm: the compute).
 ONNX_INT8_TUNING = {"mode": "static", "activation_type": "uint8", "calibration": "minmax", "per_channel": True,
-                    "activation_symmetric": False, "op_types": ("MatMul", "Conv", "Gemm")}
+                    "activation_symmetric": False, "quantize_outputs": True, "op_types": ("MatMul", "Conv", "Gemm")}
 _ONNX_INT8_CHOICES = {"mode": ("static", "dynamic"), "activation_type": ("uint8", "int8"),
                       "calibration": ("minmax", "percentile", "entropy"), "per_channel": (True, False),
-                      "activation_symmetric": (True, False)}
+                      "activation_symmetric": (True, False), "quantize_outputs": (True, False)}
 
 
 def onnx_int8_settings(tuning: dict | None) -> dict:
@@ -332,6 +334,7 @@ def _ort_static_qdq(src: Path, dst: Path, quiet: bool, scopes: list[str], calib_
         extra = {"MatMulConstBOnly": True, "WeightSymmetric": True,
                  "ActivationSymmetric": settings["activation_symmetric"],
                  "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
+                 "OpTypesToExcludeOutputQuantization": [] if settings["quantize_outputs"] else list(settings["op_types"]),
                  # one image per calibration pass, ranges/histograms merged by ORT: the histogram methods keep
                  # every calibrated tensor of a pass (> 1 GB per 518² image on DA-small; 16 at once ran out)
                  "CalibStridedMinMax": 1}
