@@ -265,10 +265,12 @@ def onnx_to_int8(src: Path, dst: Path, quiet: bool = False, float_scopes: list[s
     if not calib_inputs:
         raise ExportError("onnx int8 mode=static needs calibration inputs (calib_inputs); none were given")
     n_excluded = _ort_static_qdq(src, dst, quiet, scopes, calib_inputs, settings)
+    weights = "per-channel" if settings["per_channel"] else "per-tensor"
+    outputs = "" if settings["quantize_outputs"] else ", float outputs"
     return (f"ORT static QDQ INT8 ({settings['activation_type']} activations, {settings['calibration']} calibration "
-            f"on {len(calib_inputs)} synthetic fisheye images, {'per-channel' if settings['per_channel'] else 'per-tensor'}"
-            f" int8 weights; {', '.join(settings['op_types'])}); {n_excluded} nodes kept in float: Extenders, every "
-            f"Softmax, attention's activation MatMuls, head ({', '.join(scopes) or 'none'})")
+            f"on {len(calib_inputs)} synthetic fisheye images, {weights} int8 weights{outputs}; "
+            f"{', '.join(settings['op_types'])}); {n_excluded} nodes kept in float: Extenders, every Softmax, "
+            f"attention's activation MatMuls, head ({', '.join(scopes) or 'none'})")
 
 
 def _activation_matmuls(onnx_path: Path) -> list[str]:
@@ -334,7 +336,8 @@ def _ort_static_qdq(src: Path, dst: Path, quiet: bool, scopes: list[str], calib_
         extra = {"MatMulConstBOnly": True, "WeightSymmetric": True,
                  "ActivationSymmetric": settings["activation_symmetric"],
                  "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
-                 "OpTypesToExcludeOutputQuantization": [] if settings["quantize_outputs"] else list(settings["op_types"]),
+                 "OpTypesToExcludeOutputQuantization": [] if settings["quantize_outputs"] else
+                 list(settings["op_types"]),
                  # one image per calibration pass, ranges/histograms merged by ORT: the histogram methods keep
                  # every calibrated tensor of a pass (> 1 GB per 518² image on DA-small; 16 at once ran out)
                  "CalibStridedMinMax": 1}
