@@ -337,6 +337,12 @@ def _build_and_gate(recipe: Recipe, v: _Variant, ctx: BuildContext, inputs, opts
         else:
             res = _gate(recipe.precision, v, recipe.format, ctx.work / gfiles.main, inputs,
                         recipe.inference_precision, opts)
+            if not res.passed and recipe.fallback is not None:
+                tried = f"first tried: {note}, which failed its gate ({'; '.join(res.failures)})"
+                gfiles, note = recipe.fallback(ctx)
+                res = _gate(recipe.precision, v, recipe.format, ctx.work / gfiles.main, inputs,
+                            recipe.inference_precision, opts)
+                note = f"{note}; {tried}"
             secs = time.perf_counter() - t0
     size = F.total_size(ctx.work, gfiles.files)
     row = GraphReport(v.name, recipe.format, recipe.precision, gfiles.main, size, res,

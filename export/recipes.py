@@ -45,13 +45,16 @@ Build = Callable[[BuildContext], tuple[F.GraphFiles, str]]
 @dataclass(frozen=True)
 class Recipe:
     """One (format, precision) graph: ``build(ctx) -> (files, note)``; ``inference_precision`` for OpenVINO
-    (f32 / bf16), None for ONNX Runtime; ``requires`` a CPU capability ("bf16") checked before any work."""
+    (f32 / bf16), None for ONNX Runtime; ``requires`` a CPU capability ("bf16") checked before any work;
+    ``fallback``: a second way to build the same (format, precision), built and gated only when ``build``'s graph
+    fails its gate (the exporter keeps whichever passes, and the note says what was tried)."""
 
     format: str
     precision: str
     build: Build
     inference_precision: str | None
     requires: str | None = None
+    fallback: Build | None = None
 
 
 def _onnx_fp32(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
@@ -69,6 +72,14 @@ def _onnx_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
     dst = ctx.work / f"{ctx.variant}_int8.onnx"
     note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns),
                           calib_inputs=ctx.calibration_inputs())
+    return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
+
+
+def _onnx_int8_dynamic(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+    """ORT dynamic INT8 (activation ranges at run time): the ONNX INT8 fallback when static QDQ fails its gate."""
+    dst = ctx.work / f"{ctx.variant}_int8.onnx"
+    note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns),
+                          tuning={"mode": "dynamic"})
     return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
 
 
@@ -94,7 +105,7 @@ def _openvino_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
 RECIPES: dict[tuple[str, str], Recipe] = {
     ("onnx", "fp32"): Recipe("onnx", "fp32", _onnx_fp32, None),
     ("onnx", "fp16"): Recipe("onnx", "fp16", _onnx_fp16, None),
-    ("onnx", "int8"): Recipe("onnx", "int8", _onnx_int8, None),
+    ("onnx", "int8"): Recipe("onnx", "int8", _onnx_int8, None, fallback=_onnx_int8_dynamic),
     ("openvino", "fp32"): Recipe("openvino", "fp32", _openvino_fp32, "f32"),
     ("openvino", "fp16"): Recipe("openvino", "fp16", _openvino_fp16, "f32"),
     ("openvino", "bf16"): Recipe("openvino", "bf16", _openvino_bf16, "bf16", requires="bf16"),

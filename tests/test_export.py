@@ -257,6 +257,36 @@ def test_int8_both_formats_gated(tmp_path):
     assert "dynamic" in note and ("DynamicQuantizeLinear" in dyn_ops or "MatMulInteger" in dyn_ops)
 
 
+def test_onnx_int8_falls_back_to_dynamic_when_static_fails_its_gate(tmp_path, monkeypatch):
+    """A static QDQ graph that fails the δ1 gate (here: calibrated on images scaled by 1e-3, so every activation
+    range is 1000x too small and saturates) is replaced by ORT dynamic INT8, which needs no calibration; the
+    report and the manifest say both what was kept and what was tried."""
+    import onnx
+
+    from dex_edge.export import recipes
+
+    real = recipes.F.onnx_to_int8
+
+    def miscalibrated(src, dst, quiet=False, float_scopes=None, calib_inputs=None, tuning=None):
+        if calib_inputs is not None:
+            calib_inputs = [x * 1e-3 for x in calib_inputs]
+        return real(src, dst, quiet=quiet, float_scopes=float_scopes, calib_inputs=calib_inputs, tuning=tuning)
+
+    monkeypatch.setattr(recipes.F, "onnx_to_int8", miscalibrated)
+    out = tmp_path / "fb"
+    rep = export_bundle(ExportOptions(out=out, formats=("onnx",), precisions=("fp32", "int8"), calib_samples=4,
+                                      quiet=True))
+    q = next(g for g in rep.graphs if g.precision == "int8")
+    assert q.parity.passed and q.parity.primary_metrics.delta1 >= 0.95
+    assert q.note.startswith("ORT dynamic INT8") and "first tried: ORT static QDQ" in q.note
+    assert "failed its gate" in q.note and "delta1" in q.note.lower().replace("δ1", "delta1")
+    entry = next(e for e in read_manifest(out).raw["graphs"] if e["precision"] == "int8")
+    assert entry["note"] == q.note
+    ops = {n.op_type for n in onnx.load(str(out / entry["file"])).graph.node}
+    assert ops & {"DynamicQuantizeLinear", "MatMulInteger"} and "QuantizeLinear" not in ops
+    Bundle.open(out).verify_all()
+
+
 def test_dynamic_batch_is_gated_at_batch_two(tmp_path):
     import onnxruntime as ort
 
