@@ -72,5 +72,5 @@ def test_resume_refuses_a_missing_or_foreign_state_file(caches, tmp_path):
         teacher_mod.train_teacher(tr, va, out, steps=2, quiet=True, resume=True)
     bad = tmp_path / "foreign.state"
     torch.save({"format": "something-else"}, bad)
-    with pytest.raises(TrainError, match="not a teacher state file"):
+    with pytest.raises(TrainError, match="not a dex-teacher-state file"):
         teacher_mod.train_teacher(tr, va, out, steps=2, quiet=True, resume=True, state=bad)

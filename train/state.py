@@ -50,20 +50,27 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
         torch.save(obj, tmp)
 
 
-def load_state(path: str | os.PathLike) -> dict:
-    """Read a training state file (weights-only; raises TrainError naming the file)."""
+def read_state_file(path: str | os.PathLike, fmt: str, version: int, who: str, missing_hint: str = "") -> dict:
+    """Read a weights-only training state file of format ``fmt`` and ``version`` (dex-train's and the demo
+    teacher's); raises TrainError prefixed ``who`` and naming the file."""
     p = Path(path)
     if not p.is_file():
-        raise TrainError(f"--resume: no training state at {p} (it is written next to --out at every checkpoint)")
+        raise TrainError(f"{who}: no training state at {p}{missing_hint}")
     try:
         st = torch.load(str(p), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any reader failure means a bad file
-        raise TrainError(f"--resume: {p} is not a readable weights-only training state ({e})") from e
-    if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
-        raise TrainError(f"--resume: {p} is not a dex-train state file (format field missing)")
-    if int(st.get("version", -1)) != STATE_VERSION:
-        raise TrainError(f"--resume: {p} has state version {st.get('version')}, this dex-train reads {STATE_VERSION}")
+        raise TrainError(f"{who}: {p} is not a readable weights-only training state ({e})") from e
+    if not isinstance(st, dict) or st.get("format") != fmt:
+        raise TrainError(f"{who}: {p} is not a {fmt} file (its format field is {st.get('format') if isinstance(st, dict) else None!r})")
+    if int(st.get("version", -1)) != version:
+        raise TrainError(f"{who}: {p} has state version {st.get('version')}, this reader reads {version}")
     return st
+
+
+def load_state(path: str | os.PathLike) -> dict:
+    """Read a dex-train state file (weights-only; raises TrainError naming the file)."""
+    return read_state_file(path, STATE_FORMAT, STATE_VERSION, "--resume",
+                           " (it is written next to --out at every checkpoint)")
 
 
 # fields that must match between the run that wrote a state and the run resuming it

@@ -49,20 +49,10 @@ def save_teacher_state(path: str | os.PathLike, *, model, opt, sched, rng: np.ra
 def load_teacher_state(path: str | os.PathLike, config: dict) -> dict:
     """Read and check a state file against this run's ``config``; raises :class:`TrainError` naming the file and,
     for a configuration mismatch, the field with both values."""
-    import torch
+    from dex_edge.train.state import read_state_file
 
     p = Path(path)
-    if not p.is_file():
-        raise TrainError(f"teacher resume: no training state at {p}")
-    try:
-        st = torch.load(str(p), map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any reader failure means a bad file
-        raise TrainError(f"teacher resume: {p} is not a readable weights-only training state ({e})") from e
-    if not isinstance(st, dict) or st.get("format") != TEACHER_STATE_FORMAT:
-        raise TrainError(f"teacher resume: {p} is not a teacher state file (format {TEACHER_STATE_FORMAT!r} expected)")
-    if int(st.get("version", -1)) != TEACHER_STATE_VERSION:
-        raise TrainError(f"teacher resume: {p} has state version {st.get('version')}, this reader reads "
-                         f"{TEACHER_STATE_VERSION}")
+    st = read_state_file(p, TEACHER_STATE_FORMAT, TEACHER_STATE_VERSION, "teacher resume")
     saved = json.loads(st["config"])
     want = json.loads(json.dumps(config, sort_keys=True))
     for key in sorted(set(saved) | set(want)):
