@@ -14,8 +14,8 @@ the same pose, natively (no warp):
   (bilinear, :class:`calib.warp.FisheyeWarp`). This is ``oracle``: the Extenders' training target on this view.
 
 All three are scored against the exact ground-truth range on the same pixels (those the pinhole covers), per θ
-bin and per view; the ratio ``oracle / e0`` of per-view RMSE (mean and 95 % t-interval over views) is the
-headroom: if it is above 0.85, no Extender trained with this teacher and objective can lower the RMSE against
+bin and per view; the ratio ``oracle / e0`` of the mean per-view RMSEs (with a 95 % bootstrap interval over
+views) is the headroom: if it is above 0.85, no Extender trained with this teacher and objective can lower the RMSE against
 E = 0 by 15 % on those pixels. ``dex / e0`` is what the shipped Extenders reach. E = 0 and DEX are also profiled
 on every valid pixel (the periphery the pinhole cannot see).
 
@@ -76,22 +76,25 @@ class BinnedSquares:
         return [int(c) for c in self.n[name]]
 
 
-def ratio_interval(num: np.ndarray, den: np.ndarray, level: float = 0.95) -> dict:
-    """Mean of the per-view ratios ``num / den`` and its two-sided t-interval over views (n-1 degrees of freedom).
+def ratio_interval(num: np.ndarray, den: np.ndarray, level: float = 0.95, resamples: int = 4000,
+                   seed: int = 0) -> dict:
+    """``mean(num) / mean(den)`` over views (the ratio of the mean per-view RMSEs, as eval_world reports means)
+    and its percentile-bootstrap interval over views (views resampled with replacement, ``resamples`` times,
+    seeded). A mean of per-view ratios would be dominated by the views where ``den`` happens to be small.
 
     >>> r = ratio_interval(np.array([1.0, 2.0, 3.0]), np.array([2.0, 2.0, 2.0]))
-    >>> round(r["mean"], 3), r["n"]
-    (1.0, 3)
+    >>> round(r["mean"], 3), r["n"], r["lo"] <= r["mean"] <= r["hi"]
+    (1.0, 3, True)
     """
-    from scipy import stats
-
-    r = np.asarray(num, np.float64) / np.asarray(den, np.float64)
-    n = len(r)
-    m = float(r.mean())
+    a, b = np.asarray(num, np.float64), np.asarray(den, np.float64)
+    n = len(a)
+    m = float(a.mean() / b.mean())
     if n < 2:
         return {"mean": m, "lo": float("nan"), "hi": float("nan"), "n": n}
-    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * r.std(ddof=1) / math.sqrt(n))
-    return {"mean": m, "lo": m - half, "hi": m + half, "n": n}
+    idx = np.random.default_rng(seed).integers(0, n, (resamples, n))
+    boot = a[idx].mean(axis=1) / b[idx].mean(axis=1)
+    lo, hi = np.quantile(boot, [0.5 - level / 2, 0.5 + level / 2])
+    return {"mean": m, "lo": float(lo), "hi": float(hi), "n": n}
 
 
 def rmse(pred: np.ndarray, gt: np.ndarray) -> float:

@@ -21,7 +21,15 @@ Stages (each reuses what an earlier run left in ``--work``):
                  the Extenders (``probe.W_D`` / ``probe.W_L``, skill in the metadata) and as
                  ``export/assets/demo_probe.npz`` (the bundle's ``probe.npz`` format).
 
-Timings and metrics go to ``benchmarks/results/make_demo.json``.
+Timings and metrics go to ``benchmarks/results/make_demo.json`` (``--results``).
+
+Every stage resumes: renders skip the files already there, the teacher continues from the training state it
+saves in ``--work`` every 250 steps (bit-identical to an uninterrupted run at the same thread count), dex-train
+from its ``.state``; re-run the same command after an interruption. Candidate worlds: ``--teacher-fov`` and
+``--ext-fov`` change the render FOVs (their caches get their own names), ``--ext-seed`` trains another Extender
+seed next to the others (own checkpoint and probe bundle in ``--work``, so seeds can run side by side after the
+``images`` stage), and ``$DEX_EDGE_DEMO_ASSETS`` (read by :mod:`dex_edge.export.demo`) makes the chain write, and
+every evaluator read, another asset folder instead of ``export/assets``.
 """
 from __future__ import annotations
 

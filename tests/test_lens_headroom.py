@@ -27,15 +27,17 @@ def test_binned_rmse_pools_squares_per_theta_bin():
     assert b.rmse("empty") == [1.0, None, None]
 
 
-def test_ratio_interval_is_the_t_interval_of_the_per_view_ratios():
-    num = np.array([0.8, 0.9, 1.0, 1.1])
-    den = np.ones(4)
+def test_ratio_interval_is_the_ratio_of_means_with_a_bootstrap_interval_over_views():
+    num = np.array([0.8, 0.9, 1.0, 1.1, 3.0])
+    den = np.array([1.0, 1.0, 1.0, 1.0, 10.0])
     r = ratio_interval(num, den)
-    # mean 0.95, sample sd 0.1291, t(0.975, 3) = 3.1824: half-width 0.2054 (float64; 1e-4 covers the t quantile
-    # rounding of the value written here)
-    assert r["mean"] == pytest.approx(0.95, abs=1e-12)
-    assert r["hi"] - r["mean"] == pytest.approx(3.1824 * 0.129099 / 2.0, abs=1e-4)
-    assert r["n"] == 4
+    # the ratio of means 6.8 / 14 (float64, exact to 1e-15), not the mean of ratios (0.82): the view with the large
+    # denominator weighs by its size
+    assert r["mean"] == pytest.approx(6.8 / 14.0, abs=1e-12)
+    assert r["lo"] < r["mean"] < r["hi"] and r["n"] == 5
+    # a resample holds only the given views, so its ratio of means lies within the per-view ratio range
+    assert 0.3 - 1e-12 <= r["lo"] and r["hi"] <= 1.1 + 1e-12
+    assert ratio_interval(num, den) == r                  # seeded: the same numbers every run
     one = ratio_interval(np.array([2.0]), np.array([1.0]))
     assert one["mean"] == 2.0 and math.isnan(one["lo"])
 
