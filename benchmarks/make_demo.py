@@ -166,7 +166,7 @@ def stage_extenders(work: Path, a) -> dict:
                       out=str(trained),
                       layers=list(range(6)), num_extenders=12, rank=20, steps=a.ext_steps, batch=a.ext_batch,
                       lr=a.ext_lr, seed=a.ext_seed, fov_deg=a.ext_fov, fill=tuple(a.ext_fill), k_ranges=a.ext_k_ranges,
-                      size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=bool(a.resume_ext) or state_path(trained).is_file(), device="cpu",
+                      size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=state_path(trained).is_file(), device="cpu",
                       quiet=a.quiet)
     r = train(cfg)
     from dex_edge.calib.atomic import write_bytes_atomic
@@ -275,8 +275,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ext-k-ranges", type=parse_k_ranges, default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
     p.add_argument("--ext-batch", type=int, default=16)
     p.add_argument("--ext-seed", type=int, default=0, help="dex-train seed (its own checkpoint in --work per seed)")
-    p.add_argument("--resume-ext", action="store_true",
-                   help="kept for old scripts: the extenders stage resumes by itself when its state file exists")
     p.add_argument("--n-probe-images", type=int, default=120)
     p.add_argument("--n-probe", type=int, default=400, help="synthetic warps for the probe (80 %% fit, 20 %% held out)")
     p.add_argument("--probe-seed", type=int, default=0)

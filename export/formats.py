@@ -5,7 +5,7 @@ Which options each format accepts:
 | format   | precisions              | exporter options            | notes                                          |
 |----------|-------------------------|-----------------------------|------------------------------------------------|
 | onnx     | fp32, fp16, int8        | torchscript / dynamo, opset | onnxsim kept only if it passes the gate;       |
-|          |                         |                             | int8 = ORT static QDQ (or dynamic: tuning)     |
+|          |                         |                             | int8 = ORT static QDQ, dynamic when it fails   |
 | openvino | fp32, fp16, bf16, int8  | (from the ONNX file)        | fp32 saved uncompressed; bf16 = CPU inference  |
 |          |                         |                             | precision on the fp32 IR (AMX / avx512_bf16)   |
 

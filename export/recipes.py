@@ -7,6 +7,8 @@ reference and hands the results to ``write_bundle``; adding a precision is one e
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -67,19 +69,13 @@ def _onnx_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
     return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), "fp16 weights and compute, fp32 I/O"
 
 
-def _onnx_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
-    """ORT static QDQ with the defaults of F.ONNX_INT8_TUNING, calibrated on the fisheye set."""
+def _onnx_int8(ctx: BuildContext, mode: str = "static") -> tuple[F.GraphFiles, str]:
+    """ORT INT8 (defaults of F.ONNX_INT8_TUNING): static QDQ calibrated on the fisheye set, or ``mode="dynamic"``
+    (activation ranges at run time, no calibration: the recipe's fallback when static fails its gate)."""
     dst = ctx.work / f"{ctx.variant}_int8.onnx"
+    how = {"calib_inputs": ctx.calibration_inputs()} if mode == "static" else {"tuning": {"mode": mode}}
     note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns),
-                          calib_inputs=ctx.calibration_inputs())
-    return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
-
-
-def _onnx_int8_dynamic(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
-    """ORT dynamic INT8 (activation ranges at run time): the ONNX INT8 fallback when static QDQ fails its gate."""
-    dst = ctx.work / f"{ctx.variant}_int8.onnx"
-    note = F.onnx_to_int8(ctx.work / ctx.fp32_onnx, dst, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns),
-                          tuning={"mode": "dynamic"})
+                          **how)
     return F.GraphFiles(main=dst.name, files=F.onnx_files(dst)), note
 
 
@@ -105,7 +101,8 @@ def _openvino_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
 RECIPES: dict[tuple[str, str], Recipe] = {
     ("onnx", "fp32"): Recipe("onnx", "fp32", _onnx_fp32, None),
     ("onnx", "fp16"): Recipe("onnx", "fp16", _onnx_fp16, None),
-    ("onnx", "int8"): Recipe("onnx", "int8", _onnx_int8, None, fallback=_onnx_int8_dynamic),
+    ("onnx", "int8"): Recipe("onnx", "int8", _onnx_int8, None,
+                              fallback=functools.partial(_onnx_int8, mode="dynamic")),
     ("openvino", "fp32"): Recipe("openvino", "fp32", _openvino_fp32, "f32"),
     ("openvino", "fp16"): Recipe("openvino", "fp16", _openvino_fp16, "f32"),
     ("openvino", "bf16"): Recipe("openvino", "bf16", _openvino_bf16, "bf16", requires="bf16"),

@@ -224,13 +224,18 @@ def read_legacy_torch(path: str | Path, allowed: dict[str, Any] | None = None,
             if len(head) != 8:
                 raise LegacyFormatError(f"truncated before storage {key}")
             numel = int.from_bytes(head, "little", signed=True)
-            nbytes = numel * _element_size(st.dtype)
-            raw = f.read(nbytes)
-            if numel != st.numel or len(raw) != nbytes:
-                raise LegacyFormatError(f"storage {key}: {len(raw)} of {st.numel * _element_size(st.dtype)} bytes")
-            dt = np.dtype(np.int16) if st.dtype == "bfloat16" else np.dtype(st.dtype).newbyteorder("<")
-            st.data = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=False)
+            if numel != st.numel:
+                raise LegacyFormatError(f"storage {key}: {numel} elements recorded, {st.numel} used")
+            _fill_storage(st, f.read(numel * _element_size(st.dtype)), key)
     return _resolve(obj)
+
+
+def _fill_storage(st: _Storage, raw: bytes, key: Any) -> None:
+    """Give ``st`` its data from ``raw``, the storage's little-endian bytes (both file formats store them so)."""
+    if len(raw) != st.numel * _element_size(st.dtype):
+        raise LegacyFormatError(f"storage {key}: {len(raw)} of {st.numel * _element_size(st.dtype)} bytes")
+    dt = np.dtype(np.int16) if st.dtype == "bfloat16" else np.dtype(st.dtype).newbyteorder("<")
+    st.data = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=False)
 
 
 def _read_zip_torch(path: Path, allowed: dict[str, Any], replaced: set[str]) -> Any:
@@ -257,10 +262,7 @@ def _read_zip_torch(path: Path, allowed: dict[str, Any], replaced: set[str]) -> 
                 raw = z.read(f"{root}/data/{key}")
             except KeyError:
                 raise LegacyFormatError(f"storage {key} is referenced but its record is missing") from None
-            if len(raw) != st.numel * _element_size(st.dtype):
-                raise LegacyFormatError(f"storage {key}: {len(raw)} of {st.numel * _element_size(st.dtype)} bytes")
-            dt = np.dtype(np.int16) if st.dtype == "bfloat16" else np.dtype(st.dtype).newbyteorder("<")
-            st.data = np.frombuffer(raw, dtype=dt).astype(dt.newbyteorder("="), copy=False)
+            _fill_storage(st, raw, key)
     return _resolve(obj)
 
 
