@@ -337,9 +337,10 @@ def _build_and_gate(recipe: Recipe, v: _Variant, ctx: BuildContext, inputs, opts
         else:
             res = _gate(recipe.precision, v, recipe.format, ctx.work / gfiles.main, inputs,
                         recipe.inference_precision, opts)
-            if not res.passed and recipe.fallback is not None:
+            alt = recipe.fallback(ctx) if not res.passed and recipe.fallback is not None else None
+            if alt is not None:
                 tried = f"first tried: {note}, which failed its gate ({'; '.join(res.failures)})"
-                gfiles, note = recipe.fallback(ctx)
+                gfiles, note = alt
                 res = _gate(recipe.precision, v, recipe.format, ctx.work / gfiles.main, inputs,
                             recipe.inference_precision, opts)
                 note = f"{note}; {tried}"
@@ -417,7 +418,8 @@ def _export_size(opts: ExportOptions, model: tuple, text: Any, recipes: list[Rec
                      id_suffix=suffix, text=text)
         _export_fp32(opts, adapter, stack, v, tensors, inputs, work, prog)
         folded = v.folded
-        ctx = BuildContext(work, v.stem, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration)
+        ctx = BuildContext(work, v.stem, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration,
+                           tuple(adapter.int8_sensitive_patterns))
         for recipe in recipes:
             row, entry = _build_and_gate(recipe, v, ctx, inputs, opts, prog)
             report.graphs.append(row)

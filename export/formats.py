@@ -261,7 +261,7 @@ def onnx_to_int8(src: Path, dst: Path, quiet: bool = False, float_scopes: list[s
             quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, nodes_to_exclude=excluded,
                              op_types_to_quantize=["MatMul", "Gemm"], extra_options={"MatMulConstBOnly": True})
         return (f"ORT dynamic INT8 on MatMul/Gemm weights; {len(excluded)} Extender/Softmax/head nodes kept in "
-                f"float (head: {', '.join(scopes) or 'none'})")
+                f"float (float scopes: {', '.join(scopes) or 'none'})")
     if not calib_inputs:
         raise ExportError("onnx int8 mode=static needs calibration inputs (calib_inputs); none were given")
     n_excluded = _ort_static_qdq(src, dst, quiet, scopes, calib_inputs, settings)
@@ -402,8 +402,8 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
         q = nncf.quantize(model, dataset, subset_size=len(calib_inputs), ignored_scope=scope, **kwargs)
     xml = out_dir / f"{stem}.xml"
     ov.save_model(q, str(xml), compress_to_fp16=False)
-    note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender/head ops and every "
-            f"Softmax kept in float (head: {', '.join(float_scopes or []) or 'none'})")
+    note = (f"NNCF PTQ on {len(calib_inputs)} synthetic fisheye images; {len(ignored)} Extender/float-scope ops and "
+            f"every Softmax kept in float (float scopes: {', '.join(float_scopes or []) or 'none'})")
     return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin"), note
 
 

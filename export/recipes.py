@@ -22,7 +22,8 @@ from dex_edge.export.errors import ExportError
 @dataclass
 class BuildContext:
     """What a recipe's ``build`` may use: the work directory, the variant, the gated fp32 ONNX graph (file name
-    in ``work``), the adapter's INT8 float patterns, and a lazy INT8 calibration set."""
+    in ``work``), the adapter's INT8 float patterns, a lazy INT8 calibration set, and the adapter's INT8-sensitive
+    patterns (kept in float by the OpenVINO INT8 fallback)."""
 
     work: Path
     variant: str
@@ -30,6 +31,7 @@ class BuildContext:
     float_patterns: tuple[str, ...]
     quiet: bool
     calibration_inputs: Callable[[], list[np.ndarray]]
+    sensitive_patterns: tuple[str, ...] = ()
     _cache: dict = field(default_factory=dict)
 
     def openvino_fp32(self) -> F.GraphFiles:
@@ -42,6 +44,7 @@ class BuildContext:
 
 
 Build = Callable[[BuildContext], tuple[F.GraphFiles, str]]
+Fallback = Callable[[BuildContext], "tuple[F.GraphFiles, str] | None"]
 
 
 @dataclass(frozen=True)
@@ -49,14 +52,15 @@ class Recipe:
     """One (format, precision) graph: ``build(ctx) -> (files, note)``; ``inference_precision`` for OpenVINO
     (f32 / bf16), None for ONNX Runtime; ``requires`` a CPU capability ("bf16") checked before any work;
     ``fallback``: a second way to build the same (format, precision), built and gated only when ``build``'s graph
-    fails its gate (the exporter keeps whichever passes, and the note says what was tried)."""
+    fails its gate (the exporter keeps whichever passes, and the note says what was tried); it returns None when
+    it has nothing different to offer for this model."""
 
     format: str
     precision: str
     build: Build
     inference_precision: str | None
     requires: str | None = None
-    fallback: Build | None = None
+    fallback: Fallback | None = None
 
 
 def _onnx_fp32(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
@@ -92,10 +96,15 @@ def _openvino_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
             "fp16-compressed weights IR")
 
 
-def _openvino_int8(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
+def _openvino_int8(ctx: BuildContext, keep_sensitive: bool = False) -> tuple[F.GraphFiles, str] | None:
+    """NNCF PTQ of the fp32 IR; ``keep_sensitive`` (the fallback when that fails its gate): the adapter's
+    INT8-sensitive scopes stay in float too (None when it has none: nothing different to try)."""
+    if keep_sensitive and not ctx.sensitive_patterns:
+        return None
+    scopes = list(ctx.float_patterns) + (list(ctx.sensitive_patterns) if keep_sensitive else [])
     fp32 = ctx.openvino_fp32()
     return F.openvino_to_int8(ctx.work / fp32.main, ctx.work, f"{ctx.variant}_int8", ctx.calibration_inputs(),
-                              model_type_transformer=True, quiet=ctx.quiet, float_scopes=list(ctx.float_patterns))
+                              model_type_transformer=True, quiet=ctx.quiet, float_scopes=scopes)
 
 
 RECIPES: dict[tuple[str, str], Recipe] = {
@@ -106,7 +115,8 @@ RECIPES: dict[tuple[str, str], Recipe] = {
     ("openvino", "fp32"): Recipe("openvino", "fp32", _openvino_fp32, "f32"),
     ("openvino", "fp16"): Recipe("openvino", "fp16", _openvino_fp16, "f32"),
     ("openvino", "bf16"): Recipe("openvino", "bf16", _openvino_bf16, "bf16", requires="bf16"),
-    ("openvino", "int8"): Recipe("openvino", "int8", _openvino_int8, "f32"),
+    ("openvino", "int8"): Recipe("openvino", "int8", _openvino_int8, "f32",
+                                  fallback=functools.partial(_openvino_int8, keep_sensitive=True)),
 }
 FORMATS = tuple(sorted({f for f, _ in RECIPES}))
 PRECISIONS = ("fp32", "fp16", "bf16", "int8")

@@ -287,6 +287,55 @@ def test_onnx_int8_falls_back_to_dynamic_when_static_fails_its_gate(tmp_path, mo
     Bundle.open(out).verify_all()
 
 
+def test_openvino_int8_falls_back_to_float_sensitive_scopes_when_all_int8_fails_its_gate(tmp_path, monkeypatch):
+    """An all-INT8 NNCF graph that fails the δ1 gate (calibrated on images scaled by 1e-3: every activation range
+    saturates) is rebuilt with the adapter's INT8-sensitive scopes in float too (here the tiny model's patch
+    embedding and blocks, given to it for the test; the rebuild is calibrated correctly) and that graph is kept;
+    the note says what was kept and what was tried. Without sensitive scopes there is nothing to retry."""
+    import dataclasses
+
+    from dex_edge.export import api, recipes
+
+    real_q, real_resolve = recipes.F.openvino_to_int8, api._resolve_model
+    sensitive = ("/model/patch_embed/", "/model/blocks.")
+    calls = []
+
+    def miscalibrated_unless_sensitive(xml, out_dir, stem, calib_inputs, model_type_transformer, quiet=False,
+                                       float_scopes=None, tuning=None):
+        keeps = all(p in (float_scopes or []) for p in sensitive)
+        calls.append(keeps)
+        if not keeps:
+            calib_inputs = [x * 1e-3 for x in calib_inputs]
+        return real_q(xml, out_dir, stem, calib_inputs, model_type_transformer, quiet=quiet,
+                      float_scopes=float_scopes, tuning=tuning)
+
+    monkeypatch.setattr(recipes.F, "openvino_to_int8", miscalibrated_unless_sensitive)
+    def with_sensitive(opts):
+        adapter, *rest = real_resolve(opts)
+        return (dataclasses.replace(adapter, int8_sensitive_patterns=sensitive), *rest)
+
+    monkeypatch.setattr(api, "_resolve_model", with_sensitive)
+    out = tmp_path / "fb"
+    rep = export_bundle(ExportOptions(out=out, formats=("openvino",), precisions=("fp32", "int8"), calib_samples=4,
+                                      quiet=True))
+    q = next(g for g in rep.graphs if g.precision == "int8")
+    assert calls == [False, True]
+    assert q.parity.passed and q.parity.primary_metrics.delta1 >= 0.95
+    assert "float scopes: /model/out/, /model/patch_embed/, /model/blocks." in q.note
+    assert "first tried: NNCF PTQ" in q.note and "failed its gate" in q.note
+    entry = next(e for e in read_manifest(out).raw["graphs"] if e["precision"] == "int8")
+    assert entry["note"] == q.note
+    Bundle.open(out).verify_all()
+
+    # an adapter without sensitive scopes: the fallback offers nothing, the failing graph is reported as failed
+    monkeypatch.setattr(api, "_resolve_model", real_resolve)
+    calls.clear()
+    with pytest.raises(ExportError, match="int8"):
+        export_bundle(ExportOptions(out=tmp_path / "nofb", formats=("openvino",), precisions=("fp32", "int8"),
+                                    calib_samples=4, quiet=True))
+    assert calls == [False] and not (tmp_path / "nofb").exists()
+
+
 def test_dynamic_batch_is_gated_at_batch_two(tmp_path):
     import onnxruntime as ort
 

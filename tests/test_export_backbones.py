@@ -30,7 +30,7 @@ def _assert_float_scopes_match(adapter, onnx_path):
 
     names = [n.name for n in onnx.load(str(onnx_path), load_external_data=False).graph.node]
     assert adapter.int8_float_patterns
-    for pat in adapter.int8_float_patterns:
+    for pat in adapter.int8_float_patterns + adapter.int8_sensitive_patterns:
         assert any(pat in n for n in names), f"{pat} matches no node of {onnx_path.name}"
 
 

@@ -64,6 +64,10 @@ class BackboneAdapter:
     #: large range errors (the tiny demo's head alone moves OpenVINO INT8 δ1 agreement from 0.69 to 1.00).
     #: Names are the TorchScript exporter's scopes (``/model/<module>/...``); a test checks each pattern matches.
     int8_float_patterns: tuple[str, ...] = ()
+    #: further node-name patterns INT8 keeps in float only when the graph quantised without them fails its gate
+    #: (the OpenVINO INT8 recipe's fallback): the layer groups a per-layer sensitivity measurement found costliest
+    #: (``benchmarks/int8_sensitivity.py``), so a model that quantises well keeps its faster all-INT8 graph.
+    int8_sensitive_patterns: tuple[str, ...] = ()
 
     # --- what subclasses implement -------------------------------------------------------------------------
     def sites(self) -> list[BlockSite]:

@@ -228,7 +228,11 @@ def build_depthanything(variant: str | None = None, weights=None, **unknown) -> 
     return DepthAnythingAdapter(family="depthanything", variant=variant, model=model, mean=mean, std=std,
                                 size_multiple=patch, default_size=(518, 518), output_kind=kind,
                                 output_unit="m" if metric else None, description=desc,
-                                int8_float_patterns=("/model/head/",))
+                                int8_float_patterns=("/model/head/",),
+                                # measured on the 518² DA-v2-small-sized subject (benchmarks/int8_sensitivity.py,
+                                # fixture-filled weights): OpenVINO INT8 δ1 0.779 all INT8, 0.856 with the patch
+                                # embedding in float, 0.847 with the neck, 0.984 with both (gate 0.95)
+                                int8_sensitive_patterns=("/model/backbone/embeddings/", "/model/neck/"))
 
 
 # --- MiDaS / DPT ----------------------------------------------------------------------------------------------
