@@ -70,12 +70,23 @@ def write_result(name: str, headers: Sequence[str], rows: Sequence[Sequence[Any]
     return path
 
 
-def small_depthanything_like(path: Path, size: str = "small") -> Path:
-    """A Depth-Anything-V2-small-sized model with random weights, saved as a transformers directory
-    (DINOv2-S/14 encoder, 384 wide, 12 blocks; DPT neck 48/96/192/384, fusion 64). No download."""
+def small_depthanything_like(path: Path, size: str = "small", weights: str = "fixture") -> Path:
+    """A Depth-Anything-V2-small-sized model, saved as a transformers directory (DINOv2-S/14 encoder, 384 wide,
+    12 blocks; DPT neck 48/96/192/384, fusion 64). No download.
+
+    ``weights``: ``"fixture"`` (default) fills every tensor by the fixture README's rule
+    (``export.backbones.weights.fill_fixture_weights``: matrices z/sqrt(fan-in), LayerNorm 1 + 0.1 z, biases
+    0.02 z), which keeps activations at unit scale through the 12 blocks and the DPT neck, so the disparity
+    output spans about 0-4 with 0.5 % zeros (at 266x266 on a uniform(-2, 2) input), like a trained model's.
+    ``"hf-init"`` keeps transformers' own initialisation (normal, std 0.02): each 384-wide layer then shrinks the
+    signal about 2.5x, the output is ~1e-5 with 39 % exact zeros after the head's ReLU, and any rounding
+    (INT8, bf16) moves most pixels' ratios -- a degenerate subject for accuracy gates (the issue-17 numbers
+    before 2026-12-21 used it)."""
     import torch
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
+    if weights not in ("fixture", "hf-init"):
+        raise ValueError(f"weights={weights!r}: expected 'fixture' or 'hf-init'")
     bb = Dinov2Config(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536,
                       image_size=518, patch_size=14, out_features=["stage3", "stage6", "stage9", "stage12"],
                       reshape_hidden_states=False, layerscale_value=1.0)
@@ -83,6 +94,10 @@ def small_depthanything_like(path: Path, size: str = "small") -> Path:
                               head_hidden_size=32, reassemble_hidden_size=384)
     torch.manual_seed(0)
     model = DepthAnythingForDepthEstimation(cfg).eval()
+    if weights == "fixture":
+        from dex_edge.export.backbones.weights import fill_fixture_weights
+
+        fill_fixture_weights(model)
     model.save_pretrained(path)
     return path
 

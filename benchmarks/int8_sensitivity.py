@@ -1,7 +1,7 @@
 """Which layers cost INT8 accuracy: OpenVINO NNCF PTQ with one group of layers kept in float at a time.
 
-On the Depth-Anything-v2-small-sized model (random weights) the all-INT8 graph fails the δ1 gate at 518² (0.866 <
-0.95; ``latency_bench``). This measures, per group of ONNX node-name scopes (patch embedding, encoder blocks in
+On the Depth-Anything-v2-small-sized model (weights filled by the fixture rule,
+``benchmarks.common.small_depthanything_like``) the all-INT8 graph fails the δ1 gate at 518² (``latency_bench``). This measures, per group of ONNX node-name scopes (patch embedding, encoder blocks in
 thirds, DPT neck, head), the δ1 agreement with torch on the 4 fisheye gate images (as the export gate measures it:
 positive pixels, scale-and-shift aligned for relative output) and the latency of the graph when *only that group*
 stays float (plus what always stays float: Extenders, softmaxes, the adapter's float scopes), next to all-INT8 and
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                                       "INT8 gate δ1 ≥ 0.95"], rows,
                  {"size": list(size), "runs": a.runs, "calib_samples": a.calib,
                   "configs": {k: {"float_scopes": list(g), "tuning": t} for k, (g, t) in configs.items()},
-                  "detail": detail, "what": "DA-small-sized, random weights; NNCF PTQ (transformer model type) "
+                  "detail": detail, "what": "DA-small-sized, fixture-filled weights; NNCF PTQ (transformer model type) "
                                             "with one group of node scopes kept in float, or NNCF settings changed"},
                  out=a.out or (None if not a.tuning or a.groups else RESULTS / "int8_tuning.json"))
     return 0

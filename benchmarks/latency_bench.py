@@ -12,8 +12,10 @@ Only fp32 is exported through the gate; the other precisions are built with the 
 Beside each engine's p50 the table gives its speed-up over the same backend's fp32 graph (the issue-17 goal:
 best gated precision >= 2x fp32 on a CPU that has the instructions) and the gate the export recorded for it.
 
-ONNX Runtime INT8 has two rows: the recipe's static QDQ graph and ORT dynamic quantisation
-(``export.formats.onnx_to_int8(tuning={"mode": "dynamic"})``). ``--onnx-int8-sweep`` adds static QDQ rows with
+Each recipe with a fallback (``export.recipes.Recipe.fallback``) has a second row, the graph dex-export keeps
+when the first fails its gate: ONNX Runtime INT8 the static QDQ graph and ORT dynamic quantisation, OpenVINO
+INT8 the all-INT8 NNCF graph and the one with the backbone's INT8-sensitive scopes in float too
+(``int8_sensitive_patterns``; no row when the backbone has none). ``--onnx-int8-sweep`` adds static QDQ rows with
 one setting of ``export.formats.ONNX_INT8_TUNING`` changed each (activation type, calibration method, per-tensor
 weights, symmetric activations), to choose the recipe's defaults by measurement.
 """
@@ -40,6 +42,16 @@ ONNX_INT8_SWEEP = {
     " (static, symmetric activations)": {"activation_symmetric": True},
     " (static, float outputs)": {"quantize_outputs": False},
 }
+#: row labels of the recipes' graphs and of their fallbacks (export.recipes.Recipe.fallback)
+RECIPE_LABELS = {("onnx", "int8"): " (static QDQ)", ("openvino", "int8"): " (NNCF PTQ)"}
+FALLBACK_LABELS = {("onnx", "int8"): " (dynamic)", ("openvino", "int8"): " (NNCF PTQ, sensitive scopes float)"}
+
+
+def _set_aside(work: Path, files, prefix: str) -> Path:
+    """Rename a built graph's files (``GraphFiles``) to ``prefix + name`` in ``work``; returns the main file."""
+    for name in files.files:
+        (work / name).rename(work / (prefix + name))
+    return work / (prefix + files.main)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,23 +107,31 @@ def main(argv: list[str] | None = None) -> int:
         # every other precision through the exporter's own recipes, gate or not, so the table can show what a
         # failing precision would have cost and given (dex-export would not write it)
         ctx = BuildContext(td / "b", "dex", fp32_onnx, tuple(adapter.int8_float_patterns), True,
-                           lambda: calibration_inputs(opts, *size))
+                           lambda: calibration_inputs(opts, *size), tuple(adapter.int8_sensitive_patterns))
         graphs = [(e["format"], e["precision"], "", td / "b" / e["file"], e.get("inference_precision"))
                   for e in m.raw["graphs"] if e["variant"] == "dex"]
         notes = {}
         for prec in precs:
             for fmt in ("onnx", "openvino"):
-                if prec == "fp32" or (fmt, prec) not in RECIPES:
+                recipe = RECIPES.get((fmt, prec))
+                if prec == "fp32" or recipe is None:
                     continue
-                print(f"[latency_bench] building {fmt} {prec}", file=sys.stderr, flush=True)
-                files, notes[f"{fmt} {prec}"] = RECIPES[(fmt, prec)].build(ctx)
-                label = {("onnx", "int8"): " (static QDQ)", ("openvino", "int8"): " (NNCF PTQ)"}.get((fmt, prec), "")
-                graphs.append((fmt, prec, label, td / "b" / files.main, RECIPES[(fmt, prec)].inference_precision))
-        if "int8" in precs:
-            onnx_rows = {" (dynamic)": {"mode": "dynamic"}}
-            if a.onnx_int8_sweep:
-                onnx_rows.update(ONNX_INT8_SWEEP)
-            for label, tuning in onnx_rows.items():
+                # the recipe's graph and, where it has one, its fallback's (what dex-export keeps when the first
+                # fails its gate), each moved to its own file name: the two write the same one
+                for label, build in ((RECIPE_LABELS.get((fmt, prec), ""), recipe.build),
+                                     (FALLBACK_LABELS.get((fmt, prec), " (fallback)"), recipe.fallback)):
+                    if build is None:
+                        continue
+                    print(f"[latency_bench] building {fmt} {prec}{label}", file=sys.stderr, flush=True)
+                    built = build(ctx)
+                    if built is None:  # the fallback has nothing different to offer for this model
+                        continue
+                    files, notes[f"{fmt} {prec}{label}"] = built
+                    main_file = (_set_aside(td / "b", files, f"g{len(graphs)}_") if recipe.fallback is not None
+                                 else td / "b" / files.main)  # bf16 runs the shared fp32 IR: leave it
+                    graphs.append((fmt, prec, label, main_file, recipe.inference_precision))
+        if "int8" in precs and a.onnx_int8_sweep:
+            for label, tuning in ONNX_INT8_SWEEP.items():
                 print(f"[latency_bench] building onnx int8{label}", file=sys.stderr, flush=True)
                 dst = td / "b" / f"sweep{len(graphs)}.onnx"
                 notes[f"onnx int8{label}"] = F.onnx_to_int8(td / "b" / fp32_onnx, dst, quiet=True,
