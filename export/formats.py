@@ -7,7 +7,9 @@ Which options each format accepts:
 | onnx     | fp32, fp16, int8        | torchscript / dynamo, opset | onnxsim kept only if it passes the gate;       |
 |          |                         |                             | int8 = ORT static QDQ, dynamic when it fails   |
 | openvino | fp32, fp16, bf16, int8  | (from the ONNX file)        | fp32 saved uncompressed; bf16 = CPU inference  |
-|          |                         |                             | precision on the fp32 IR (AMX / avx512_bf16)   |
+|          |                         |                             | precision on the fp32 IR (AMX / avx512_bf16);  |
+|          |                         |                             | int8 = NNCF PTQ, the backbone's sensitive      |
+|          |                         |                             | scopes also float when all-INT8 fails          |
 
 Every function writes into a directory it is given and returns the files it made (relative names).
 """
