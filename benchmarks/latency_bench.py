@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
                                         "max-rel vs torch", "δ1 vs torch (4 gate images)", "gate"], rows,
                  {"model": a.model, "size": list(size), "runs": a.runs, "threads": a.threads or "default",
                   "export_s": export_s, "samples_ms": samples, "notes": notes,
-                  "onnx_int8_sweep": {k: v for k, v in ONNX_INT8_SWEEP.items()} if a.onnx_int8_sweep else None,
+                  "onnx_int8_sweep": dict(ONNX_INT8_SWEEP) if a.onnx_int8_sweep else None,
                   "what": "graph call only, engines round-robin with rotating order; agreement on 4 gate images"},
                  out=a.out)
     return 0
