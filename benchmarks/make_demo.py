@@ -26,7 +26,8 @@ Timings and metrics go to ``benchmarks/results/make_demo.json`` (``--results``).
 Every stage resumes: renders skip the files already there, the teacher continues from the training state it
 saves in ``--work`` every 250 steps (bit-identical to an uninterrupted run at the same thread count), dex-train
 from its ``.state``; re-run the same command after an interruption. Candidate worlds: ``--teacher-fov`` and
-``--ext-fov`` change the render FOVs (their caches get their own names), ``--ext-seed`` trains another Extender
+``--ext-fov`` change the render FOVs (their caches get their own names), ``--teacher-init W`` trains the
+teacher as a further phase from weights ``W`` (fresh Adam and schedule; its own state file), ``--ext-seed`` trains another Extender
 seed next to the others (own checkpoint and probe bundle in ``--work``, so seeds can run side by side after the
 ``images`` stage), and ``$DEX_EDGE_DEMO_ASSETS`` (read by :mod:`dex_edge.export.demo`) makes the chain write, and
 every evaluator read, another asset folder instead of ``export/assets``.
@@ -135,12 +136,15 @@ def stage_teacher(work: Path, a) -> dict:
 
     # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, two intra-op threads; the
     # training state is saved in the work folder every 250 steps and a later run continues from it
+    # (--teacher-init: a second phase from those weights, with its own state file, fresh Adam and schedule)
     tr, va = _teacher_paths(work, a)
-    state = work / (tr.stem + ".teacher.state")
+    phase = "" if a.teacher_init is None else f".from-{Path(a.teacher_init).stem}"
+    state = work / (tr.stem + phase + ".teacher.state")
     r = train_teacher(tr, va, TEACHER, steps=a.teacher_steps, batch=16, lr=a.teacher_lr, seed=0,
                       time_budget_s=a.teacher_budget_s, eval_every=250, size=DEMO_SIZE, threads=a.threads,
-                      jitter=0.15, quiet=a.quiet, ckpt_every=250, state=state, resume=state.is_file())
-    return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s}
+                      jitter=0.15, quiet=a.quiet, ckpt_every=250, state=state, resume=state.is_file(),
+                      init=a.teacher_init)
+    return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s, "init": a.teacher_init}
 
 
 def stage_images(work: Path, a) -> dict:
@@ -263,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-lr", type=float, default=8e-4)
     p.add_argument("--teacher-fov", type=_fov_range, default=TEACHER_FOV,
                    help="LO,HI horizontal FOV range (deg) of the teacher's renders (default 80,100)")
+    p.add_argument("--teacher-init", default=None,
+                   help="start the teacher from these weights (a second phase) instead of the seeded initialisation")
     p.add_argument("--teacher-budget-s", type=float, default=1500.0, help="time cap of the teacher stage")
     p.add_argument("--n-ext", type=int, default=6000, help="Extender training images")
     p.add_argument("--ext-fov", type=float, default=90.0, help="horizontal FOV of the Extender images")
