@@ -27,9 +27,9 @@ Every stage resumes: renders skip the files already there, the teacher continues
 saves in ``--work`` every 250 steps (bit-identical to an uninterrupted run at the same thread count), dex-train
 from its ``.state``; re-run the same command after an interruption. Candidate worlds: ``--teacher-fov`` and
 ``--ext-fov`` change the render FOVs (their caches get their own names), ``--teacher-init W`` trains the
-teacher as a further phase from weights ``W`` (fresh Adam and schedule; its own state file), ``--ext-seed`` trains another Extender
-seed next to the others (own checkpoint and probe bundle in ``--work``, so seeds can run side by side after the
-``images`` stage), and ``$DEX_EDGE_DEMO_ASSETS`` (read by :mod:`dex_edge.export.demo`) makes the chain write, and
+teacher as a further phase from weights ``W`` (fresh Adam and schedule; its own state file), ``--ext-seed``
+trains another Extender seed next to the others (own checkpoint and probe bundle in ``--work``, so seeds can
+run side by side after the ``images`` stage), and ``$DEX_EDGE_DEMO_ASSETS`` (read by :mod:`dex_edge.export.demo`) makes the chain write, and
 every evaluator read, another asset folder instead of ``export/assets``.
 """
 from __future__ import annotations
@@ -134,9 +134,9 @@ def stage_teacher(work: Path, a) -> dict:
 
     from dex_edge.train.teacher import train_teacher
 
-    # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, two intra-op threads; the
-    # training state is saved in the work folder every 250 steps and a later run continues from it
-    # (--teacher-init: a second phase from those weights, with its own state file, fresh Adam and schedule)
+    # one phase: batch 16, Adam with warm-up and cosine decay, photometric jitter, --threads intra-op threads;
+    # the training state is saved in the work folder every 250 steps and a later run continues from it
+    # (--teacher-init: a further phase from those weights, with its own state file, fresh Adam and schedule)
     tr, va = _teacher_paths(work, a)
     phase = "" if a.teacher_init is None else f".from-{Path(a.teacher_init).stem}"
     state = work / (tr.stem + phase + ".teacher.state")
@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-lr", type=float, default=8e-4)
     p.add_argument("--teacher-fov", type=_fov_range, default=TEACHER_FOV,
                    help="LO,HI horizontal FOV range (deg) of the teacher's renders (default 80,100)")
-    p.add_argument("--teacher-init", default=None,
+    p.add_argument("--teacher-init", type=_existing_file, default=None,
                    help="start the teacher from these weights (a second phase) instead of the seeded initialisation")
     p.add_argument("--teacher-budget-s", type=float, default=1500.0, help="time cap of the teacher stage")
     p.add_argument("--n-ext", type=int, default=6000, help="Extender training images")
@@ -290,6 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     return p
+
+
+def _existing_file(text: str) -> str:
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"{text!r}: no such file (expected teacher weights, .safetensors)")
+    return text
 
 
 def _fov_range(text: str) -> tuple[float, float]:
