@@ -1,4 +1,4 @@
-"""Same model, every engine: torch eager vs ONNX Runtime vs OpenVINO (fp32, bf16, int8), and INT8 agreement.
+"""Same model, every engine: torch eager vs ONNX Runtime vs OpenVINO (fp32, bf16, int8, int8-bf16), and agreement.
 
 All engines are loaded side by side and called round-robin (one call each per round, the order rotated every
 round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post.
@@ -6,6 +6,9 @@ Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and Î
 export gate measures it (Î´1 over the reference's positive pixels; scale-and-shift aligned for relative models).
 Only fp32 is exported through the gate; the other precisions are built with the exporter's own recipes
 (export.recipes.RECIPES) whether or not they would pass, so the table shows what each would cost and give.
+OpenVINO int8-bf16 rows run each OpenVINO INT8 graph (the recipe's and its fallback's) at CPU inference precision
+bf16, as that recipe does: what NNCF leaves unquantised (attention inside the fused SDPA, softmax, norms) runs at
+bf16 instead of f32 (CPUs with AMX / avx512_bf16 only; elsewhere the row says why it was not measured).
 
     python -m benchmarks.latency_bench [--model tiny|da-small|unidepthv2-vits14] [--size HxW] [--runs 20] [--threads T]
 
@@ -96,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         adapter = create_backbone(family, variant=variant, weights=weights)
         ck = random_extenders(adapter, td / "ext.safetensors")
         stack = load_extenders(ck).stack.eval()
-        precs, skipped = runnable_precisions(("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8"))
+        precs, skipped = runnable_precisions(("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8", "int8-bf16"))
         t0 = time.perf_counter()
         opts = ExportOptions(out=td / "b", backbone=family, variant=variant, weights=weights, ckpt=str(ck),
                              size=size, precisions=("fp32",), calib_samples=16, quiet=True, threads=a.threads)
@@ -114,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         for prec in precs:
             for fmt in ("onnx", "openvino"):
                 recipe = RECIPES.get((fmt, prec))
-                if prec == "fp32" or recipe is None:
+                if prec in ("fp32", "int8-bf16") or recipe is None:   # int8-bf16: the int8 graphs, below
                     continue
                 # the recipe's graph and, where it has one, its fallback's (what dex-export keeps when the first
                 # fails its gate), each moved to its own file name: the two write the same one
@@ -130,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
                     main_file = (_set_aside(td / "b", files, f"g{len(graphs)}_") if recipe.fallback is not None
                                  else td / "b" / files.main)  # bf16 runs the shared fp32 IR: leave it
                     graphs.append((fmt, prec, label, main_file, recipe.inference_precision))
+        if "int8-bf16" in precs:   # the recipe runs the int8 recipe's IR (and its fallback's) at bf16
+            graphs += [(f, "int8-bf16", lab, path, RECIPES[(f, "int8-bf16")].inference_precision)
+                       for f, p, lab, path, _ in list(graphs) if (f, p) == ("openvino", "int8")]
         if "int8" in precs and a.onnx_int8_sweep:
             for label, tuning in ONNX_INT8_SWEEP.items():
                 print(f"[latency_bench] building onnx int8{label}", file=sys.stderr, flush=True)

@@ -19,11 +19,13 @@ examples:
 
 which precisions each format offers:
   onnx      fp32, fp16, int8 (ORT static QDQ, calibrated on fisheye warps)
-  openvino  fp32, fp16 (compressed weights), bf16 (CPU inference precision; needs AMX/avx512_bf16), int8 (NNCF)
+  openvino  fp32, fp16 (compressed weights), bf16 (CPU inference precision; needs AMX/avx512_bf16), int8 (NNCF),
+            int8-bf16 (the int8 IR with its unquantised operations -- attention, softmax, norms -- at bf16;
+            needs AMX/avx512_bf16)
 
 parity gates (against torch fp32 on >= 4 fisheye inputs at the export size):
   fp32 max-rel <= 1e-4 and cosine >= 0.99999 | fp16 max-rel <= 1e-2 | bf16 max-rel <= 3e-2, d1 >= 0.99 |
-  int8 d1 agreement >= 0.95. A failed gate exits 1 and writes nothing (--keep-passing: writes the graphs
+  int8 and int8-bf16 d1 agreement >= 0.95. A failed gate exits 1 and writes nothing (--keep-passing: writes the graphs
   that passed, listing the failed ones in the manifest and the report).
 """ + EXIT_CODES_HELP + "\n"
 
@@ -74,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
                                               "multiples of 14")
     p.add_argument("--camera", help="camera calibration file; its LUT at native resolution goes in the bundle")
     p.add_argument("--formats", type=_csv, default=("onnx", "openvino"), help="onnx,openvino (default both)")
-    p.add_argument("--precision", type=_csv, default=("fp32",), help="fp32[,fp16,bf16,int8] (default fp32)")
+    p.add_argument("--precision", type=_csv, default=("fp32",), help="fp32[,fp16,bf16,int8,int8-bf16] (default fp32)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--exporter", choices=("torchscript", "dynamo"), default="torchscript",
                    help="torch ONNX exporter (default torchscript: faster graphs here)")

@@ -22,6 +22,7 @@ GATES: dict[str, dict[str, float]] = {
     "fp16": {"max_rel": 1e-2},
     "bf16": {"max_rel": 3e-2, "delta1": 0.99},
     "int8": {"delta1": 0.95},
+    "int8-bf16": {"delta1": 0.95},      # an INT8 graph (its float parts at bf16): gated as INT8
 }
 
 
@@ -37,6 +38,7 @@ EMBEDDING_GATES: dict[str, dict[str, float]] = {
     "fp16": {"argmax": 0.99},
     "bf16": {"argmax": 0.98},
     "int8": {"argmax": 0.95},
+    "int8-bf16": {"argmax": 0.95},
 }
 
 

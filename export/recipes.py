@@ -17,6 +17,7 @@ import numpy as np
 
 from dex_edge.export import formats as F
 from dex_edge.export.errors import ExportError
+from dex_edge.runtime.manifest import PRECISIONS as MANIFEST_PRECISIONS
 
 
 @dataclass
@@ -98,13 +99,27 @@ def _openvino_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
 
 def _openvino_int8(ctx: BuildContext, keep_sensitive: bool = False) -> tuple[F.GraphFiles, str] | None:
     """NNCF PTQ of the fp32 IR; ``keep_sensitive`` (the fallback when that fails its gate): the adapter's
-    INT8-sensitive scopes stay in float too (None when it has none: nothing different to try)."""
+    INT8-sensitive scopes stay in float too (None when it has none: nothing different to try). Each of the two
+    IRs is quantised once per export and shared by the int8 and int8-bf16 recipes (which run it at f32 and bf16
+    inference precision); they have their own file names, so one recipe's fallback never overwrites the other's
+    graph."""
     if keep_sensitive and not ctx.sensitive_patterns:
         return None
-    scopes = list(ctx.float_patterns) + (list(ctx.sensitive_patterns) if keep_sensitive else [])
-    fp32 = ctx.openvino_fp32()
-    return F.openvino_to_int8(ctx.work / fp32.main, ctx.work, f"{ctx.variant}_int8", ctx.calibration_inputs(),
-                              model_type_transformer=True, quiet=ctx.quiet, float_scopes=scopes)
+    key = ("openvino_int8", ctx.variant, keep_sensitive)
+    if key not in ctx._cache:
+        scopes = list(ctx.float_patterns) + (list(ctx.sensitive_patterns) if keep_sensitive else [])
+        stem = f"{ctx.variant}_int8" + ("_sensitive_float" if keep_sensitive else "")
+        fp32 = ctx.openvino_fp32()
+        ctx._cache[key] = F.openvino_to_int8(ctx.work / fp32.main, ctx.work, stem, ctx.calibration_inputs(),
+                                             model_type_transformer=True, quiet=ctx.quiet, float_scopes=scopes)
+    return ctx._cache[key]
+
+
+def _openvino_int8_bf16(ctx: BuildContext, keep_sensitive: bool = False) -> tuple[F.GraphFiles, str] | None:
+    """The int8 recipe's IR, run at CPU inference precision bf16: what NNCF leaves unquantised (attention's
+    activation-by-activation MatMuls inside the fused SDPA, softmax, norms, the float scopes) runs at bf16."""
+    built = _openvino_int8(ctx, keep_sensitive)
+    return None if built is None else (built[0], built[1] + "; unquantised operations at inference precision bf16")
 
 
 RECIPES: dict[tuple[str, str], Recipe] = {
@@ -117,9 +132,11 @@ RECIPES: dict[tuple[str, str], Recipe] = {
     ("openvino", "bf16"): Recipe("openvino", "bf16", _openvino_bf16, "bf16", requires="bf16"),
     ("openvino", "int8"): Recipe("openvino", "int8", _openvino_int8, "f32",
                                   fallback=functools.partial(_openvino_int8, keep_sensitive=True)),
+    ("openvino", "int8-bf16"): Recipe("openvino", "int8-bf16", _openvino_int8_bf16, "bf16", requires="bf16",
+                                       fallback=functools.partial(_openvino_int8_bf16, keep_sensitive=True)),
 }
 FORMATS = tuple(sorted({f for f, _ in RECIPES}))
-PRECISIONS = ("fp32", "fp16", "bf16", "int8")
+PRECISIONS = MANIFEST_PRECISIONS   # the manifest owns the list (and its accuracy order)
 
 
 def plan(formats: tuple[str, ...], precisions: tuple[str, ...]) -> list[Recipe]:
@@ -135,12 +152,12 @@ def plan(formats: tuple[str, ...], precisions: tuple[str, ...]) -> list[Recipe]:
         chosen = [RECIPES[(f, p)] for f in formats if (f, p) in RECIPES]
         if not chosen:
             raise ExportError(f"--precision {p}: none of --formats {','.join(formats)} offers it "
-                              f"(bf16 is an OpenVINO CPU inference precision; add openvino)")
+                              f"(bf16 and int8-bf16 use OpenVINO CPU inference precisions; add openvino)")
         for r in chosen:
             if r.requires == "bf16":
                 ok, why = F.bf16_supported()
                 if not ok:
-                    raise ExportError(f"--precision bf16: {why}; bf16 would be emulated and slow here. "
-                                      "Use fp32 or fp16 on this CPU")
+                    raise ExportError(f"--precision {p}: {why}; bf16 would be emulated and slow here. "
+                                      "Use fp32, fp16 or int8 on this CPU")
         out += chosen
     return out

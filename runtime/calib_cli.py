@@ -16,6 +16,7 @@ import numpy as np
 
 from dex_edge.calib.cliutil import EXIT_CODES_HELP, EXIT_OK, CliParser, check_writable_file, dumps, int_at_least, run_cli
 from dex_edge.calib.errors import DexError
+from dex_edge.runtime.manifest import PRECISIONS
 
 EPILOG_FIT = """\
 How fitting works: every sample is a perspective image warped to a synthetic Kannala-Brandt fisheye image
@@ -76,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("bundle", help="bundle directory (manifest.json + files)")
         sp.add_argument("--backend", default="auto", choices=["auto", "onnxruntime", "openvino"],
                         help="inference backend (default: auto)")
-        sp.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8"],
+        sp.add_argument("--precision", default="fp32", choices=PRECISIONS,
                         help="which of the bundle's DEX graphs to run (default: fp32)")
         sp.add_argument("--threads", type=int_at_least(1), default=None,
                         help="intra-op threads (default: backend's; capped at the logical CPUs)")

@@ -18,7 +18,7 @@ A bundle is a directory holding ``manifest.json`` and the files it lists. Schema
       "lut":     "lut.npz" | null,
       "probe":   {"file": "probe.npz", ...} | null,
       "graphs":  [{"id": "dex-onnx-fp32", "variant": "dex" | "base", "format": "onnx" | "openvino",
-                   "precision": "fp32" | "fp16" | "bf16" | "int8", "file": "...", "weights": "..." | null,
+                   "precision": "fp32" | "fp16" | "bf16" | "int8" | "int8-bf16", "file": "...", "weights": "..." | null,
                    "inference_precision": "f32" | "f16" | "bf16" | null, "parity": {...},
                    "input_size": [H, W]}],                      # optional, absent = input.height/width
       "files":   {"relative/path": {"size": bytes, "sha256": hex}},
@@ -53,7 +53,10 @@ from dex_edge.runtime.errors import BundleError
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 FORMATS = ("onnx", "openvino")
-PRECISIONS = ("fp32", "fp16", "bf16", "int8")
+#: every graph precision, most accurate first (``precision="auto"`` prefers the earlier of two close ones).
+#: "int8-bf16": an INT8 graph whose unquantised operations (attention, softmax, norms, the float scopes) run
+#: at OpenVINO CPU inference precision bf16 instead of f32.
+PRECISIONS = ("fp32", "fp16", "bf16", "int8", "int8-bf16")
 VARIANTS = ("dex", "base")
 
 

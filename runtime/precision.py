@@ -7,10 +7,10 @@ and rarely without. :func:`choose_precision`
 
 1. lists the candidates: each (backend, precision) graph of the variant whose backend is installed (and is the one
    asked for, unless ``backend="auto"``), skipping, with the reason, bf16 without the instructions and INT8 without
-   fast INT8 dot products (:meth:`~dex_edge.runtime.profiling.CpuInfo.precision_support`);
+   fast INT8 dot products (int8-bf16 needs both) (:meth:`~dex_edge.runtime.profiling.CpuInfo.precision_support`);
 2. loads each, then times them **interleaved** (A B C A B C ...: a load spike hits every candidate alike) on the
    export-size input for at most ``budget_s`` seconds (default 1 s; at least one timed round each);
-3. picks the lowest median, except that a more accurate graph (fp32 > fp16 > bf16 > int8) within
+3. picks the lowest median, except that a more accurate graph (fp32 > fp16 > bf16 > int8 > int8-bf16) within
    ``tolerance`` (5 %) of the fastest wins: a few percent is not worth the accuracy;
 4. caches the choice as JSON keyed by the manifest's hash, the CPU (model + ISA flags), the threads and the
    request, in ``$DEX_EDGE_CACHE_DIR`` (default ``~/.cache/dex-edge/precision``): a later Session with the same key
@@ -31,11 +31,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from dex_edge.runtime.manifest import GraphEntry
+from dex_edge.runtime.manifest import PRECISIONS, GraphEntry
 
 #: more accurate first: among graphs within ``tolerance`` of the fastest, the first of these wins
-ACCURACY_ORDER = ("fp32", "fp16", "bf16", "int8")
-OV_INFERENCE_PRECISION = {"fp32": "f32", "bf16": "bf16", "fp16": "f32", "int8": "f32"}
+ACCURACY_ORDER = PRECISIONS
+#: the OpenVINO CPU inference precision of a graph whose manifest entry does not name one (older bundles)
+OV_INFERENCE_PRECISION = {"fp32": "f32", "bf16": "bf16", "fp16": "f32", "int8": "f32", "int8-bf16": "bf16"}
 CACHE_VERSION = 1
 MAX_ROUNDS = 20
 
@@ -102,7 +103,9 @@ def candidates(bundle: Any, variant: str, backends: list[str], cpu: Any,
                 continue
             c = Candidate(backend, precision, g.id)
             native, why = support.get(precision, (True, ""))
-            if not native or (precision == "int8" and not cpu.int8_fast()):
+            if native and precision.startswith("int8") and not cpu.int8_fast():
+                native, why = False, support["int8"][1]
+            if not native:
                 c.skipped = why
             out.append((c, g))
     return out

@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("bundle", help="bundle directory (exported with --with-base)")
     p.add_argument("--backends", type=_csv, help="onnxruntime,openvino (default: every installed one)")
-    p.add_argument("--precision", type=_csv, default=["fp32"], help="fp32[,fp16,bf16,int8] (default fp32)")
+    p.add_argument("--precision", type=_csv, default=["fp32"], help="fp32[,fp16,bf16,int8,int8-bf16] (default fp32)")
     p.add_argument("--runs", type=int_at_least(2), default=50,
                    help="paired runs per backend x precision (default 50, at least 2)")
     p.add_argument("--max-runs", type=int_at_least(2), default=None,

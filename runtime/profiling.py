@@ -174,16 +174,20 @@ class CpuInfo:
 
     def precision_support(self) -> dict[str, tuple[bool, str]]:
         """For each precision: (runs natively here, why). bf16 needs AMX or avx512_bf16 (else OpenVINO emulates it,
-        slowly); INT8 always runs, but only VNNI / AMX-INT8 (x86) or dotprod/i8mm (ARM) make it fast."""
+        slowly); INT8 always runs, but only VNNI / AMX-INT8 (x86) or dotprod/i8mm (ARM) make it fast; int8-bf16 (INT8
+        with the unquantised operations at bf16) needs bf16 for those."""
         bf16 = self.has("amx_bf16", "avx512_bf16") or (self.has("bf16") and self.has("asimd"))
         int8_fast = self.int8_fast()
+        no_bf16 = "this CPU has neither AMX (amx_bf16) nor avx512_bf16: bf16 would be emulated and slow"
         return {
             "fp32": (True, self.isa()),
             "fp16": (True, "fp16 weights, computed in fp32 on CPUs"),
-            "bf16": (bf16, "amx_bf16/avx512_bf16 present" if bf16 else
-                     "this CPU has neither AMX (amx_bf16) nor avx512_bf16: bf16 would be emulated and slow"),
+            "bf16": (bf16, "amx_bf16/avx512_bf16 present" if bf16 else no_bf16),
             "int8": (True, "VNNI/AMX-INT8 dot products" if int8_fast else
                      "no VNNI/AMX-INT8: INT8 runs on plain AVX2 multiply-adds, often no faster than fp32"),
+            "int8-bf16": (bf16, ("VNNI/AMX-INT8 dot products, the rest at bf16" if int8_fast else
+                                 "bf16 present but no VNNI/AMX-INT8: INT8 runs on plain AVX2 multiply-adds")
+                          if bf16 else no_bf16),
         }
 
 

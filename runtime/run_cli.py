@@ -20,6 +20,7 @@ from typing import Any
 from dex_edge.calib.cliutil import (EXIT_CODES_HELP, EXIT_FAILED, EXIT_OK, CliParser, check_writable_dir,
                                    check_writable_file, dumps, int_at_least, run_cli)
 from dex_edge.calib.errors import DexError
+from dex_edge.runtime.manifest import PRECISIONS
 
 EPILOG = """\
 sources: image files, folders (searched recursively, sorted), glob patterns (quote them: 'rec/**/*.jpg'),
@@ -79,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--camera", metavar="FILE", help="camera calibration file (default: the bundle's camera)")
     g.add_argument("--backend", default="auto", choices=["auto", "onnxruntime", "openvino"],
                    help="inference backend (default auto: OpenVINO when installed)")
-    g.add_argument("--precision", default="fp32", choices=["fp32", "fp16", "bf16", "int8", "auto"],
+    g.add_argument("--precision", default="fp32", choices=[*PRECISIONS, "auto"],
                    help="which of the bundle's graphs (default fp32); auto: the fastest gated graph on this CPU "
                         "(a <= 1 s timed probe at start-up, cached; the choice is in the run summary)")
     g.add_argument("--threads", type=int_at_least(1), default=None,

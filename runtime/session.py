@@ -57,7 +57,8 @@ class Session:
     bundle_dir: a dex-edge bundle directory (``manifest.json`` + files).
     backend:    "auto" (OpenVINO when installed and the bundle has an OpenVINO graph, else ONNX Runtime),
                 "onnxruntime" or "openvino".
-    precision:  "fp32" | "fp16" | "bf16" | "int8" — which of the bundle's graphs to run; "auto": the fastest of
+    precision:  "fp32" | "fp16" | "bf16" | "int8" | "int8-bf16" (INT8 with the unquantised operations at bf16,
+                OpenVINO) — which of the bundle's graphs to run; "auto": the fastest of
                 the bundle's gated graphs on this CPU by a short interleaved timed probe (≤ 1 s, cached; see
                 :mod:`runtime.precision`), reported in ``info()["precision_choice"]``; multi-size bundles choose
                 per size (each size's graphs compete, probed when that size first loads, cached per size).

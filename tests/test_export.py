@@ -257,6 +257,46 @@ def test_int8_both_formats_gated(tmp_path):
     assert "dynamic" in note and ("DynamicQuantizeLinear" in dyn_ops or "MatMulInteger" in dyn_ops)
 
 
+def test_openvino_int8_bf16_shares_the_int8_ir_and_runs_at_bf16(tmp_path, monkeypatch):
+    """int8-bf16 (issue 17) is the NNCF INT8 IR run at CPU inference precision bf16: quantised once and shared
+    with the int8 graph (the same files), gated as INT8 (δ1 >= 0.95) at bf16, and a Session on it compiles at bf16.
+    On a CPU without AMX/avx512_bf16 the exporter refuses it before any work, naming the precision."""
+    from dex_edge.export import formats as F
+    from dex_edge.export import recipes
+    from dex_edge.runtime.session import Session
+
+    out = tmp_path / "q"
+    opts = ExportOptions(out=out, formats=("openvino",), precisions=("fp32", "int8", "int8-bf16"), calib_samples=4,
+                         quiet=True)
+    ok, why = F.bf16_supported()
+    if not ok:
+        with pytest.raises(ExportError, match="--precision int8-bf16: .*avx512_bf16"):
+            export_bundle(opts)
+        assert not out.exists()
+        return
+    calls = []
+    real_q = recipes.F.openvino_to_int8
+    monkeypatch.setattr(recipes.F, "openvino_to_int8", lambda *a, **k: calls.append(a[2]) or real_q(*a, **k))
+    rep = export_bundle(opts)
+    assert calls == ["dex_int8"]                               # quantised once, for both recipes
+    by = {g.precision: g for g in rep.graphs}
+    assert by["int8-bf16"].parity.passed and by["int8-bf16"].parity.primary_metrics.delta1 >= 0.95
+    assert "inference precision bf16" in by["int8-bf16"].note
+    entries = {e["precision"]: e for e in read_manifest(out).raw["graphs"]}
+    assert entries["int8-bf16"]["file"] == entries["int8"]["file"] == "dex_int8.xml"
+    assert (entries["int8"]["inference_precision"], entries["int8-bf16"]["inference_precision"]) == ("f32", "bf16")
+    Bundle.open(out).verify_all()
+    img = np.random.default_rng(3).integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    a = Session(out, backend="openvino", precision="int8")
+    b = Session(out, backend="openvino", precision="int8-bf16")
+    assert (a.info()["inference_precision"], b.info()["inference_precision"]) == ("f32", "bf16")
+    assert b._backend.inference_precision == "bf16"            # what OpenVINO compiled it at, read back
+    ra, rb = a.run(img).range_m, b.run(img).range_m
+    # the same INT8 graph; bf16 float parts move each range by a few bf16 roundings (2^-8 each), not by 25 %
+    ratio = np.maximum(ra, rb) / np.minimum(ra, rb)
+    assert np.isfinite(ra).all() and np.mean(ratio < 1.25) >= 0.95
+
+
 def test_onnx_int8_falls_back_to_dynamic_when_static_fails_its_gate(tmp_path, monkeypatch):
     """A static QDQ graph that fails the δ1 gate (here: calibrated on images scaled by 1e-3, so every activation
     range is 1000x too small and saturates) is replaced by ORT dynamic INT8, which needs no calibration; the

@@ -31,7 +31,8 @@ def cache(tmp_path, monkeypatch) -> Path:
 def _support(bf16: bool, int8_fast: bool):
     return lambda: {"fp32": (True, "x"), "fp16": (True, "x"),
                     "bf16": (bf16, "bf16 ok" if bf16 else "this CPU has neither AMX (amx_bf16) nor avx512_bf16"),
-                    "int8": (True, "VNNI" if int8_fast else "no VNNI/AMX-INT8: INT8 runs on plain AVX2")}
+                    "int8": (True, "VNNI" if int8_fast else "no VNNI/AMX-INT8: INT8 runs on plain AVX2"),
+                    "int8-bf16": (bf16, "bf16 ok" if bf16 else "this CPU has neither AMX (amx_bf16) nor avx512_bf16")}
 
 
 class _FakeCpu:
@@ -119,3 +120,39 @@ def test_int8_without_fast_dot_products_is_skipped():
     listed = P.candidates(bundle, "dex", ["onnxruntime"], _FakeCpu(profiling.cpu_info(), False, False))
     skipped = {c.precision: c.skipped for c, _ in listed}
     assert skipped["fp32"] is None and skipped["int8"].startswith("no VNNI")
+
+
+@pytest.mark.parametrize("bf16, int8_fast", [(False, True), (True, False), (True, True)])
+def test_int8_bf16_needs_both_bf16_and_fast_int8(bf16, int8_fast):
+    """int8-bf16 (the INT8 IR with its unquantised operations at bf16) is a candidate only where both run natively:
+    without bf16 the reason names bf16, without VNNI/AMX-INT8 it names the INT8 dot products."""
+    from types import SimpleNamespace
+
+    from dex_edge.runtime import profiling
+
+    def find_graph(variant, fmt, precision):
+        return SimpleNamespace(id=precision) if precision in ("int8", "int8-bf16") else None
+
+    bundle = SimpleNamespace(manifest=SimpleNamespace(find_graph=find_graph))
+    listed = P.candidates(bundle, "dex", ["openvino"], _FakeCpu(profiling.cpu_info(), bf16, int8_fast))
+    skipped = {c.precision: c.skipped for c, _ in listed}
+    if bf16 and int8_fast:
+        assert skipped == {"int8": None, "int8-bf16": None}
+    elif not bf16:
+        assert skipped["int8"] is None and "avx512_bf16" in skipped["int8-bf16"]
+    else:
+        assert skipped["int8"].startswith("no VNNI") and skipped["int8-bf16"].startswith("no VNNI")
+
+
+def test_int8_bf16_is_the_least_accurate_in_the_tie_break():
+    """Within 5 % of each other, the INT8 graph with f32 float parts beats the one with bf16 float parts, and every
+    precision the manifest knows has a place in the order (the manifest owns the list)."""
+    from dex_edge.runtime.manifest import PRECISIONS
+
+    assert P.ACCURACY_ORDER == PRECISIONS and P.ACCURACY_ORDER[-2:] == ("int8", "int8-bf16")
+    assert set(P.OV_INFERENCE_PRECISION) == set(PRECISIONS) and P.OV_INFERENCE_PRECISION["int8-bf16"] == "bf16"
+    a = P.Candidate("openvino", "int8", "a", times_ms=[10.0] * 3)
+    b = P.Candidate("openvino", "int8-bf16", "b", times_ms=[9.7] * 3)
+    assert P._pick([b, a], 0.05)[0].precision == "int8"
+    b.times_ms = [7.0] * 3
+    assert P._pick([b, a], 0.05)[0].precision == "int8-bf16"
