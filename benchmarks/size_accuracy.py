@@ -5,8 +5,8 @@
 The demo model (tiny ViT + demo Extenders, trained at 84×126) is exported once as a multi-size bundle
 (``--size 84x126,168x252,252x378``: its native size and 2× / 3× that, multiples of 14 that keep the 3:2 aspect of
 the training renders and of ScanNet++'s DSLR, so the squash resize never distorts and the patch grid stays
-6×9·k) at fp32, int8 and (on CPUs with avx512_bf16 / AMX) bf16, ONNX and OpenVINO, every graph gated at its
-own size (``--keep-passing``: a graph that fails its gate is left out and listed).
+6×9·k) at fp32, int8 and (on CPUs with avx512_bf16 / AMX) bf16 and int8-bf16, ONNX and OpenVINO, every graph
+gated at its own size (``--keep-passing``: a graph that fails its gate is left out and listed).
 
 Ground truth: held-out rooms of :mod:`benchmarks.eval_world` (its scene seeds, pose prior, cameras and
 ``range_metrics``) ray-cast at 378×252 (3× the demo's 126×84, so the largest size sees every pixel) through the
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="result JSON (default benchmarks/results/size_accuracy.json)")
     a = ap.parse_args(argv)
     sizes = _sizes(a.sizes)
-    precisions, skipped = runnable_precisions(["fp32", "int8", "bf16"])
+    precisions, skipped = runnable_precisions(["fp32", "int8", "bf16", "int8-bf16"])
     m0 = machine()
     with tempfile.TemporaryDirectory(prefix="size-accuracy-") as d:
         bundle = Path(d) / "demo_sizes"
