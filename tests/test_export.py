@@ -269,10 +269,12 @@ def test_openvino_int8_bf16_shares_the_int8_ir_and_runs_at_bf16(tmp_path, monkey
     opts = ExportOptions(out=out, formats=("openvino",), precisions=("fp32", "int8", "int8-bf16"), calib_samples=4,
                          quiet=True)
     ok, why = F.bf16_supported()
-    if not ok:
+    with monkeypatch.context() as m:   # a CPU without bf16 (the real answer on such a CPU), whatever this one is
+        m.setattr(F, "bf16_supported", lambda: (False, "this CPU has neither AMX (amx_bf16) nor avx512_bf16"))
         with pytest.raises(ExportError, match="--precision int8-bf16: .*avx512_bf16"):
             export_bundle(opts)
-        assert not out.exists()
+    assert not out.exists()
+    if not ok:      # nothing more can be checked here: OpenVINO would only emulate bf16
         return
     calls = []
     real_q = recipes.F.openvino_to_int8
