@@ -59,11 +59,14 @@ class SizeLane:
                 "precision_choice": None if self.precision_choice is None else self.precision_choice.to_dict()}
 
 
-def _load(bundle: Any, size: tuple[int, int], req: LaneRequest) -> tuple[str, GraphEntry, Any, PrecisionChoice | None]:
-    """(backend name, graph, loaded backend, precision choice or None) at ``size``."""
+def _load(bundle: Any, size: tuple[int, int], req: LaneRequest
+          ) -> tuple[str, GraphEntry, Any, PrecisionChoice | None, Any | None]:
+    """(backend name, graph, loaded backend, precision choice or None, the first inference's outputs when the
+    precision probe already ran the chosen graph, else None) at ``size``."""
     if req.precision != "auto":
         name, g = bundle.pick_backend(req.backend, req.variant, req.precision, size)
-        return name, g, bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options), None
+        return (name, g, bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options), None,
+                None)
     spec = bundle.input_at(size)
     x = np.empty((1, 3) + size, dtype=np.float32)
     x[0] = np.asarray(spec.pad_value, np.float32).reshape(3, 1, 1)
@@ -72,10 +75,10 @@ def _load(bundle: Any, size: tuple[int, int], req: LaneRequest) -> tuple[str, Gr
     def load(g: GraphEntry, name: str) -> Any:
         return bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options)
 
-    choice, g, loaded = choose_precision(bundle, req.variant, backends, req.threads, load, spec.name, x,
+    choice, g, loaded, first = choose_precision(bundle, req.variant, backends, req.threads, load, spec.name, x,
                                          request=req.backend, size=size,
                                          extra_inputs=default_graph_inputs(bundle, backends[0], req.threads))
-    return choice.backend, g, loaded, choice
+    return choice.backend, g, loaded, choice, first
 
 
 def _check_io(bundle: Any, g: GraphEntry, backend: Any, plan: Any, input_name: str, variant: str) -> None:
@@ -88,15 +91,21 @@ def _check_io(bundle: Any, g: GraphEntry, backend: Any, plan: Any, input_name: s
                           f"manifest lists for the {variant} graph")
 
 
-def _warm_up(lane: SizeLane, bundle: Any, plan: Any, input_name: str) -> float:
+def _warm_up(lane: SizeLane, bundle: Any, plan: Any, input_name: str, probed: Any | None = None) -> float:
     """The first inference (allocations, kernel selection) happens here, not in the user's first run; its
-    outputs are checked against the output plan at the lane's size once, so ``run`` never looks at shapes."""
-    x = np.empty((1, 3) + lane.size, dtype=np.float32)
-    x[0] = lane.pre.pad_value.reshape(3, 1, 1)
-    feed = lane.post.graph_inputs(lane.post.prepare(None))  # class logits: the default labels' features
-    t = time.perf_counter()
-    outs = lane.backend.run({input_name: x, **feed})
-    ms = (time.perf_counter() - t) * 1e3
+    outputs are checked against the output plan at the lane's size once, so ``run`` never looks at shapes.
+    ``probed``: the outputs of the first inference the precision probe already ran on this graph (same input):
+    then only the check runs, and the probe's time for that inference is returned."""
+    if probed is not None:
+        outs = probed
+        ms = next(c.first_ms for c in lane.precision_choice.candidates if c.graph_id == lane.graph.id)
+    else:
+        x = np.empty((1, 3) + lane.size, dtype=np.float32)
+        x[0] = lane.pre.pad_value.reshape(3, 1, 1)
+        feed = lane.post.graph_inputs(lane.post.prepare(None))  # class logits: the default labels' features
+        t = time.perf_counter()
+        outs = lane.backend.run({input_name: x, **feed})
+        ms = (time.perf_counter() - t) * 1e3
     for spec in plan.outputs:
         shape = np.asarray(outs[spec.name]).shape
         if spec.spatial and (len(shape) != 4 or shape[-2:] != lane.size):
@@ -111,14 +120,14 @@ def open_lane(bundle: Any, size: tuple[int, int], req: LaneRequest, plan: Any, l
     """Pick, verify, load and warm up the graph of ``size``; ``head_for(backend, size)`` gives the segmentation
     head (or None), ``luts`` the Session's camera state, ``why`` the reason recorded in ``info()``."""
     t0 = time.perf_counter()
-    name, g, backend, choice = _load(bundle, size, req)
+    name, g, backend, choice, probed = _load(bundle, size, req)
     spec = bundle.input_at(size)
     _check_io(bundle, g, backend, plan, spec.name, req.variant)
     lane = SizeLane(size=size, graph=g, backend_name=name, backend=backend,
                     pre=Preprocessor(size, spec.resize, spec.pad_value),
                     post=Postprocessor(plan, luts, head_for(name, size)),
                     inference_precision=inference_precision(name, g), precision_choice=choice, why=why)
-    lane.first_inference_ms = _warm_up(lane, bundle, plan, spec.name)
+    lane.first_inference_ms = _warm_up(lane, bundle, plan, spec.name, probed)
     lane.load_ms = (time.perf_counter() - t0) * 1e3 - lane.first_inference_ms
     return lane
 

@@ -8,10 +8,17 @@ and rarely without. :func:`choose_precision`
 1. lists the candidates: each (backend, precision) graph of the variant whose backend is installed (and is the one
    asked for, unless ``backend="auto"``), skipping, with the reason, bf16 without the instructions and INT8 without
    fast INT8 dot products (int8-bf16 needs both) (:meth:`~dex_edge.runtime.profiling.CpuInfo.precision_support`);
-2. loads each, then times them **interleaved** (A B C A B C ...: a load spike hits every candidate alike) on the
-   export-size input for at most ``budget_s`` seconds (default 1 s; at least one timed round each);
-3. picks the lowest median, except that a more accurate graph (fp32 > fp16 > bf16 > int8 > int8-bf16) within
-   ``tolerance`` (5 %) of the fastest wins: a few percent is not worth the accuracy;
+2. probes them within ``budget_s`` seconds of inference (default 1 s), the expected-fastest first (int8-bf16,
+   int8, bf16, fp16, fp32; OpenVINO before ONNX Runtime): each is loaded only when its turn comes and its first
+   inference is timed; a candidate, or a further **interleaved** round of all (A B C A B C ...: a load spike hits
+   every candidate alike, up to ``MAX_ROUNDS``), starts only while the time spent plus its predicted cost
+   (``NEXT_COST_FACTOR`` = 2 x the slowest first inference so far, or the last round's time) fits the budget. So
+   the probe stays within the budget unless a candidate is more than twice as slow as the slowest before it or the
+   expected-fastest graph's first inference is alone longer; candidates the budget did not reach are listed as not
+   probed, and where no candidate got a second inference the first ones are compared. A variant with
+   one runnable graph is not probed at all. Load (compile) times are reported per candidate, not counted;
+3. picks the lowest median (of the rounds, else of the first inferences), except that a more accurate graph
+   (fp32 > fp16 > bf16 > int8 > int8-bf16) within ``tolerance`` (5 %) of the fastest wins: a few percent is not worth the accuracy;
 4. caches the choice as JSON keyed by the manifest's hash, the CPU (model + ISA flags), the threads and the
    request, in ``$DEX_EDGE_CACHE_DIR`` (default ``~/.cache/dex-edge/precision``): a later Session with the same key
    loads only the chosen graph. The cache only selects among the bundle's own gated graphs; an unreadable or
@@ -35,10 +42,18 @@ from dex_edge.runtime.manifest import PRECISIONS, GraphEntry
 
 #: more accurate first: among graphs within ``tolerance`` of the fastest, the first of these wins
 ACCURACY_ORDER = PRECISIONS
+#: the probe's order: usually fastest first, so a budget that cannot reach every candidate reaches the likely winner
+EXPECTED_SPEED_ORDER = tuple(reversed(PRECISIONS))
+BACKEND_SPEED_ORDER = ("openvino", "onnxruntime")
 #: the OpenVINO CPU inference precision of a graph whose manifest entry does not name one (older bundles)
 OV_INFERENCE_PRECISION = {"fp32": "f32", "bf16": "bf16", "fp16": "f32", "int8": "f32", "int8-bf16": "bf16"}
 CACHE_VERSION = 1
 MAX_ROUNDS = 20
+#: the probe predicts the next candidate's first inference at this multiple of the slowest one so far: the largest
+#: step between neighbours of EXPECTED_SPEED_ORDER measured at 518² is 1.85x (UniDepthV2 and DA-small, OpenVINO
+#: int8 or bf16 -> fp32, benchmarks/latency_bench on a Zen 4), so a candidate that would overrun the budget is not
+#: started
+NEXT_COST_FACTOR = 2.0
 
 
 def inference_precision(backend: str, graph: GraphEntry) -> str | None:
@@ -57,12 +72,17 @@ class Candidate:
     precision: str
     graph_id: str
     load_ms: float | None = None
+    first_ms: float | None = None
     times_ms: list[float] = field(default_factory=list)
     skipped: str | None = None
+    not_probed: str | None = None
 
     @property
     def median_ms(self) -> float | None:
-        return float(np.median(self.times_ms)) if self.times_ms else None
+        """The median of the interleaved rounds; without any, the first inference's time (None: not run)."""
+        if self.times_ms:
+            return float(np.median(self.times_ms))
+        return self.first_ms
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self) | {"median_ms": self.median_ms}
@@ -163,12 +183,57 @@ def _pick(timed: list[Candidate], tolerance: float) -> tuple[Candidate, str]:
     raise AssertionError("unreachable: the fastest is within tolerance of itself")
 
 
+def _probe(runnable: list[Candidate], found: dict[tuple[str, str], GraphEntry],
+           load: Callable[[GraphEntry, str], Any], feed: dict[str, np.ndarray],
+           budget_s: float) -> tuple[dict[tuple[str, str], Any], dict[tuple[str, str], Any], float]:
+    """Load and time ``runnable`` within ``budget_s`` (see the module docstring); fills each candidate's
+    ``load_ms``, ``first_ms``, ``times_ms`` or ``not_probed``. Returns (loaded backends by key, their first
+    inference's outputs by key, probe ms)."""
+    order = sorted(runnable, key=lambda c: (EXPECTED_SPEED_ORDER.index(c.precision),
+                                            BACKEND_SPEED_ORDER.index(c.backend)
+                                            if c.backend in BACKEND_SPEED_ORDER else len(BACKEND_SPEED_ORDER)))
+    loaded: dict[tuple[str, str], Any] = {}
+    first: dict[tuple[str, str], Any] = {}
+    spent = 0.0                                          # seconds of inference, the budget's currency
+    for c in order:
+        # candidates come fastest-expected first: the next is predicted at NEXT_COST_FACTOR x the slowest yet
+        slowest = max((x.first_ms for x in order if x.first_ms is not None), default=None)
+        predicted_ms = None if slowest is None else slowest * NEXT_COST_FACTOR
+        if predicted_ms is not None and spent + predicted_ms / 1e3 > budget_s:
+            c.not_probed = (f"the probe's {budget_s * 1e3:.0f} ms budget would be exceeded ({spent * 1e3:.0f} ms "
+                            f"spent, one inference predicted at {predicted_ms:.0f} ms)")
+            continue
+        t = time.perf_counter()
+        loaded[(c.backend, c.precision)] = load(found[(c.backend, c.precision)], c.backend)
+        c.load_ms = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        first[(c.backend, c.precision)] = loaded[(c.backend, c.precision)].run(feed)  # allocations, kernels
+        c.first_ms = (time.perf_counter() - t) * 1e3
+        spent += c.first_ms / 1e3
+    probed = [c for c in order if c.first_ms is not None]
+    predicted = sum(c.first_ms for c in probed) / 1e3
+    for _ in range(MAX_ROUNDS):
+        if len(probed) < 2 or spent + predicted > budget_s:
+            break
+        t_round = time.perf_counter()
+        for c in probed:
+            t = time.perf_counter()
+            loaded[(c.backend, c.precision)].run(feed)
+            c.times_ms.append((time.perf_counter() - t) * 1e3)
+        predicted = time.perf_counter() - t_round
+        spent += predicted
+    return loaded, first, spent * 1e3
+
+
 def choose_precision(bundle: Any, variant: str, backends: list[str], threads: int | None,
                      load: Callable[[GraphEntry, str], Any], input_name: str, probe_input: np.ndarray, *,
                      request: str = "auto", budget_s: float = 1.0, tolerance: float = 0.05,
                      use_cache: bool = True, size: tuple[int, int] | None = None,
-                     extra_inputs: dict[str, np.ndarray] | None = None) -> tuple[PrecisionChoice, GraphEntry, Any]:
-    """Choose, load and return ``(choice, graph, loaded backend)``; see the module docstring.
+                     extra_inputs: dict[str, np.ndarray] | None = None
+                     ) -> tuple[PrecisionChoice, GraphEntry, Any, Any | None]:
+    """Choose, load and return ``(choice, graph, loaded backend, first outputs)``; see the module docstring.
+    ``first outputs`` are the chosen graph's outputs on ``probe_input`` when the probe ran it (the Session's warm-up
+    then need not run it again; None otherwise).
 
     ``load(graph, backend)`` loads one graph (hash-checked, by the Session); ``probe_input`` is the (1, 3, H, W)
     float32 tensor the probe runs, at ``size`` (a multi-size bundle: the graphs of that size compete, and the
@@ -195,29 +260,25 @@ def choose_precision(bundle: Any, variant: str, backends: list[str], threads: in
         except TypeError:                                # an entry written by something else: keep the choice
             cands = []
         return (PrecisionChoice(doc["backend"], doc["precision"], f"cached: {doc.get('why', '')}", cands, True, 0.0,
-                                str(path)), g, load(g, doc["backend"]))
+                                str(path)), g, load(g, doc["backend"]), None)
 
-    loaded: dict[tuple[str, str], Any] = {}
-    for c, g in listed:
-        if c.skipped is None:
-            t = time.perf_counter()
-            loaded[(c.backend, c.precision)] = load(g, c.backend)
-            c.load_ms = (time.perf_counter() - t) * 1e3
     runnable = [c for c, _ in listed if c.skipped is None]
     feed = {input_name: probe_input, **(extra_inputs or {})}  # a class-logits graph: + the class features
-    for c in runnable:                                   # warm-up (first-inference allocations), not timed
-        loaded[(c.backend, c.precision)].run(feed)
-    t0 = time.perf_counter()
-    for _ in range(MAX_ROUNDS):
-        for c in runnable:
-            t = time.perf_counter()
-            loaded[(c.backend, c.precision)].run(feed)
-            c.times_ms.append((time.perf_counter() - t) * 1e3)
-        if time.perf_counter() - t0 >= budget_s:
-            break
-    probe_ms = (time.perf_counter() - t0) * 1e3
-    best, why = _pick(runnable, tolerance)
-    why += f"; {len(best.times_ms)} interleaved rounds in {probe_ms:.0f} ms on {cpu.model or 'this CPU'} ({cpu.isa()})"
+    if len(runnable) == 1:
+        (only,) = runnable
+        best, why, probe_ms, outputs = only, f"the only {variant} graph that runs natively here", 0.0, None
+        keep = load(found[(only.backend, only.precision)], only.backend)
+    else:
+        keep, first, probe_ms = _probe(runnable, found, load, feed, budget_s)
+        best, why = _pick([c for c in runnable if c.median_ms is not None], tolerance)
+        keep, outputs = keep[(best.backend, best.precision)], first[(best.backend, best.precision)]
+        rounds = len(best.times_ms)
+        how = f"{rounds} interleaved rounds" if rounds else "first inferences only (no time for a second round)"
+        why += (f"; {how} in {probe_ms:.0f} ms of inference (budget {budget_s * 1e3:.0f} ms) on "
+                f"{cpu.model or 'this CPU'} ({cpu.isa()})")
+        unreached = [f"{c.backend} {c.precision}" for c in runnable if c.not_probed]
+        if unreached:
+            why += f"; not probed (budget spent): {', '.join(unreached)}"
     choice = PrecisionChoice(best.backend, best.precision, why, [c for c, _ in listed], False, probe_ms,
                              str(path) if path is not None else None)
     if path is not None:
@@ -226,6 +287,4 @@ def choose_precision(bundle: Any, variant: str, backends: list[str], threads: in
         if note:
             choice.why += f"; {note}"
             choice.cache_file = None
-    keep = loaded.pop((best.backend, best.precision))
-    loaded.clear()                                       # the others are released
-    return choice, found[(best.backend, best.precision)], keep
+    return choice, found[(best.backend, best.precision)], keep, outputs

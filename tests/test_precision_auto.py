@@ -62,6 +62,9 @@ def test_auto_times_every_gated_graph_and_reports_why(bundle, monkeypatch, cache
     assert s.info()["precision"] == ch["precision"] and s.graph.precision == ch["precision"]
     assert ch["probe_ms"] <= 1000 + 3 * max(c["median_ms"] for c in timed) * 2   # budget + at most one round
     assert "rounds" in ch["why"] and "ms" in ch["why"]
+    (lane,) = s.info()["size"]["loaded"]
+    chosen = next(c for c in ch["candidates"] if c["graph_id"] == s.graph.id)
+    assert lane["first_inference_ms"] == chosen["first_ms"]          # the probe's first run was the warm-up
     p = s.run(np.zeros((H, W, 3), np.uint8))
     ref = Session(bundle, backend=ch["backend"], precision=ch["precision"]).run(np.zeros((H, W, 3), np.uint8))
     np.testing.assert_array_equal(p.range_m, ref.range_m)             # the chosen graph is the one that runs
@@ -156,3 +159,81 @@ def test_int8_bf16_is_the_least_accurate_in_the_tie_break():
     assert P._pick([b, a], 0.05)[0].precision == "int8"
     b.times_ms = [7.0] * 3
     assert P._pick([b, a], 0.05)[0].precision == "int8-bf16"
+
+
+class _Clock:
+    """A fake ``time.perf_counter`` that only the fake graphs advance: the probe's arithmetic, not this CPU."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def perf_counter(self) -> float:
+        return self.t
+
+
+def _fake_probe(monkeypatch, cost_s: dict[str, float], budget_s: float = 1.0):
+    """choose_precision over OpenVINO graphs whose inference costs ``cost_s[precision]`` seconds of fake time
+    (the first one 10 % more, as allocations make it); returns (choice, loaded precisions in load order)."""
+    from types import SimpleNamespace
+
+    clock = _Clock()
+    monkeypatch.setattr(P, "time", SimpleNamespace(perf_counter=clock.perf_counter))
+    _cpu(monkeypatch, bf16=True)
+    loads: list[str] = []
+
+    class Graph:
+        def __init__(self, precision: str) -> None:
+            self.precision, self.runs = precision, 0
+
+        def run(self, feed):
+            clock.t += cost_s[self.precision] * (1.1 if self.runs == 0 else 1.0)
+            self.runs += 1
+            return {}
+
+    def find_graph(variant, fmt, precision):
+        return SimpleNamespace(id=precision, precision=precision) if precision in cost_s else None
+
+    def load(g, backend):
+        loads.append(g.precision)
+        return Graph(g.precision)
+
+    bundle = SimpleNamespace(manifest=SimpleNamespace(find_graph=find_graph, sizes=[(H, W)]), dir=Path("."))
+    choice, g, loaded, first = P.choose_precision(bundle, "dex", ["openvino"], 1, load, "image",
+                                                  np.zeros((1, 3, H, W), np.float32), budget_s=budget_s,
+                                                  use_cache=False)
+    assert loaded.precision == g.precision == choice.precision       # the kept backend is the chosen graph's
+    assert (first is None) == (choice.probe_ms == 0.0)               # its first outputs, when the probe ran it
+    return choice, loads
+
+
+def test_the_probe_stays_within_its_budget_at_real_size(monkeypatch):
+    """UniDepthV2-at-518²-like costs (s per inference; measured: fp32 1.3, bf16 0.71, int8 0.73, int8-bf16 0.53 on
+    2 threads of a Zen 4): one round of all four is 3.3 s, so a 1 s probe cannot time them all. It times the
+    expected-fastest first, loads nothing it does not time, and stays within the budget."""
+    choice, loads = _fake_probe(monkeypatch, {"fp32": 1.3, "bf16": 0.71, "int8": 0.73, "int8-bf16": 0.53})
+    assert choice.probe_ms <= 1000.0
+    assert loads == ["int8-bf16"]                                    # 0.583 s spent; another predicted 0.583 s
+    by = {c.precision: c for c in choice.candidates}
+    assert by["int8-bf16"].first_ms == pytest.approx(583.0) and by["int8-bf16"].times_ms == []
+    assert all(by[p].not_probed and by[p].load_ms is None for p in ("fp32", "bf16", "int8"))
+    assert choice.precision == "int8-bf16" and "not probed (budget spent)" in choice.why
+    assert "first inferences only" in choice.why
+
+
+def test_the_probe_compares_first_inferences_when_no_round_fits(monkeypatch):
+    """int8-bf16 (0.33 s first) and int8 (predicted 2 x 0.33 s, took 0.275 s) fit the 1 s budget; fp32
+    (predicted 0.66 s) would overrun and is not started; a further round (predicted 0.605 s) does not fit either,
+    so the first inferences decide, and the second candidate wins."""
+    choice, loads = _fake_probe(monkeypatch, {"fp32": 0.30, "int8": 0.25, "int8-bf16": 0.30})
+    assert loads == ["int8-bf16", "int8"] and choice.probe_ms == pytest.approx(605.0)
+    assert all(c.times_ms == [] for c in choice.candidates) and choice.precision == "int8"
+    assert "openvino fp32" in choice.why.split("not probed")[1]
+
+
+def test_a_fast_model_gets_interleaved_rounds_and_a_single_graph_no_probe(monkeypatch):
+    choice, loads = _fake_probe(monkeypatch, {"fp32": 0.010, "bf16": 0.006, "int8": 0.007})
+    rounds = {len(c.times_ms) for c in choice.candidates}
+    assert rounds == {P.MAX_ROUNDS} and sorted(loads) == ["bf16", "fp32", "int8"]
+    assert choice.precision == "bf16" and choice.probe_ms <= 1000.0
+    one, loads = _fake_probe(monkeypatch, {"fp32": 0.5})
+    assert loads == ["fp32"] and one.probe_ms == 0.0 and "only dex graph" in one.why
