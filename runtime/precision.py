@@ -15,10 +15,12 @@ and rarely without. :func:`choose_precision`
    (``NEXT_COST_FACTOR`` = 2 x the slowest first inference so far, or the last round's time) fits the budget. So
    the probe stays within the budget unless a candidate is more than twice as slow as the slowest before it or the
    expected-fastest graph's first inference is alone longer; candidates the budget did not reach are listed as not
-   probed, and where no candidate got a second inference the first ones are compared. A variant with
-   one runnable graph is not probed at all. Load (compile) times are reported per candidate, not counted;
+   probed, and where no candidate got a second inference the first ones are compared. A variant with one runnable
+   graph is not probed at all. Load (compile) times are reported per candidate, not counted. The winner's first
+   inference is returned with it and serves as the Session's warm-up;
 3. picks the lowest median (of the rounds, else of the first inferences), except that a more accurate graph
-   (fp32 > fp16 > bf16 > int8 > int8-bf16) within ``tolerance`` (5 %) of the fastest wins: a few percent is not worth the accuracy;
+   (fp32 > fp16 > bf16 > int8 > int8-bf16) within ``tolerance`` (5 %) of the fastest wins: a few percent is not
+   worth the accuracy;
 4. caches the choice as JSON keyed by the manifest's hash, the CPU (model + ISA flags), the threads and the
    request, in ``$DEX_EDGE_CACHE_DIR`` (default ``~/.cache/dex-edge/precision``): a later Session with the same key
    loads only the chosen graph. The cache only selects among the bundle's own gated graphs; an unreadable or
