@@ -59,21 +59,25 @@ class SizeLane:
                 "precision_choice": None if self.precision_choice is None else self.precision_choice.to_dict()}
 
 
-def _load(bundle: Any, size: tuple[int, int], req: LaneRequest
+def _load(bundle: Any, size: tuple[int, int], req: LaneRequest, plan: Any
           ) -> tuple[str, GraphEntry, Any, PrecisionChoice | None, Any | None]:
     """(backend name, graph, loaded backend, precision choice or None, the first inference's outputs when the
-    precision probe already ran the chosen graph, else None) at ``size``."""
+    precision probe already ran the chosen graph, else None) at ``size``. Every graph loaded has its inputs and
+    outputs checked against the manifest before it runs (the probe runs graphs)."""
     if req.precision != "auto":
         name, g = bundle.pick_backend(req.backend, req.variant, req.precision, size)
-        return (name, g, bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options), None,
-                None)
+        backend = bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options)
+        _check_io(bundle, g, backend, plan, bundle.input_at(size).name, req.variant)
+        return name, g, backend, None, None
     spec = bundle.input_at(size)
     x = np.empty((1, 3) + size, dtype=np.float32)
     x[0] = np.asarray(spec.pad_value, np.float32).reshape(3, 1, 1)
     backends = bundle.backends_for(req.backend)
 
     def load(g: GraphEntry, name: str) -> Any:
-        return bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options)
+        loaded = bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options)
+        _check_io(bundle, g, loaded, plan, spec.name, req.variant)
+        return loaded
 
     choice, g, loaded, first = choose_precision(bundle, req.variant, backends, req.threads, load, spec.name, x,
                                          request=req.backend, size=size,
@@ -120,9 +124,8 @@ def open_lane(bundle: Any, size: tuple[int, int], req: LaneRequest, plan: Any, l
     """Pick, verify, load and warm up the graph of ``size``; ``head_for(backend, size)`` gives the segmentation
     head (or None), ``luts`` the Session's camera state, ``why`` the reason recorded in ``info()``."""
     t0 = time.perf_counter()
-    name, g, backend, choice, probed = _load(bundle, size, req)
+    name, g, backend, choice, probed = _load(bundle, size, req, plan)
     spec = bundle.input_at(size)
-    _check_io(bundle, g, backend, plan, spec.name, req.variant)
     lane = SizeLane(size=size, graph=g, backend_name=name, backend=backend,
                     pre=Preprocessor(size, spec.resize, spec.pad_value),
                     post=Postprocessor(plan, luts, head_for(name, size)),

@@ -142,3 +142,19 @@ def test_dex_profile_threads_must_be_positive(ext_bundle, capsys, value):
     assert e.value.code == 2 and "--threads" in cap.err
     doc = json.loads(cap.out)
     assert doc["ok"] is False and doc["exit_code"] == 2 and "--threads" in doc["error"]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "auto"])
+def test_a_manifest_input_name_the_graph_lacks_is_a_bundle_error_before_any_inference(tmp_path, monkeypatch,
+                                                                                     precision):
+    """``precision="auto"`` runs graphs in its probe: each is checked against the manifest's input and output
+    names when loaded, so a wrong ``input.name`` is our BundleError naming the graph file, not a backend's
+    RuntimeError from inside the probe."""
+    monkeypatch.setenv("DEX_EDGE_CACHE_DIR", str(tmp_path / "cache"))
+    b = make_bundle(tmp_path / "b", size=(H, W), openvino=True, bf16=True)
+    m = json.loads((b / "manifest.json").read_text())
+    m["input"]["name"] = "pixels"
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=r"dex_fp32\.(onnx|xml): graph inputs \['image'\] lack the manifest's "
+                                          r"input\.name 'pixels'"):
+        Session(b, precision=precision)
