@@ -193,10 +193,10 @@ def cmd_fit(args: argparse.Namespace) -> dict[str, Any]:
     if not args.no_write:
         written = write_probe_to_bundle(args.bundle, fit.probe, {"intrinsics": samples.convention, "fit": fit_info})
     if args.save_wd:
-        np.savez(args.save_wd, W_D=fit.W_D, W_L=fit.W_L, layers=np.asarray(ext.layers))
+        _save_npz(args.save_wd, W_D=fit.W_D, W_L=fit.W_L, layers=np.asarray(ext.layers))
     if args.save_samples:
-        np.savez(args.save_samples, affinities=samples.affinities, k=samples.k, theta_star=samples.theta_star,
-                 focal=samples.focal, image_index=samples.image_index, train=fit.train, heldout=fit.heldout)
+        _save_npz(args.save_samples, affinities=samples.affinities, k=samples.k, theta_star=samples.theta_star,
+                  focal=samples.focal, image_index=samples.image_index, train=fit.train, heldout=fit.heldout)
     return {"command": "fit", "bundle": str(args.bundle), "probe_file": written,
             "table": format_tables(splits, fmt=args.table_format),
             "fit": fit_info, "skill": fit_info["skill"], "W_L": fit.W_L.tolist(), "layers": ext.layers,
@@ -333,6 +333,14 @@ def _print_decode(r: dict) -> None:
         print(f"  {r['images'][i]}: " + " ".join(f"{v:+.6f}" for v in kk))
     if r["camera_file"]:
         print(f"camera written: {r['camera_file']}")
+
+
+def _save_npz(path: str, **arrays: np.ndarray) -> None:
+    """``np.savez`` to exactly ``path`` (no ``.npz`` appended), atomically: a killed run leaves no partial file."""
+    from dex_edge.calib.atomic import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
 
 
 _OUTPUT_ARGS = (("save_samples", "--save-samples"), ("save_wd", "--save-wd"), ("write_camera", "--write-camera"))

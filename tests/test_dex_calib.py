@@ -207,7 +207,7 @@ def test_corrupt_probe_in_bundle_fails_closed(bundle):
 def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_path):
     rc = calib_main(["fit", str(fitted), "--synthetic", "24", "--ckpt", str(ext_ckpt), "--json", "--quiet",
                      "--seed", "3", "--heldout", "0.25", "--save-samples", str(tmp_path / "s.npz"),
-                     "--save-wd", str(tmp_path / "wd.npz")])
+                     "--save-wd", str(tmp_path / "wd.weights")])
     out = capsys.readouterr()
     assert rc == 0, out.err
     r = json.loads(out.out)
@@ -220,7 +220,10 @@ def test_cli_fit_then_session_decodes_first_frame(fitted, ext_ckpt, capsys, tmp_
     assert m.probe["intrinsics"]["rule"] == "edge_theta"
     assert set(m.probe["fit"]["metrics"]) == {"train", "heldout", "mean_k_baseline"}
     probe = load_probe(fitted / "probe.npz", layers=[0, 1, 2], num_extenders=M)
-    wd = np.load(tmp_path / "wd.npz")  # alpha = E W_D with the checkpoint's E
+    # written atomically at exactly the path given (np.savez alone would have made it wd.weights.npz)
+    assert sorted(f.name for f in tmp_path.iterdir() if f.name.startswith(("wd", ".wd", "s.", ".s."))) == \
+        ["s.npz", "wd.weights"]
+    wd = np.load(tmp_path / "wd.weights")  # alpha = E W_D with the checkpoint's E
     E = np.load(ext_ckpt)["E"]
     np.testing.assert_allclose(probe.alpha, np.einsum("lmd,dc->lmc", E, wd["W_D"]), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(probe.W_L, wd["W_L"])
