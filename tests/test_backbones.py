@@ -268,6 +268,11 @@ def test_hf_weight_errors(hf_dirs, tmp_path, monkeypatch):
         create_backbone("depthanything")
     with pytest.raises(BackboneError, match="cannot download someone/else: no network"):
         create_backbone("midas", weights="someone/else")
+    # a mistyped folder inside a local one is not a hub id: "no such directory", without asking the hub
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "models").mkdir()
+    with pytest.raises(BackboneError, match=r"--weights models/da: no such directory"):
+        create_backbone("depthanything", weights="models/da")
 
 
 def test_pytorch_model_bin_is_read_weights_only(hf_dirs, tmp_path):

@@ -460,3 +460,21 @@ def test_hub_id_offline_error(monkeypatch):
     monkeypatch.setattr(huggingface_hub, "hf_hub_download", offline)
     with pytest.raises(BackboneError, match=r"'someone/lseg': cannot fetch from the Hugging Face hub.*Offline\?"):
         build_lseg(weights="someone/lseg")
+
+
+def test_a_mistyped_file_in_a_local_folder_is_not_a_hub_id(monkeypatch, tmp_path):
+    """``models/lseg.ckpt`` has the shape of a hub id, but ``models/`` is a local folder: the answer is "no such
+    file", and the hub is never asked (a hub id whose owner is not a local folder still goes to the hub)."""
+    import huggingface_hub
+
+    from dex_edge.export.backbones.weights import looks_like_hub_id
+
+    def no_network(*a, **kw):
+        raise AssertionError("the hub was asked")
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", no_network)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "models").mkdir()
+    with pytest.raises(BackboneError, match=r"weights models/lseg\.ckpt: no such file or folder"):
+        build_lseg(weights="models/lseg.ckpt")
+    assert looks_like_hub_id("someone/lseg") and not looks_like_hub_id("models/lseg.ckpt")

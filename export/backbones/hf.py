@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dex_edge.export.backbones.base import IMAGENET_MEAN, IMAGENET_STD, BackboneAdapter, BlockSite
+from dex_edge.export.backbones.weights import looks_like_hub_id
 from dex_edge.export.errors import BackboneError
 
 DEPTHANYTHING_VARIANTS: dict[str, str] = {
@@ -72,7 +73,7 @@ def resolve_weights(weights, default_hub_id: str, family: str) -> tuple[Path, st
             raise BackboneError(f"--weights {p}: expected a directory with config.json + model.safetensors "
                                 f"(or pytorch_model.bin) for {family}, got a file")
         s = os.fspath(weights)
-        if s.count("/") != 1 or s.startswith((".", "/", "~")) or os.sep != "/" and os.sep in s:
+        if not looks_like_hub_id(s):
             raise BackboneError(f"--weights {s}: no such directory (and not a hub id of the form org/name)")
         hub_id = s
     else:

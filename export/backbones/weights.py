@@ -16,6 +16,7 @@ Every family loads its weights through these functions, so every family refuses 
 from __future__ import annotations
 
 import math
+import os
 import zlib
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -51,8 +52,14 @@ def _download(repo_id: str, filenames: Sequence[str]) -> Path:
 
 
 def looks_like_hub_id(weights: Any) -> bool:
-    """``owner/name``, not a path (no leading ``.``, ``/`` or ``~``)."""
-    return isinstance(weights, str) and weights.count("/") == 1 and not weights.startswith((".", "/", "~"))
+    """``owner/name``, not a path: no leading ``.``, ``/`` or ``~``, no OS separator other than ``/``, and
+    ``owner`` is not a local folder (``models/vnl.pth`` in a checkout with ``models/`` is a mistyped file, which
+    must say "no such file", not try the network)."""
+    if not isinstance(weights, str) or weights.count("/") != 1 or weights.startswith((".", "/", "~")):
+        return False
+    if os.sep != "/" and os.sep in weights:
+        return False
+    return not Path(weights.split("/")[0]).expanduser().is_dir()
 
 
 def _none_of(names: Sequence[str]) -> str:
