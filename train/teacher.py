@@ -90,7 +90,7 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
 def load_dataset(path: str | os.PathLike, size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
     """The cache's arrays; ``size`` (W, H) resizes the views (RGB: area average; z: nearest, so depth values stay
     exact surface samples and invalid pixels stay 0). The field of view is unchanged by a resize."""
-    with np.load(str(path)) as z:
+    with np.load(str(path), allow_pickle=False) as z:
         d = {k: z[k] for k in z.files}
     if size is not None and tuple(d["rgb"].shape[2:0:-1]) != tuple(size):
         import cv2
