@@ -1,14 +1,18 @@
 """The fisheye frame the README's "Run it" section runs ``dex-run`` on, and the camera it was rendered with.
 
-    python -m benchmarks.make_run_assets        # writes benchmarks/assets/fisheye_room.png + .camera.json
+    python -m benchmarks.make_run_assets [--out DIR]   # writes DIR/fisheye_room.png + .camera.json
+                                                       # (default: benchmarks/assets, the committed pair)
 
 One view of the demo world (a procedural room, ``DEMO_POSE``: a head- or robot-mounted camera) ray-cast by the
 renderer straight through a Kannala-Brandt fisheye at 640×400: fx = fy = 200 px, k = (-0.02, 0.005, -0.002,
 0.0003), i.e. a 1280×800 robot fisheye (fx = 400) at half size; its horizontal half field of view is about 95°.
-Seeded, so the files are reproducible. :func:`fisheye_camera` is shared with ``benchmarks/run_bench.py``.
+Seeded, so the files are reproducible: the camera file byte for byte, the frame up to float rounding in the
+renderer's shading (re-rendered on a Zen 4 in 2026-12, one pixel of 256 000 differs from the committed frame, by one
+grey level). :func:`fisheye_camera` is shared with ``benchmarks/run_bench.py``.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -48,19 +52,24 @@ def render_view(camera, width: int, height: int, scene_seed: int = SCENE_SEED, v
     return r.render(scene, camera, width, height, pose).rgb
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=ASSETS,
+                    help=f"folder for {FRAME.name} and {CAMERA.name} (default: {ASSETS}, the committed pair)")
+    a = ap.parse_args(argv)
     import cv2
 
     from dex_edge.calib.atomic import atomic_path
     from dex_edge.calib.io import write_camera_json
 
+    frame, camera = a.out / FRAME.name, a.out / CAMERA.name
     cam = fisheye_camera(640, 400)
     rgb = render_view(cam, 640, 400)
-    ASSETS.mkdir(parents=True, exist_ok=True)
-    with atomic_path(FRAME) as tmp:
+    a.out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(frame) as tmp:
         cv2.imwrite(str(tmp), rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    write_camera_json(CAMERA, cam, 640, 400)
-    print(f"written {FRAME} ({FRAME.stat().st_size // 1024} KiB) and {CAMERA}")
+    write_camera_json(camera, cam, 640, 400)
+    print(f"written {frame} ({frame.stat().st_size // 1024} KiB) and {camera}")
     return 0
 
 

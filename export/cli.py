@@ -65,7 +65,8 @@ def _csv(s: str) -> tuple[str, ...]:
 def build_parser() -> argparse.ArgumentParser:
     p = CliParser(prog="dex-export", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backbone", help="backbone family (tiny, tiny-cnn, depthanything, midas, unidepthv2, vnl); "
+    p.add_argument("--backbone", help="backbone family (tiny, tiny-cnn, depthanything, midas, unidepthv2, vnl, lseg, "
+                                      "sed); "
                                       "omitted: the built-in tiny demo model with its demo Extenders")
     p.add_argument("--variant", help="variant of the family (e.g. vits14, v2-small, dpt-large, vit, cnn)")
     p.add_argument("--weights", help="backbone weights: a local directory/file, or a hub id (needs network)")

@@ -6,6 +6,7 @@ and loaded back through the adapter's ``weights=DIR`` path (the real loading cod
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -336,3 +337,15 @@ def test_hf_fused_export_compiles_in_openvino(case, hf_dirs, tmp_path):
     r = c([x.numpy()])
     assert np.abs(r[c.outputs[0]] - ref.numpy()).max() <= 1e-4 * scale
     assert np.abs(r[c.outputs[1]] - ref_aff.numpy()).max() <= 1e-5
+
+
+def test_every_registered_backbone_is_named_in_the_cli_help():
+    """``dex-export`` and ``dex-train`` name the families in ``--backbone``'s help without importing the registry
+    (which imports torch, and --help must stay fast), so this keeps that text in step with the registry."""
+    from dex_edge.export.cli import build_parser as export_parser
+    from dex_edge.train.cli import build_parser as train_parser
+
+    for parser in (export_parser(), train_parser()):
+        (action,) = [a for a in parser._actions if "--backbone" in a.option_strings]
+        named = set(re.findall(r"[a-z][a-z0-9-]*", action.help.split("(")[1].split(")")[0]))
+        assert set(list_backbones()) <= named, (parser.prog, sorted(set(list_backbones()) - named))

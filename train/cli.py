@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("model")
     g.add_argument("--backbone", required=True, help="backbone family (tiny, tiny-cnn, depthanything, midas, "
-                                                     "unidepthv2, lseg, vnl)")
+                                                     "unidepthv2, lseg, vnl, sed)")
     g.add_argument("--variant", help="variant of the family (e.g. vit, cnn, v2-small, vits14)")
     g.add_argument("--weights", help="backbone weights: local directory/file, or a hub id (needs network)")
     g.add_argument("--layers", type=_layers, help="blocks that get Extenders, e.g. 0,2,4 or 0-11 (default: all)")
