@@ -80,8 +80,8 @@ def _load(bundle: Any, size: tuple[int, int], req: LaneRequest, plan: Any
         return loaded
 
     choice, g, loaded, first = choose_precision(bundle, req.variant, backends, req.threads, load, spec.name, x,
-                                         request=req.backend, size=size,
-                                         extra_inputs=default_graph_inputs(bundle, backends[0], req.threads))
+                                                request=req.backend, size=size,
+                                                extra_inputs=default_graph_inputs(bundle, backends[0], req.threads))
     return choice.backend, g, loaded, choice, first
 
 
