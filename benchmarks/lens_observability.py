@@ -1,0 +1,273 @@
+"""Is the lens observable at all in this world? A network trained *for* it, on the lens diagnostic's own inputs
+(issue 16: "if a goal is out of reach, the deliverable is the measurement that shows why").
+
+``benchmarks.lens_diagnostic`` found that, with the picture's border masked, neither the Extender affinities nor
+the demo backbone's own tokens carry k1 (held-out R² ≤ 0.01 at 54, 216 and 486 tokens). That leaves two readings:
+
+* the lens is in the pixels, but this teacher (trained for depth on perspective views only) does not encode it,
+  so Extenders and a probe on its tokens cannot find it: the teacher is the bottleneck;
+* the lens is hardly in the pixels of these procedural rooms at this resolution (inside the inscribed circle the
+  edge-θ rule fixes θ = 45° at the rim, so k only bends the interior of the θ(r) curve): then *no* network can
+  decode the camera from one frame here, and the probe and ray-angle goals need another world, not another
+  teacher.
+
+This script trains a small CNN whose only job is to read the lens: input the same masked KB warps the diagnostic
+uses (``lens_diagnostic.make_warps``: perspective renders of procedural rooms, ``calib.warp.sample_kb`` in the
+paper's ranges, the edge-θ convention of ``dex-calib fit``, ``--mask-circle`` semantics), target the projection
+curve θ(ρ) at ``CURVE_RADII`` fractions ρ of the inscribed circle's radius plus k1, all standardised. The network
+sees three pixel-coordinate channels (x, y, r; CoordConv) so it can relate what it sees to where it is. Split by
+source image (the diagnostic's ``lens_stats.grouped_split``); the epoch kept is the best on a validation part of
+the training images, never chosen on the held-out ones. Reported on held-out images:
+
+* R² of k1 (skill over the training-mean k1, so the mean baseline is 0), with a 95 % interval over resampled
+  held-out images: directly comparable with the diagnostic's probe rows;
+* the ray-angle error of the decoded curve, per sample the median and p90 over the pixels of the inscribed circle
+  (``|θ_pred(r) − θ_true(r)|``, linear in r between the curve points; the principal point is the image centre),
+  then the median over samples, beside the same for the training-mean curve (what "knowing nothing" costs);
+* ``--unmasked`` adds the positive control: the same network on unmasked warps, where the border gives the lens
+  away (the valid mask alone gives R² 0.87 at 216 tokens), so a low masked score cannot be blamed on the network
+  or its training.
+
+    python -m benchmarks.lens_observability [--images 600] [--per-image 6] [--sizes 84x126] [--epochs 25]
+                                            [--unmasked] [--threads 2] [--out F.json] [--quiet]
+
+Writes ``benchmarks/results/lens_observability.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+
+from benchmarks import lens_stats as st
+from benchmarks.common import write_result
+
+#: fractions of the inscribed circle's radius where the projection curve θ(ρ) is sampled (ρ = 1 is the rim)
+CURVE_RADII: tuple[float, ...] = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0)
+HEADERS = ["size (tokens)", "input", "R² of k1 [95 %]", "k1 MAE / mean-k1 MAE", "ray error median (°)",
+           "ray error p90 (°)", "mean-curve ray error median / p90 (°)", "best epoch", "train s"]
+
+
+# --- targets and the ray-angle error (numpy; tested in tests/test_lens_observability.py) -------------------------
+def curve_targets(cameras, size_hw: tuple[int, int]) -> np.ndarray:
+    """θ (deg) at ``CURVE_RADII`` × the inscribed circle's radius along +x from the image centre, per camera:
+    (S, len(CURVE_RADII)). The cameras are KB cameras of an ``size_hw = (h, w)`` image (principal point
+    ``((w-1)/2, (h-1)/2)``).
+
+    >>> from dex_edge.calib.warp import PROBE_FIT_CONVENTION
+    >>> cam = PROBE_FIT_CONVENTION.camera([0.0, 0.0, 0.0, 0.0], (126, 84))  # equidistant: θ linear in r
+    >>> np.round(curve_targets([cam], (84, 126))[0, [3, 7]], 3)
+    array([22.5, 45. ])
+    """
+    h, w = size_hw
+    rim = min(h, w) / 2.0
+    uv = np.stack([(w - 1) / 2.0 + rim * np.asarray(CURVE_RADII), np.full(len(CURVE_RADII), (h - 1) / 2.0)], -1)
+    out = np.empty((len(cameras), len(CURVE_RADII)))
+    for i, cam in enumerate(cameras):
+        rays, ok = cam.unproject(uv)
+        if not np.all(ok):
+            raise ValueError(f"curve_targets: camera {i} has no ray at some curve radius")
+        out[i] = np.degrees(np.arccos(np.clip(rays[:, 2], -1.0, 1.0)))
+    return out
+
+
+def ray_error_deg(pred_curve: np.ndarray, true_curve: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """Per sample (median, p90) of ``|θ_pred(r) − θ_true(r)|`` (deg) over the pixels of the inscribed circle; θ is
+    linear in r between the curve points and 0 at the centre. (S, 2).
+
+    >>> c = np.array([[5.0, 10, 15, 20, 25, 30, 35, 40]])
+    >>> ray_error_deg(c, c, (84, 126)).tolist()
+    [[0.0, 0.0]]
+    """
+    h, w = size_hw
+    rim = min(h, w) / 2.0
+    yy, xx = np.mgrid[0:h, 0:w]
+    r = np.hypot(xx - (w - 1) / 2.0, yy - (h - 1) / 2.0).ravel() / rim
+    r = r[r <= 1.0]
+    knots = np.concatenate([[0.0], CURVE_RADII])
+    out = np.empty((pred_curve.shape[0], 2))
+    for i, (p, t) in enumerate(zip(pred_curve, true_curve)):
+        d = np.abs(np.interp(r, knots, np.concatenate([[0.0], p])) - np.interp(r, knots, np.concatenate([[0.0], t])))
+        out[i] = np.median(d), np.percentile(d, 90)
+    return out
+
+
+# --- the network ------------------------------------------------------------------------------------------------
+def _net(n_out: int):
+    """Input (B, 6, H, W): normalised RGB and x, y, r. A stride-2 stem, four residual-free stages (one at the
+    stem's resolution, three halving it; 24-96 channels), global mean + max pooling, a two-layer head. Sized to
+    train in minutes on 2 CPU cores at 84x126 (6 ms per sample and step on the Zen 4)."""
+    import torch
+    import torch.nn as nn
+
+    def block(cin, cout, stride):
+        return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(True),
+                             nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(True))
+
+    class LensNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.features = nn.Sequential(nn.Conv2d(6, 24, 3, 2, 1, bias=False), nn.BatchNorm2d(24), nn.ReLU(True),
+                                          block(24, 32, 1), block(32, 48, 2), block(48, 64, 2), block(64, 96, 2))
+            self.head = nn.Sequential(nn.Linear(192, 128), nn.ReLU(True), nn.Linear(128, n_out))
+
+        def forward(self, x):
+            f = self.features(x)
+            return self.head(torch.cat([f.mean((2, 3)), f.amax((2, 3))], 1))
+
+    return LensNet()
+
+
+def _inputs(images: np.ndarray):
+    """uint8 (S, H, W, 3) -> float32 (S, 6, H, W) with the coordinate channels."""
+    import torch
+
+    s, h, w, _ = images.shape
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.45).div_(0.25)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, h) * (h / max(h, w)), torch.linspace(-1, 1, w) * (w / max(h, w)),
+                            indexing="ij")
+    coords = torch.stack([xx, yy, torch.sqrt(xx ** 2 + yy ** 2)]).expand(s, 3, h, w)
+    return torch.cat([x, coords], 1)
+
+
+def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.ndarray, te: np.ndarray,
+                      epochs: int, batch: int, lr: float, seed: int, progress
+                      ) -> tuple[np.ndarray, int, float, list[float]]:
+    """Train on ``tr`` (standardised y), keep the epoch with the lowest validation loss on ``va``, predict ``te``.
+    Returns (predictions (len(te), n_out) in y's units, best epoch, training seconds, validation loss per epoch in
+    standardised units: 1.0 is the training-mean predictor). Flips are augmentation: a centred radial lens is
+    symmetric under both."""
+    import torch
+
+    torch.manual_seed(seed)
+    mu, sd = y[tr].mean(0), y[tr].std(0) + 1e-12
+    yz = torch.from_numpy(((y - mu) / sd).astype(np.float32))
+    x_all = _inputs(images)
+    net = _net(y.shape[1])
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    steps = epochs * math.ceil(len(tr) / batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
+    rng = np.random.default_rng(seed)
+    best, best_state, best_epoch, t0, history = float("inf"), None, -1, time.time(), []
+
+    def predict(idx):
+        net.eval()
+        with torch.no_grad():
+            return torch.cat([net(x_all[idx[i:i + 128]]) for i in range(0, len(idx), 128)]).numpy()
+
+    for epoch in progress(range(epochs), desc=f"train {images.shape[1]}x{images.shape[2]}"):
+        net.train()
+        order = rng.permutation(tr)
+        for i in range(0, len(order), batch):
+            idx = order[i:i + batch]
+            xb = x_all[idx]
+            if rng.random() < 0.5:
+                xb = torch.cat([xb[:, :3].flip(3), xb[:, 3:]], 1)
+            if rng.random() < 0.5:
+                xb = torch.cat([xb[:, :3].flip(2), xb[:, 3:]], 1)
+            loss = torch.nn.functional.mse_loss(net(xb), yz[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+        val = float(((predict(va) - yz[va].numpy()) ** 2).mean())
+        history.append(round(val, 4))
+        if val < best:
+            best, best_epoch = val, epoch
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    return predict(te) * sd + mu, best_epoch, time.time() - t0, history
+
+
+# --- one condition ----------------------------------------------------------------------------------------------
+def evaluate(images: np.ndarray, k1: np.ndarray, curve: np.ndarray, groups: np.ndarray, size_hw, a, progress
+             ) -> tuple[list, dict]:
+    tr_all, te = st.grouped_split(groups, a.heldout, a.seed)
+    tr_pos, va_pos = st.grouped_split(groups[tr_all], 0.1, a.seed + 1)
+    tr, va = tr_all[tr_pos], tr_all[va_pos]
+    y = np.concatenate([k1[:, None], curve], 1)
+    pred, best_epoch, secs, history = train_and_predict(images, y, tr, va, te, a.epochs, a.batch, a.lr, a.seed, progress)
+    k1_mean = float(k1[tr].mean())
+    r2 = st.heldout_r2(k1[te], pred[:, 0], k1_mean)
+    lo, hi = st.group_bootstrap_r2(k1[te], pred[:, 0], k1_mean, groups[te], a.seed)
+    mae, mae_base = float(np.abs(pred[:, 0] - k1[te]).mean()), float(np.abs(k1_mean - k1[te]).mean())
+    err = ray_error_deg(pred[:, 1:], curve[te], size_hw)
+    base = ray_error_deg(np.broadcast_to(curve[tr].mean(0), curve[te].shape), curve[te], size_hw)
+    med = np.median(err, 0)
+    bmed = np.median(base, 0)
+    detail = {"r2_k1": r2, "r2_k1_ci95": [lo, hi], "k1_mae": mae, "k1_mae_mean_baseline": mae_base,
+              "ray_error_deg": {"median": float(med[0]), "p90": float(med[1])},
+              "mean_curve_ray_error_deg": {"median": float(bmed[0]), "p90": float(bmed[1])},
+              "best_epoch": best_epoch, "train_s": round(secs, 1), "val_loss_per_epoch": history,
+              "n_train": int(tr.size), "n_val": int(va.size), "n_heldout": int(te.size)}
+    h, w = size_hw
+    row = [f"{h}x{w} ({(h // 14) * (w // 14)})", "", f"{r2:.3f} [{lo:.3f}, {hi:.3f}]", f"{mae / mae_base:.3f}",
+           f"{med[0]:.2f}", f"{med[1]:.2f}", f"{bmed[0]:.2f} / {bmed[1]:.2f}", best_epoch, f"{secs:.0f}"]
+    return row, detail
+
+
+def _args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--images", type=int, default=600, help="perspective source renders (held out by image)")
+    ap.add_argument("--per-image", type=int, default=6, help="warps per source image, each with its own k")
+    ap.add_argument("--sizes", default="84x126", help="HxW network input sizes")
+    ap.add_argument("--epochs", type=int, default=25)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--heldout", type=float, default=0.2, help="fraction of source images held out")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--unmasked", action="store_true", help="also the positive control on unmasked warps")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--out", help="result JSON (default results/lens_observability.json)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    a = ap.parse_args(argv)
+    if a.images < 20 or a.per_image < 1 or a.epochs < 1:
+        ap.error("need --images >= 20, --per-image >= 1, --epochs >= 1")
+    return a
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _args(argv)
+    import torch
+    from tqdm import tqdm
+
+    from benchmarks.lens_diagnostic import make_warps, parse_sizes
+    from dex_edge.calib.warp import sample_kb
+    from dex_edge.runtime.probe_fit import builtin_images
+
+    progress = (lambda it, **kw: it) if a.quiet else tqdm
+    torch.set_num_threads(a.threads)
+    sizes = parse_sizes(a.sizes)
+    t0 = time.time()
+    big_h, big_w = max(h for h, _ in sizes), max(w for _, w in sizes)
+    src = (max(2 * big_w, 504), max(2 * big_h, 336))
+    sources = builtin_images(a.images, seed=a.seed, size=src)
+    render_s = time.time() - t0
+    n = a.images * a.per_image
+    ks = sample_kb(a.seed, n).k
+    k1, groups = ks[:, 0], np.arange(n) % a.images
+    rows, detail = [], {}
+    for hw in sizes:
+        for masked in ([True, False] if a.unmasked else [True]):
+            warps = make_warps(sources, ks, hw, "edge_theta", progress, mask_circle=masked)
+            curve = curve_targets(warps.cameras, hw)
+            row, d = evaluate(warps.images, k1, curve, groups, hw, a, progress)
+            row[1] = "masked circle" if masked else "unmasked (border visible)"
+            rows.append(row)
+            detail[f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"] = d
+            print(" | ".join(map(str, row)), file=sys.stderr, flush=True)
+    extra = {"conditions": detail, "images": a.images, "per_image": a.per_image, "epochs": a.epochs,
+             "seed": a.seed, "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
+             "torch_threads": a.threads, "render_s": round(render_s, 1), "wall_s": round(time.time() - t0, 1),
+             "what": "a CNN trained to read the lens (k1 and θ at CURVE_RADII of the inscribed circle) from the lens "
+                     "diagnostic's KB warps; R² of k1 over the training-mean baseline and the decoded curve's ray-angle "
+                     "error on held-out source images"}
+    write_result("lens_observability", HEADERS, rows, extra, out=a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
