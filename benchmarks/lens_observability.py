@@ -95,6 +95,11 @@ def ray_error_deg(pred_curve: np.ndarray, true_curve: np.ndarray, size_hw: tuple
     return out
 
 
+def _silent(iterable, **_):
+    """The progress wrapper of ``--quiet``: the iterable itself."""
+    return iterable
+
+
 # --- the network ------------------------------------------------------------------------------------------------
 def _net(n_out: int):
     """Input (B, 6, H, W): normalised RGB and x, y, r. A stride-2 stem, four residual-free stages (one at the
@@ -175,6 +180,8 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
             sched.step()
         val = float(((predict(va) - yz[va].numpy()) ** 2).mean())
         history.append(round(val, 4))
+        if progress is not _silent:
+            print(f"epoch {epoch}: validation loss {val:.4f} (1.0 = the training mean)", file=sys.stderr, flush=True)
         if val < best:
             best, best_epoch = val, epoch
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -238,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     from dex_edge.calib.warp import sample_kb
     from dex_edge.runtime.probe_fit import builtin_images
 
-    progress = (lambda it, **kw: it) if a.quiet else tqdm
+    progress = _silent if a.quiet else tqdm
     torch.set_num_threads(a.threads)
     sizes = parse_sizes(a.sizes)
     t0 = time.time()
