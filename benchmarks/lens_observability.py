@@ -150,7 +150,6 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
     torch.manual_seed(seed)
     mu, sd = y[tr].mean(0), y[tr].std(0) + 1e-12
     yz = torch.from_numpy(((y - mu) / sd).astype(np.float32))
-    x_all = _inputs(images)
     net = _net(y.shape[1])
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * math.ceil(len(tr) / batch)
@@ -161,14 +160,14 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
     def predict(idx):
         net.eval()
         with torch.no_grad():
-            return torch.cat([net(x_all[idx[i:i + 128]]) for i in range(0, len(idx), 128)]).numpy()
+            return torch.cat([net(_inputs(images[idx[i:i + 128]])) for i in range(0, len(idx), 128)]).numpy()
 
     for epoch in progress(range(epochs), desc=f"train {images.shape[1]}x{images.shape[2]}"):
         net.train()
         order = rng.permutation(tr)
         for i in range(0, len(order), batch):
             idx = order[i:i + batch]
-            xb = x_all[idx]
+            xb = _inputs(images[idx])  # per batch: the uint8 warps stay the only full-size copy
             if rng.random() < 0.5:
                 xb = torch.cat([xb[:, :3].flip(3), xb[:, 3:]], 1)
             if rng.random() < 0.5:
