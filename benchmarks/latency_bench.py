@@ -3,7 +3,8 @@
 All engines are loaded side by side and called round-robin (one call each per round, the order rotated every
 round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post.
 Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and δ1 of the range output, as the
-export gate measures it (δ1 over the reference's positive pixels; scale-and-shift aligned for relative models).
+export gate measures it (δ1 over the reference's positive pixels; the range is not aligned, even for a relative
+backbone, as the gate does not align it).
 Only fp32 is exported through the gate; the other precisions are built with the exporter's own recipes
 (export.recipes.RECIPES) whether or not they would pass, so the table shows what each would cost and give.
 OpenVINO int8-bf16 rows run each OpenVINO INT8 graph (the recipe's and its fallback's) at CPU inference precision
@@ -72,11 +73,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from dex_edge.export import formats as F
     from dex_edge.export.api import ExportOptions, calibration_inputs, export_bundle
-    from dex_edge.export.recipes import RECIPES, BuildContext
+    from dex_edge.export.recipes import RECIPES, BuildContext, at_bf16
     from dex_edge.export.backbones import create_backbone
     from dex_edge.export.checkpoint import load_extenders
     from dex_edge.export.graph import reference_form
-    from dex_edge.export.parity import GATES, RELATIVE_KINDS, compare_arrays, gate_images, to_nchw_float
+    from dex_edge.export.parity import GATES, compare_arrays, gate_images, to_nchw_float
     from dex_edge.runtime.backends import load_backend
     from dex_edge.runtime.manifest import read_manifest
     from dex_edge.runtime.profiling import latency_stats
@@ -110,10 +111,12 @@ def main(argv: list[str] | None = None) -> int:
         # every other precision through the exporter's own recipes, gate or not, so the table can show what a
         # failing precision would have cost and given (dex-export would not write it)
         ctx = BuildContext(td / "b", "dex", fp32_onnx, tuple(adapter.int8_float_patterns), True,
-                           lambda: calibration_inputs(opts, *size), tuple(adapter.int8_sensitive_patterns))
+                           lambda: calibration_inputs(opts, *size), tuple(adapter.int8_sensitive_patterns),
+                           tuple(adapter.bf16_sensitive_patterns))
         graphs = [(e["format"], e["precision"], "", td / "b" / e["file"], e.get("inference_precision"))
                   for e in m.raw["graphs"] if e["variant"] == "dex"]
         notes = {}
+        weights = {}            # graph path -> its weights file (a bf16 graph's marked XML shares another's)
         for prec in precs:
             for fmt in ("onnx", "openvino"):
                 recipe = RECIPES.get((fmt, prec))
@@ -130,12 +133,22 @@ def main(argv: list[str] | None = None) -> int:
                     if built is None:  # the fallback has nothing different to offer for this model
                         continue
                     files, notes[f"{fmt} {prec}{label}"] = built
-                    main_file = (_set_aside(td / "b", files, f"g{len(graphs)}_") if recipe.fallback is not None
+                    prefix = f"g{len(graphs)}_" if recipe.fallback is not None else ""
+                    main_file = (_set_aside(td / "b", files, prefix) if prefix
                                  else td / "b" / files.main)  # bf16 runs the shared fp32 IR: leave it
+                    if files.weights:
+                        weights[main_file] = td / "b" / (prefix + files.weights)
                     graphs.append((fmt, prec, label, main_file, recipe.inference_precision))
         if "int8-bf16" in precs:   # the recipe runs the int8 recipe's IR (and its fallback's) at bf16
-            graphs += [(f, "int8-bf16", lab, path, RECIPES[(f, "int8-bf16")].inference_precision)
-                       for f, p, lab, path, _ in list(graphs) if (f, p) == ("openvino", "int8")]
+            for f, p, lab, path, _ in list(graphs):
+                if (f, p) != ("openvino", "int8"):
+                    continue
+                own = F.GraphFiles(main=path.name, files=[path.name, path.stem + ".bin"], weights=path.stem + ".bin")
+                files, note = at_bf16(ctx, (own, notes.get(f"{f} {p}{lab}", "")))   # its f32 marks, as the recipe
+                notes[f"openvino int8-bf16{lab}"] = note
+                graphs.append((f, "int8-bf16", lab, td / "b" / files.main,
+                               RECIPES[(f, "int8-bf16")].inference_precision))
+                weights[td / "b" / files.main] = td / "b" / files.weights
         if "int8" in precs and a.onnx_int8_sweep:
             for label, tuning in ONNX_INT8_SWEEP.items():
                 print(f"[latency_bench] building onnx int8{label}", file=sys.stderr, flush=True)
@@ -158,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         kinds = {"torch eager fp32": ("torch", "fp32")}          # label -> (backend, precision)
         for fmt, prec, label, path, inf_prec in graphs:
             name = {"onnx": "onnxruntime", "openvino": "openvino"}[fmt]
-            be = load_backend(name, path, threads=a.threads, inference_precision=inf_prec)
+            be = load_backend(name, path, threads=a.threads, inference_precision=inf_prec,
+                              weights_path=weights.get(path))
             engines[f"{name} {prec}{label}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
             kinds[f"{name} {prec}{label}"] = (name, prec)
         for f in engines.values():  # warm-up
@@ -174,7 +188,9 @@ def main(argv: list[str] | None = None) -> int:
                 samples[n].append((time.perf_counter() - t) * 1e3)
         imgs = [to_nchw_float(im) for im in gate_images(*size, n=4)]
         refs = [torch_run(im)["range"] for im in imgs]
-        relative = m.raw["backbone"].get("output_kind") in RELATIVE_KINDS   # scale-and-shift aligned, as the gate
+        # as the gate measures the dex variant's range output: not aligned (export.api._variant_kind: "range"),
+        # even for a relative backbone; only an embedding primary would be compared otherwise
+        relative = False
         rows = []
         base = np.median(samples["torch eager fp32"])
         for n in names:

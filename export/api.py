@@ -200,26 +200,29 @@ def _skill_from_meta(meta: dict, ckpt: Any):
 
 # --- running graphs for the gates ---------------------------------------------------------------------------------
 def _run_graph(fmt: str, path: Path, inputs: list[np.ndarray], inference_precision: str | None,
-               threads: int | None, feed: dict[str, np.ndarray] | None = None) -> list[dict[str, np.ndarray]]:
+               threads: int | None, feed: dict[str, np.ndarray] | None = None,
+               weights: Path | None = None) -> list[dict[str, np.ndarray]]:
     """Every gate input through the graph at ``path``, with the runtime's own backend loader; ``feed``: the
-    graph's other inputs (a class-logits graph's class features), the same for every image."""
+    graph's other inputs (a class-logits graph's class features), the same for every image; ``weights``: an
+    OpenVINO graph's weights file when it is not the graph's own stem's (a bf16 graph's marked XML shares it)."""
     from dex_edge.runtime.backends import FORMAT_BACKEND, load_backend
 
-    b = load_backend(FORMAT_BACKEND[fmt], str(path), threads=threads, inference_precision=inference_precision)
+    b = load_backend(FORMAT_BACKEND[fmt], str(path), threads=threads, inference_precision=inference_precision,
+                     weights_path=weights)
     return [b.run({INPUT_NAME: x, **(feed or {})}) for x in inputs]
 
 
 def _gate(precision: str, v: "_Variant", fmt: str, path: Path, inputs: list[np.ndarray], ip: str | None,
-          opts: ExportOptions) -> ParityResult:
+          opts: ExportOptions, weights: Path | None = None) -> ParityResult:
     """Gate one graph of variant ``v``; for ``--batch dynamic`` also as one batch of the first two gate inputs."""
     refs = v.refs
-    res = evaluate(precision, v.primary, refs, _run_graph(fmt, path, inputs, ip, opts.threads, v.feed()),
+    res = evaluate(precision, v.primary, refs, _run_graph(fmt, path, inputs, ip, opts.threads, v.feed(), weights),
                    primary_kind=v.kind, **v.gate_kwargs())
     if opts.batch != "dynamic":
         return res
     batched = np.concatenate(inputs[:2], axis=0)
     ref_b = {k: np.concatenate([refs[0][k], refs[1][k]], axis=0) for k in refs[0]}
-    rb = evaluate(precision, v.primary, [ref_b], _run_graph(fmt, path, [batched], ip, opts.threads, v.feed()),
+    rb = evaluate(precision, v.primary, [ref_b], _run_graph(fmt, path, [batched], ip, opts.threads, v.feed(), weights),
                   gate=res.gate,
                   primary_kind=v.kind, **v.gate_kwargs())
     if not rb.passed:
@@ -324,6 +327,10 @@ def _export_fp32(opts: ExportOptions, adapter, stack, v: _Variant, tensors, inpu
     v.fp32_onnx, v.fp32_result, v.fp32_note = final.name, res, note
 
 
+def _weights(ctx: BuildContext, gfiles: F.GraphFiles) -> Path | None:
+    return ctx.work / gfiles.weights if gfiles.weights else None
+
+
 def _build_and_gate(recipe: Recipe, v: _Variant, ctx: BuildContext, inputs, opts: ExportOptions,
                     prog: _Progress) -> tuple[GraphReport, dict]:
     """Build one recipe's graph, gate it, and return its report row and manifest entry."""
@@ -336,13 +343,13 @@ def _build_and_gate(recipe: Recipe, v: _Variant, ctx: BuildContext, inputs, opts
                 res = _gate("fp32", v, "onnx", ctx.work / gfiles.main, inputs, None, opts)
         else:
             res = _gate(recipe.precision, v, recipe.format, ctx.work / gfiles.main, inputs,
-                        recipe.inference_precision, opts)
+                        recipe.inference_precision, opts, _weights(ctx, gfiles))
             alt = recipe.fallback(ctx) if not res.passed and recipe.fallback is not None else None
             if alt is not None:
                 tried = f"first tried: {note}, which failed its gate ({'; '.join(res.failures)})"
                 gfiles, note = alt
                 res = _gate(recipe.precision, v, recipe.format, ctx.work / gfiles.main, inputs,
-                            recipe.inference_precision, opts)
+                            recipe.inference_precision, opts, _weights(ctx, gfiles))
                 note = f"{note}; {tried}"
             secs = time.perf_counter() - t0
     size = F.total_size(ctx.work, gfiles.files)
@@ -419,7 +426,7 @@ def _export_size(opts: ExportOptions, model: tuple, text: Any, recipes: list[Rec
         _export_fp32(opts, adapter, stack, v, tensors, inputs, work, prog)
         folded = v.folded
         ctx = BuildContext(work, v.stem, v.fp32_onnx, tuple(adapter.int8_float_patterns), opts.quiet, calibration,
-                           tuple(adapter.int8_sensitive_patterns))
+                           tuple(adapter.int8_sensitive_patterns), tuple(adapter.bf16_sensitive_patterns))
         for recipe in recipes:
             row, entry = _build_and_gate(recipe, v, ctx, inputs, opts, prog)
             report.graphs.append(row)

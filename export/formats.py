@@ -409,5 +409,51 @@ def openvino_to_int8(fp32_xml: Path, out_dir: Path, stem: str, calib_inputs: lis
     return GraphFiles(main=xml.name, files=[xml.name, f"{stem}.bin"], weights=f"{stem}.bin"), note
 
 
+#: the op types the f32 marks go on: those the CPU plugin would run at bf16 (not constants, shapes or layout ops)
+_COMPUTE_TYPES = frozenset({"Convolution", "GroupConvolution", "ConvolutionBackpropData", "MatMul", "Add", "Multiply",
+                            "Subtract", "Divide", "Relu", "Gelu", "Sigmoid", "Interpolate", "Concat"})
+
+
+def openvino_keep_f32(work: Path, graph: GraphFiles, scopes: list[str]) -> tuple[GraphFiles, str] | None:
+    """A copy of an IR's XML (``<stem>_bf16.xml``, sharing ``graph``'s weights file) in which every compute layer
+    whose name contains one of ``scopes`` carries OpenVINO's ``precise`` runtime attribute (what
+    ``ov::disable_fp16_compression`` writes), so the CPU plugin keeps it at f32 when the graph is compiled at
+    inference precision bf16. Returns the files and a note, or None when no layer matches or when OpenVINO
+    refuses to compile the marked graph (its CPU plugin rejects some f32/bf16 boundaries inside fused
+    convolution + sum nodes): the caller then runs the unmarked graph. Attributes set from Python are plain
+    strings that neither the plugin nor the serialiser reads, hence the edit of the XML itself."""
+    import xml.etree.ElementTree as ET
+
+    import openvino as ov
+
+    tree = ET.parse(work / graph.main)
+    marked = 0
+    for layer in tree.getroot().iter("layer"):
+        if layer.get("type") in _COMPUTE_TYPES and any(s in layer.get("name", "") for s in scopes):
+            rt = layer.find("rt_info")
+            if rt is None:
+                rt = ET.Element("rt_info")
+                layer.insert(0, rt)
+            ET.SubElement(rt, "attribute", {"name": "precise", "version": "0"})
+            marked += 1
+    if not marked:
+        return None
+    dst = work / f"{Path(graph.main).stem}_bf16.xml"
+    tmp = dst.with_name(dst.name + ".tmp")
+    tree.write(tmp, encoding="utf-8", xml_declaration=True)
+    weights = graph.weights or f"{Path(graph.main).stem}.bin"
+    try:   # where bf16 runs (the only CPUs its recipes export on), compiled as its Session will compile it
+        core = ov.Core()
+        core.compile_model(core.read_model(str(tmp), str(work / weights)), "CPU",
+                           {"INFERENCE_PRECISION_HINT": "bf16"} if bf16_supported()[0] else {})
+    except RuntimeError:
+        tmp.unlink()
+        return None
+    os.replace(tmp, dst)
+    files = [dst.name] + [f for f in graph.files if f != graph.main]
+    return (GraphFiles(main=dst.name, files=files, weights=weights),
+            f"{marked} layers of {', '.join(scopes)} kept at f32 (OpenVINO 'precise' marks; the weights file shared)")
+
+
 def total_size(directory: Path, names: list[str]) -> int:
     return sum(os.path.getsize(directory / n) for n in names)

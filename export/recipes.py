@@ -24,7 +24,8 @@ from dex_edge.runtime.manifest import PRECISIONS as MANIFEST_PRECISIONS
 class BuildContext:
     """What a recipe's ``build`` may use: the work directory, the variant, the gated fp32 ONNX graph (file name
     in ``work``), the adapter's INT8 float patterns, a lazy INT8 calibration set, and the adapter's INT8-sensitive
-    patterns (kept in float by the OpenVINO INT8 fallback)."""
+    patterns (kept in float by the OpenVINO INT8 fallback), and its bf16-sensitive patterns (kept at f32 in every graph
+    run at bf16)."""
 
     work: Path
     variant: str
@@ -33,6 +34,7 @@ class BuildContext:
     quiet: bool
     calibration_inputs: Callable[[], list[np.ndarray]]
     sensitive_patterns: tuple[str, ...] = ()
+    bf16_patterns: tuple[str, ...] = ()
     _cache: dict = field(default_factory=dict)
 
     def openvino_fp32(self) -> F.GraphFiles:
@@ -88,8 +90,24 @@ def _openvino_fp32(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
     return ctx.openvino_fp32(), "uncompressed fp32 IR, inference precision f32"
 
 
+def at_bf16(ctx: BuildContext, built: tuple[F.GraphFiles, str] | None) -> tuple[F.GraphFiles, str] | None:
+    """``built`` as a graph compiled at inference precision bf16 runs it: when the adapter names bf16-sensitive
+    scopes, a marked copy of its XML keeps them at f32 (``F.openvino_keep_f32``; the weights shared). Every
+    recipe that runs at bf16 goes through here, so the scopes hold for all of them."""
+    if built is None or not ctx.bf16_patterns:
+        return built
+    files, note = built
+    key = ("keep_f32", files.main)
+    if key not in ctx._cache:
+        ctx._cache[key] = F.openvino_keep_f32(ctx.work, files, list(ctx.bf16_patterns))
+    if ctx._cache[key] is None:
+        return files, note + "; no bf16-sensitive scope could be kept at f32 (no layer matched, or OpenVINO refused)"
+    marked, how = ctx._cache[key]
+    return marked, f"{note}; {how}"
+
+
 def _openvino_bf16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
-    return ctx.openvino_fp32(), "fp32 IR run with OpenVINO CPU inference precision bf16"
+    return at_bf16(ctx, (ctx.openvino_fp32(), "fp32 IR run with OpenVINO CPU inference precision bf16"))
 
 
 def _openvino_fp16(ctx: BuildContext) -> tuple[F.GraphFiles, str]:
@@ -119,7 +137,8 @@ def _openvino_int8_bf16(ctx: BuildContext, keep_sensitive: bool = False) -> tupl
     """The int8 recipe's IR, run at CPU inference precision bf16: what NNCF leaves unquantised (attention's
     activation-by-activation MatMuls inside the fused SDPA, softmax, norms, the float scopes) runs at bf16."""
     built = _openvino_int8(ctx, keep_sensitive)
-    return None if built is None else (built[0], built[1] + "; unquantised operations at inference precision bf16")
+    return at_bf16(ctx, None if built is None else
+                    (built[0], built[1] + "; unquantised operations at inference precision bf16"))
 
 
 RECIPES: dict[tuple[str, str], Recipe] = {

@@ -423,3 +423,93 @@ def test_checkpoint_probe_and_extenders_go_into_the_bundle(tmp_path):
     src = read_bundle_extenders(Bundle.open(out))
     assert src.layers == stack.layers and src.E.shape == (6, 12, 192)
     np.testing.assert_array_equal(src.E[0], stack[0].E.detach().numpy())
+
+
+def test_bf16_sensitive_scopes_are_kept_at_f32_in_every_bf16_graph(tmp_path, monkeypatch):
+    """An adapter's bf16-sensitive scopes (issue 17: Depth Anything's patch embedding and head) are marked
+    ``precise`` in a copy of the IR's XML that shares the weights file, so OpenVINO compiles those layers at f32
+    while the rest of the graph runs at bf16. On every CPU: the marks are on exactly the compute layers of the
+    scopes, OpenVINO reads the marked XML with the shared weights, and at f32 it computes bit-identically to the
+    unmarked graph (a mark only forbids lowering). Where bf16 runs: the bf16 and int8-bf16 recipes both get the
+    marks, the manifest names the marked XML with the shared weights, and a Session's compiled graph runs the
+    marked convolution at f32 and the others at bf16."""
+    import dataclasses
+    import xml.etree.ElementTree as ET
+
+    import openvino as ov
+
+    from dex_edge.export import api
+    from dex_edge.export import formats as F
+    from dex_edge.runtime.session import Session
+
+    head = ("/model/out/",)                        # the tiny model's prediction head (a 1x1 convolution)
+    out = tmp_path / "f"
+    export_bundle(ExportOptions(out=out, formats=("openvino",), precisions=("fp32",), quiet=True))
+    src = F.GraphFiles(main="dex_fp32.xml", files=["dex_fp32.xml", "dex_fp32.bin"], weights="dex_fp32.bin")
+    work = tmp_path / "w"
+    work.mkdir()
+    for n in src.files:
+        (work / n).write_bytes((out / n).read_bytes())
+    marked, note = F.openvino_keep_f32(work, src, list(head))
+    assert (marked.main, marked.weights, marked.files) == ("dex_fp32_bf16.xml", "dex_fp32.bin",
+                                                           ["dex_fp32_bf16.xml", "dex_fp32.bin"])
+    assert sorted(p.name for p in work.iterdir()) == ["dex_fp32.bin", "dex_fp32.xml", "dex_fp32_bf16.xml"]
+    layers = {la.get("name"): la for la in ET.parse(work / marked.main).getroot().iter("layer")}
+    precise = {n for n, la in layers.items() if la.find("rt_info/attribute[@name='precise']") is not None}
+    expected = {n for n, la in layers.items() if "/model/out/" in n and la.get("type") in F._COMPUTE_TYPES}
+    assert precise == expected and precise and f"{len(precise)} layers of /model/out/ kept at f32" in note
+    assert F.openvino_keep_f32(work, src, ["/no/such/scope/"]) is None       # nothing matched: no file written
+    assert not (work / "dex_fp32_bf16.xml.tmp").exists()
+    core = ov.Core()
+    x = np.random.default_rng(0).uniform(0, 255, (1, 3, 84, 126)).astype(np.float32)   # the demo size
+    runs = [core.compile_model(core.read_model(str(work / xml), str(work / "dex_fp32.bin")), "CPU",
+                               {"INFERENCE_PRECISION_HINT": "f32"})({"image": x}) for xml in (src.main, marked.main)]
+    for a, b in zip(runs[0].values(), runs[1].values()):
+        np.testing.assert_array_equal(a, b)
+    ok, _ = F.bf16_supported()
+    if not ok:         # OpenVINO would only emulate bf16 here; the recipes refuse it (tested above)
+        return
+
+    real_resolve = api._resolve_model
+
+    def with_bf16_scopes(opts):
+        adapter, *rest = real_resolve(opts)
+        return (dataclasses.replace(adapter, bf16_sensitive_patterns=head), *rest)
+
+    monkeypatch.setattr(api, "_resolve_model", with_bf16_scopes)
+    out = tmp_path / "b"
+    rep = export_bundle(ExportOptions(out=out, formats=("openvino",), precisions=("fp32", "bf16", "int8", "int8-bf16"),
+                                      calib_samples=4, quiet=True))
+    entries = {e["precision"]: e for e in read_manifest(out).raw["graphs"] if e["variant"] == "dex"}
+    assert (entries["bf16"]["file"], entries["bf16"]["weights"]) == ("dex_fp32_bf16.xml", "dex_fp32.bin")
+    assert (entries["int8-bf16"]["file"], entries["int8-bf16"]["weights"]) == ("dex_int8_bf16.xml", "dex_int8.bin")
+    assert entries["int8"]["file"] == "dex_int8.xml"                             # run at f32: unmarked
+    for g in rep.graphs:
+        assert ("kept at f32" in g.note) == (g.precision in ("bf16", "int8-bf16")), (g.precision, g.note)
+    Bundle.open(out).verify_all()
+    def conv_precisions(s: Session) -> dict[str, str]:
+        convs = {}
+        for op in s._backend._compiled.get_runtime_model().get_ops():
+            rt = op.get_rt_info()
+            if rt["layerType"].astype(str) == "Convolution":
+                convs[rt["originalLayersNames"].astype(str)] = rt["runtimePrecision"].astype(str)
+        return convs
+
+    img = np.random.default_rng(3).integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    for prec in ("bf16", "int8-bf16"):
+        s = Session(out, backend="openvino", precision=prec)
+        convs = conv_precisions(s)
+        in_head = {p for n, p in convs.items() if "/model/out/" in n}
+        rest = {p for n, p in convs.items() if "/model/out/" not in n}
+        assert in_head == {"f32"}, (prec, convs)
+        # the rest at bf16 (bf16) or quantised (int8-bf16: the patch embedding and fuse convolutions are INT8)
+        assert rest == ({"bf16"} if prec == "bf16" else {"u8"}), (prec, convs)
+        r = s.run(img).range_m
+        assert np.isfinite(r).all() and (r > 0).any()
+    # without the marks the same head convolutions run at bf16: the marks are what keeps them at f32
+    core = ov.Core()
+    plain = core.compile_model(core.read_model(str(out / "dex_int8.xml")), "CPU", {"INFERENCE_PRECISION_HINT": "bf16"})
+    head_plain = {op.get_rt_info()["runtimePrecision"].astype(str) for op in plain.get_runtime_model().get_ops()
+                  if op.get_rt_info()["layerType"].astype(str) == "Convolution"
+                  and "/model/out/" in op.get_rt_info()["originalLayersNames"].astype(str)}
+    assert head_plain == {"bf16"}

@@ -24,13 +24,13 @@ def _ckpt(adapter, path, seed=0):
 
 
 def _assert_float_scopes_match(adapter, onnx_path):
-    """Every sub-module INT8 keeps in float names real nodes of the exported graph (a renamed module would
-    otherwise silently quantise the head)."""
+    """Every sub-module INT8 keeps in float, and every one a bf16 graph keeps at f32, names real nodes of the
+    exported graph (a renamed module would otherwise silently quantise the head or lower it to bf16)."""
     import onnx
 
     names = [n.name for n in onnx.load(str(onnx_path), load_external_data=False).graph.node]
     assert adapter.int8_float_patterns
-    for pat in adapter.int8_float_patterns + adapter.int8_sensitive_patterns:
+    for pat in adapter.int8_float_patterns + adapter.int8_sensitive_patterns + adapter.bf16_sensitive_patterns:
         assert any(pat in n for n in names), f"{pat} matches no node of {onnx_path.name}"
 
 

@@ -68,6 +68,10 @@ class BackboneAdapter:
     #: (the OpenVINO INT8 recipe's fallback): the layer groups a per-layer sensitivity measurement found costliest
     #: (``benchmarks/int8_sensitivity.py``), so a model that quantises well keeps its faster all-INT8 graph.
     int8_sensitive_patterns: tuple[str, ...] = ()
+    #: node-name patterns kept at f32 in every graph compiled at OpenVINO inference precision bf16 (bf16 and
+    #: int8-bf16; marked ``precise`` in the IR, ``export.formats.openvino_keep_f32``): the layers whose bf16
+    #: rounding a measurement found to cost the gate, typically the first and the last.
+    bf16_sensitive_patterns: tuple[str, ...] = ()
 
     # --- what subclasses implement -------------------------------------------------------------------------
     def sites(self) -> list[BlockSite]:

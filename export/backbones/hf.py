@@ -233,7 +233,14 @@ def build_depthanything(variant: str | None = None, weights=None, **unknown) -> 
                                 # measured on the 518² DA-v2-small-sized subject (benchmarks/int8_sensitivity.py,
                                 # fixture-filled weights): OpenVINO INT8 δ1 0.779 all INT8, 0.856 with the patch
                                 # embedding in float, 0.847 with the neck, 0.984 with both (gate 0.95)
-                                int8_sensitive_patterns=("/model/backbone/embeddings/", "/model/neck/"))
+                                int8_sensitive_patterns=("/model/backbone/embeddings/", "/model/neck/"),
+                                # same subject, the INT8 fallback's IR compiled at bf16 (int8-bf16), the gate's δ1
+                                # (range, not aligned; gate 0.95): 0.950 with the patch embedding and head at f32,
+                                # 0.957 with the reassemble stage too, at no measurable cost. Aligned, everything at
+                                # bf16 gives 0.940 and the whole neck at f32 0.963, but that takes int8-bf16 from
+                                # 2.4x to 1.8x its fp32 (f32 convolutions at 148² and 296²)
+                                bf16_sensitive_patterns=("/model/backbone/embeddings/", "/model/neck/reassemble_stage/",
+                                                         "/model/head/"))
 
 
 # --- MiDaS / DPT ----------------------------------------------------------------------------------------------
