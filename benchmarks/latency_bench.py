@@ -143,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
             for f, p, lab, path, _ in list(graphs):
                 if (f, p) != ("openvino", "int8"):
                     continue
-                own = F.GraphFiles(main=path.name, files=[path.name, path.stem + ".bin"], weights=path.stem + ".bin")
+                w = weights[path].name      # recorded when the int8 graph was built
+                own = F.GraphFiles(main=path.name, files=[path.name, w], weights=w)
                 files, note = at_bf16(ctx, (own, notes.get(f"{f} {p}{lab}", "")))   # its f32 marks, as the recipe
                 notes[f"openvino int8-bf16{lab}"] = note
                 graphs.append((f, "int8-bf16", lab, td / "b" / files.main,
