@@ -445,7 +445,7 @@ def openvino_keep_f32(work: Path, graph: GraphFiles, scopes: list[str]) -> tuple
     try:   # where bf16 runs (the only CPUs its recipes export on), compiled as its Session will compile it
         core = ov.Core()
         core.compile_model(core.read_model(str(tmp), str(work / weights)), "CPU",
-                           {"INFERENCE_PRECISION_HINT": "bf16"} if bf16_supported()[0] else {})
+                           {"INFERENCE_PRECISION_HINT": "bf16" if bf16_supported()[0] else "f32"})
     except RuntimeError:
         tmp.unlink()
         return None

@@ -128,6 +128,27 @@ def current_rss_mb() -> float:
         return peak_rss_mb()
 
 
+#: oneDNN's ``ONEDNN_MAX_CPU_ISA`` levels (the ones that bound a flag listed here) -> the flags of
+#: ``INTERESTING_FLAGS`` that level still lets oneDNN use. OpenVINO's CPU plugin runs on oneDNN, so under a cap
+#: its bf16 and VNNI kernels are gone, as on a CPU that lacks them; levels not listed (AMX ones, ALL) cap nothing.
+_ONEDNN_CAP_KEEPS: dict[str, frozenset[str]] = {
+    **{lvl: frozenset({"avx2", "fma"}) for lvl in ("SSE41", "AVX", "AVX2")},
+    **{lvl: frozenset({"avx2", "fma", "avx_vnni"}) for lvl in ("AVX2_VNNI", "AVX2_VNNI_2")},
+    "AVX512_CORE": frozenset({"avx2", "fma", "avx512f", "avx512bw"}),
+    "AVX512_CORE_VNNI": frozenset({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni"}),
+    "AVX512_CORE_BF16": frozenset({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_bf16"}),
+    "AVX512_CORE_FP16": frozenset({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx_vnni", "avx512_bf16",
+                                   "avx512_fp16"}),
+}
+_X86_VECTOR = frozenset(f for f in INTERESTING_FLAGS if f.startswith(("avx", "fma", "amx")))
+
+
+def _onednn_cap() -> str | None:
+    """The ``ONEDNN_MAX_CPU_ISA`` level in force when it removes anything (upper-cased), else None."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    return cap if cap in _ONEDNN_CAP_KEEPS else None
+
+
 @dataclass(frozen=True)
 class CpuInfo:
     """What the CPU is: model name, core counts and the ISA flags that decide fp32/bf16/int8 speed."""
@@ -139,6 +160,7 @@ class CpuInfo:
     machine: str
     avx512_bf16: bool
     amx: bool
+    isa_cap: str | None = None  # ONEDNN_MAX_CPU_ISA when it hid flags above it (they are not in ``flags``)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -166,7 +188,8 @@ class CpuInfo:
         no = [n for f, n in (("avx512f", "AVX-512"), ("avx512_vnni", "VNNI"), ("amx_tile", "AMX"))
               if not self.has(f) and not (n == "VNNI" and self.has("avx_vnni"))]
         parts = yes + [f"no {n}" for n in no if n != base]
-        return base + (f" ({', '.join(parts)})" if parts else "")
+        capped = f" [ONEDNN_MAX_CPU_ISA={self.isa_cap}]" if self.isa_cap else ""
+        return base + (f" ({', '.join(parts)})" if parts else "") + capped
 
     def int8_fast(self) -> bool:
         """VNNI / AMX-INT8 (x86) or dotprod / i8mm (ARM): INT8 dot products in hardware."""
@@ -191,14 +214,16 @@ class CpuInfo:
         }
 
 
-_CPU_CACHE: CpuInfo | None = None
+_CPU_CACHE: dict[str | None, CpuInfo] = {}   # per ONEDNN_MAX_CPU_ISA level in force
 
 
 def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> CpuInfo:
-    """Read the CPU model and flags (Linux /proc/cpuinfo; falls back to :mod:`platform` elsewhere). Cached."""
-    global _CPU_CACHE
-    if _CPU_CACHE is not None and cpuinfo_path == "/proc/cpuinfo":
-        return _CPU_CACHE
+    """Read the CPU model and flags (Linux /proc/cpuinfo; falls back to :mod:`platform` elsewhere). Cached.
+    Under ``ONEDNN_MAX_CPU_ISA`` the x86 vector flags above that level are dropped: OpenVINO cannot use them, so the
+    cap stands in faithfully for a CPU without them (bf16 refused, INT8 not counted as fast)."""
+    cap = _onednn_cap()
+    if cpuinfo_path == "/proc/cpuinfo" and cap in _CPU_CACHE:
+        return _CPU_CACHE[cap]
     model, flags = "", set()
     try:
         with open(cpuinfo_path, encoding="utf-8", errors="replace") as f:
@@ -221,12 +246,14 @@ def cpu_info(cpuinfo_path: str = "/proc/cpuinfo") -> CpuInfo:
         physical = psutil.cpu_count(logical=False)
     except ImportError:
         pass
+    hidden = {f for f in flags if f in _X86_VECTOR and f not in _ONEDNN_CAP_KEEPS[cap]} if cap else set()
+    flags = set(flags) - hidden
     have = tuple(f for f in INTERESTING_FLAGS if f in flags)
     info = CpuInfo(model=model, logical_cores=os.cpu_count() or 1, physical_cores=physical, flags=have,
                    machine=platform.machine(), avx512_bf16="avx512_bf16" in flags,
-                   amx=any(f.startswith("amx") for f in flags))
+                   amx=any(f.startswith("amx") for f in flags), isa_cap=cap if hidden else None)
     if cpuinfo_path == "/proc/cpuinfo":
-        _CPU_CACHE = info
+        _CPU_CACHE[cap] = info
     return info
 
 

@@ -519,14 +519,49 @@ def test_latency_helpers():
     assert abs(r.ratio - 1.1) < 1e-12 and r.lo <= r.ratio <= r.hi and abs(r.mean_pair_ratio - 1.1) < 1e-12
 
 
-def test_cpu_info_flags(tmp_path):
+def test_cpu_info_flags(tmp_path, monkeypatch):
     from dex_edge.runtime.profiling import cpu_info
 
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     f = tmp_path / "cpuinfo"
     f.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile "
                  "amx_bf16\n")
     c = cpu_info(str(f))
     assert c.model == "Test CPU 9000" and c.avx512_bf16 and c.amx and "amx_bf16" in c.flags
+
+
+def test_cpu_info_honours_the_onednn_isa_cap(tmp_path, monkeypatch):
+    """Under ONEDNN_MAX_CPU_ISA, OpenVINO (oneDNN) cannot use the flags above the level, so cpu_info drops them:
+    the cap then stands in for a CPU without them (bf16 refused before any export work, INT8 not counted as fast)
+    and says so in the ISA line. Found by running the export tests under the AVX2 cap on an avx512_bf16 Zen 4,
+    where the exporter accepted int8-bf16 and OpenVINO then failed to compile it."""
+    from dex_edge.runtime.profiling import cpu_info
+
+    f = tmp_path / "cpuinfo"
+    f.write_text("processor\t: 0\nmodel name\t: Zen 4\nflags\t\t: fpu avx2 fma avx512f avx512bw avx512_vnni "
+                 "avx512_bf16\n")
+    expect = {   # level -> (flags left, bf16 natively, INT8 fast)
+        None: ({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16"}, True, True),
+        "avx2": ({"avx2", "fma"}, False, False),
+        "AVX512_CORE": ({"avx2", "fma", "avx512f", "avx512bw"}, False, False),
+        "AVX512_CORE_VNNI": ({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni"}, False, True),
+        "AVX512_CORE_BF16": ({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16"}, True, True),
+        "ALL": ({"avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16"}, True, True),
+    }
+    for level, (flags, bf16, int8_fast) in expect.items():
+        if level is None:
+            monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+        else:
+            monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", level)
+        c = cpu_info(str(f))
+        assert set(c.flags) == flags, level
+        assert c.precision_support()["bf16"][0] is bf16 and c.precision_support()["int8-bf16"][0] is bf16, level
+        assert c.int8_fast() is int8_fast and c.avx512_bf16 is bf16, level
+        hid = level not in (None, "ALL", "AVX512_CORE_BF16")   # BF16 hides nothing this CPU has
+        assert (c.isa_cap is not None) is hid and ("ONEDNN_MAX_CPU_ISA" in c.isa()) is hid, (level, c.isa())
+    assert cpu_info(str(f)).isa_cap is None
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert cpu_info(str(f)).isa() == "AVX2+FMA (no AVX-512, no VNNI, no AMX) [ONEDNN_MAX_CPU_ISA=AVX2]"
 
 
 def test_intrinsics_mapped_back_to_image():
