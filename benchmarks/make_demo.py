@@ -25,7 +25,8 @@ Timings and metrics go to ``benchmarks/results/make_demo.json`` (``--results``).
 
 Every stage resumes: renders skip the files already there, the teacher continues from the training state it
 saves in ``--work`` every 250 steps (bit-identical to an uninterrupted run at the same thread count), dex-train
-from its ``.state``; re-run the same command after an interruption. Candidate worlds: ``--teacher-fov`` and
+from its ``.state``; re-run the same command after an interruption. Candidate worlds: ``--size WxH`` runs every
+stage at another working size (multiples of 14; its renders and image folders get their own names), ``--teacher-fov`` and
 ``--ext-fov`` change the render FOVs (their caches get their own names), ``--teacher-init W`` trains the
 teacher as a further phase from weights ``W`` (fresh Adam and schedule; its own state file), ``--ext-seed``
 trains another Extender seed next to the others (own checkpoint and probe bundle in ``--work``, so seeds can
@@ -52,7 +53,6 @@ PROBE_NPZ = ASSETS / "demo_probe.npz"
 
 #: the demo's working size (W, H): 9 x 6 patches of 14 px, the 3:2 aspect of ScanNet++'s DSLR images
 DEMO_SIZE = (126, 84)
-RENDER_SIZE = DEMO_SIZE           # every render is made at the working size (the evaluation renders are too)
 TEACHER_FOV = (80.0, 100.0)       # default horizontal FOV range of the teacher's renders (--teacher-fov)
 SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000, 600_000, 650_000
 HELDOUT_VIEWS = 64                # perspective renders of the Extenders' held-out consistency check
@@ -99,7 +99,7 @@ def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[
 
 
 def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
-    w, h = RENDER_SIZE
+    w, h = a.size
     fov = "" if tuple(a.teacher_fov) == TEACHER_FOV else f"_fov{a.teacher_fov[0]:g}-{a.teacher_fov[1]:g}"
     return (work / f"teacher_train_{a.n_train}_{w}x{h}{fov}.npz", work / f"teacher_val_{a.n_val}_{w}x{h}{fov}.npz")
 
@@ -109,9 +109,14 @@ def _seed_suffix(a) -> str:
     return "" if a.ext_seed == 0 else f"_s{a.ext_seed}"
 
 
+def _size_suffix(a) -> str:
+    """What names a render folder of another working size (the demo's 126x84 keeps the plain names)."""
+    return "" if tuple(a.size) == DEMO_SIZE else f"_{a.size[0]}x{a.size[1]}"
+
+
 def _fov_folder(work: Path, name: str, a) -> Path:
-    """A render folder of the Extender images' FOV (the 90° default keeps the plain name)."""
-    return work / (name if a.ext_fov == 90.0 else f"{name}_fov{a.ext_fov:g}")
+    """A render folder of the Extender images' FOV and size (the 90°, 126x84 default keeps the plain name)."""
+    return work / ((name if a.ext_fov == 90.0 else f"{name}_fov{a.ext_fov:g}") + _size_suffix(a))
 
 
 def stage_render(work: Path, a) -> dict:
@@ -120,13 +125,13 @@ def stage_render(work: Path, a) -> dict:
 
     trp, vap = _teacher_paths(work, a)
     if not vap.exists():
-        render_dataset(vap, a.n_val, seed=SEED_VAL, size=RENDER_SIZE, fov_range=tuple(a.teacher_fov),
+        render_dataset(vap, a.n_val, seed=SEED_VAL, size=tuple(a.size), fov_range=tuple(a.teacher_fov),
                        workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
     if not trp.exists():
-        render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=RENDER_SIZE, fov_range=tuple(a.teacher_fov),
+        render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=tuple(a.size), fov_range=tuple(a.teacher_fov),
                        workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
     return {"train": str(trp), "val": str(vap), "train_views": a.n_train, "val_views": a.n_val,
-            "size_wh": list(RENDER_SIZE), "fov_deg": list(a.teacher_fov), "pose": DEMO_POSE, "workers": a.workers}
+            "size_wh": list(a.size), "fov_deg": list(a.teacher_fov), "pose": DEMO_POSE, "workers": a.workers}
 
 
 def stage_teacher(work: Path, a) -> dict:
@@ -141,19 +146,20 @@ def stage_teacher(work: Path, a) -> dict:
     phase = "" if a.teacher_init is None else f".from-{Path(a.teacher_init).stem}"
     state = work / (tr.stem + phase + ".teacher.state")
     r = train_teacher(tr, va, TEACHER, steps=a.teacher_steps, batch=16, lr=a.teacher_lr, seed=0,
-                      time_budget_s=a.teacher_budget_s, eval_every=250, size=DEMO_SIZE, threads=a.threads,
+                      time_budget_s=a.teacher_budget_s, eval_every=250, size=tuple(a.size), threads=a.threads,
                       jitter=0.15, quiet=a.quiet, ckpt_every=250, state=state, resume=state.is_file(),
                       init=a.teacher_init)
     return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s, "init": a.teacher_init}
 
 
 def stage_images(work: Path, a) -> dict:
-    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, DEMO_SIZE, "h", a.ext_fov, a.workers,
+    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, tuple(a.size), "h", a.ext_fov, a.workers,
                             a.quiet)
-    prb = render_png_folder(work / "probe_images", a.n_probe_images, SEED_PROBE, DEMO_SIZE, "half_short", 45.0,
+    prb = render_png_folder(work / ("probe_images" + _size_suffix(a)), a.n_probe_images, SEED_PROBE, tuple(a.size),
+                            "half_short", 45.0,
                             a.workers, a.quiet)
     # the held-out consistency renders too, so that Extender seeds run side by side only read shared folders
-    held = render_png_folder(_fov_folder(work, "heldout_ext", a), HELDOUT_VIEWS, SEED_HELDOUT, DEMO_SIZE, "h",
+    held = render_png_folder(_fov_folder(work, "heldout_ext", a), HELDOUT_VIEWS, SEED_HELDOUT, tuple(a.size), "h",
                              a.ext_fov, a.workers, a.quiet)
     return {"ext_images": str(ext), "probe_images": str(prb), "heldout_images": str(held), "ext_fov_deg": a.ext_fov}
 
@@ -170,7 +176,7 @@ def stage_extenders(work: Path, a) -> dict:
                       out=str(trained),
                       layers=list(range(6)), num_extenders=12, rank=20, steps=a.ext_steps, batch=a.ext_batch,
                       lr=a.ext_lr, seed=a.ext_seed, fov_deg=a.ext_fov, fill=tuple(a.ext_fill), k_ranges=a.ext_k_ranges,
-                      size=(DEMO_SIZE[1], DEMO_SIZE[0]), ckpt_every=25, resume=state_path(trained).is_file(), device="cpu",
+                      size=(a.size[1], a.size[0]), ckpt_every=25, resume=state_path(trained).is_file(), device="cpu",
                       quiet=a.quiet)
     r = train(cfg)
     from dex_edge.calib.atomic import write_bytes_atomic
@@ -191,10 +197,11 @@ def heldout_consistency(work: Path, a, n: int = HELDOUT_VIEWS) -> dict:
     from dex_edge.train.data import PerspectiveDataset
     from dex_edge.train.trainer import evaluate
 
-    folder = render_png_folder(_fov_folder(work, "heldout_ext", a), n, SEED_HELDOUT, DEMO_SIZE, "h", a.ext_fov, a.workers, True)
+    folder = render_png_folder(_fov_folder(work, "heldout_ext", a), n, SEED_HELDOUT, tuple(a.size), "h", a.ext_fov,
+                               a.workers, True)
     ck = load_extenders(EXTENDERS)
     ad = create_backbone("tiny", weights=str(TEACHER))
-    ds = PerspectiveDataset(str(folder), size=DEMO_SIZE, fov_deg=a.ext_fov, seed=4242, fill=tuple(a.ext_fill),
+    ds = PerspectiveDataset(str(folder), size=tuple(a.size), fov_deg=a.ext_fov, seed=4242, fill=tuple(a.ext_fill),
                             k_ranges=a.ext_k_ranges,
                             fixed_epoch=0)
     with torch.no_grad():
@@ -203,11 +210,12 @@ def heldout_consistency(work: Path, a, n: int = HELDOUT_VIEWS) -> dict:
     return {"images": len(ds), "loss_no_extenders": l0, "loss_extenders": l1, "reduction_pct": 100 * (1 - l1 / l0)}
 
 
-def export_demo_bundle(out: Path, quiet: bool = True, formats=("onnx",), with_base: bool = False):
+def export_demo_bundle(out: Path, quiet: bool = True, formats=("onnx",), with_base: bool = False,
+                       size_wh: tuple[int, int] = DEMO_SIZE):
     from dex_edge.export.api import ExportOptions, export_bundle
 
     return export_bundle(ExportOptions(out=out, formats=tuple(formats), precisions=("fp32",), force=True,
-                                       quiet=quiet, with_base=with_base, size=(DEMO_SIZE[1], DEMO_SIZE[0])))
+                                       quiet=quiet, with_base=with_base, size=(size_wh[1], size_wh[0])))
 
 
 def stage_probe(work: Path, a) -> dict:
@@ -222,9 +230,9 @@ def stage_probe(work: Path, a) -> dict:
     from dex_edge.runtime.probe_fit import collect_samples, fit_bundle_probe, read_bundle_extenders
 
     bundle = work / ("bundle_probe" + _seed_suffix(a))    # one per seed: seeds may run side by side
-    export_demo_bundle(bundle, quiet=True)
+    export_demo_bundle(bundle, quiet=True, size_wh=tuple(a.size))
     s = Session(bundle, backend="onnxruntime", threads=1, auto_decode=False)
-    imgs = list_images(work / "probe_images")
+    imgs = list_images(work / ("probe_images" + _size_suffix(a)))
     samples = collect_samples(s, imgs, a.n_probe, seed=a.probe_seed,
                               progress=None if a.quiet else (lambda it: tqdm(it, desc="probe samples")))
     ext = read_bundle_extenders(Bundle.open(bundle), ckpt=EXTENDERS)
@@ -259,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--stages", default="render,teacher,images,extenders,probe")
     p.add_argument("--work", default="/tmp/dex_demo", help="working folder for renders and bundles")
+    p.add_argument("--size", type=_size_wh, default=DEMO_SIZE,
+                   help="WxH working size of every render and training stage, multiples of 14 (default 126x84, "
+                        "the shipped demo's; another size gets its own render caches in --work: build such a "
+                        "world in its own $DEX_EDGE_DEMO_ASSETS)")
     p.add_argument("--workers", type=int, default=2, help="render processes")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads for the training stages")
     p.add_argument("--n-train", type=int, default=20000)
@@ -296,6 +308,16 @@ def _existing_file(text: str) -> str:
     if not Path(text).is_file():
         raise argparse.ArgumentTypeError(f"{text!r}: no such file (expected teacher weights, .safetensors)")
     return text
+
+
+def _size_wh(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected WxH pixels, e.g. 252x168") from None
+    if w < 14 or h < 14 or w % 14 or h % 14:
+        raise argparse.ArgumentTypeError(f"{text!r}: W and H must be positive multiples of 14 (the patch size)")
+    return w, h
 
 
 def _fov_range(text: str) -> tuple[float, float]:

@@ -13,7 +13,8 @@ class InputImageError(DexError, ValueError):
 
 
 class BackendUnavailableError(DexError, ImportError):
-    """The asked-for inference backend is not installed (the message names the pip extra that brings it)."""
+    """The asked-for inference backend is not installed (the message names the pip extra that brings it), or it
+    cannot run the asked-for graph on this CPU (bf16 without the instructions; a compile the backend refuses)."""
 
 
 class CameraMismatchError(DexError, ValueError):

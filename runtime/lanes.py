@@ -17,7 +17,7 @@ import numpy as np
 from dex_edge.runtime.errors import BundleError
 from dex_edge.runtime.manifest import GraphEntry
 from dex_edge.runtime.postprocess import Postprocessor
-from dex_edge.runtime.precision import PrecisionChoice, choose_precision, inference_precision
+from dex_edge.runtime.precision import PrecisionChoice, choose_precision, inference_precision, require_native
 from dex_edge.runtime.preprocess import Preprocessor
 from dex_edge.runtime.segmentation import default_graph_inputs
 from dex_edge.runtime.sizes import size_label
@@ -66,6 +66,7 @@ def _load(bundle: Any, size: tuple[int, int], req: LaneRequest, plan: Any
     outputs checked against the manifest before it runs (the probe runs graphs)."""
     if req.precision != "auto":
         name, g = bundle.pick_backend(req.backend, req.variant, req.precision, size)
+        require_native(bundle.dir / g.file, req.precision, inference_precision(name, g))
         backend = bundle.load_backend(g, name, req.threads, inference_precision(name, g), req.options)
         _check_io(bundle, g, backend, plan, bundle.input_at(size).name, req.variant)
         return name, g, backend, None, None

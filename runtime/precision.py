@@ -16,8 +16,10 @@ and rarely without. :func:`choose_precision`
    the probe stays within the budget unless a candidate is more than twice as slow as the slowest before it or the
    expected-fastest graph's first inference is alone longer; candidates the budget did not reach are listed as not
    probed, and where no candidate got a second inference the first ones are compared. A variant with one runnable
-   graph is not probed at all. Load (compile) times are reported per candidate, not counted. The winner's first
-   inference is returned with it and serves as the Session's warm-up;
+   graph is not probed at all. Load (compile) times are reported per candidate, not counted. A candidate the
+   backend refuses to compile here (``BackendUnavailableError``, e.g. bf16 kernels missing under
+   ``ONEDNN_MAX_CPU_ISA=AVX2``) is skipped with the backend's reason; a hash or manifest error still fails closed.
+   The winner's first inference is returned with it and serves as the Session's warm-up;
 3. picks the lowest median (of the rounds, else of the first inferences), except that a more accurate graph
    (fp32 > fp16 > bf16 > int8 > int8-bf16) within ``tolerance`` (5 %) of the fastest wins: a few percent is not
    worth the accuracy;
@@ -41,6 +43,7 @@ from typing import Any, Callable
 import numpy as np
 
 from dex_edge.runtime.manifest import PRECISIONS, GraphEntry
+from dex_edge.runtime.errors import BackendUnavailableError
 
 #: more accurate first: among graphs within ``tolerance`` of the fastest, the first of these wins
 ACCURACY_ORDER = PRECISIONS
@@ -64,6 +67,24 @@ def inference_precision(backend: str, graph: GraphEntry) -> str | None:
     if backend != "openvino":
         return graph.inference_precision
     return graph.inference_precision or OV_INFERENCE_PRECISION[graph.precision]
+
+
+def require_native(graph_path: Any, precision: str, inference_prec: str | None) -> None:
+    """An explicitly asked-for ``precision`` whose graph compiles at inference precision bf16 runs only where the
+    CPU has bf16 instructions (:meth:`~dex_edge.runtime.profiling.CpuInfo.precision_support`, which honours
+    ``ONEDNN_MAX_CPU_ISA``): elsewhere OpenVINO either emulates it slowly or cannot build its kernels, so it is
+    refused before anything is compiled, as the exporter refuses to make such a graph there."""
+    if inference_prec != "bf16":
+        return
+    from dex_edge.runtime.profiling import cpu_info
+
+    cpu = cpu_info()
+    native, why = cpu.precision_support()["bf16"]
+    if not native:
+        raise BackendUnavailableError(
+            f"{graph_path}: precision={precision!r} runs at OpenVINO inference precision bf16, but {why} "
+            f"({cpu.isa()}); use precision='auto' (the fastest of the bundle's graphs that run natively here) "
+            "or 'fp32'")
 
 
 @dataclass
@@ -206,7 +227,14 @@ def _probe(runnable: list[Candidate], found: dict[tuple[str, str], GraphEntry],
                             f"spent, one inference predicted at {predicted_ms:.0f} ms)")
             continue
         t = time.perf_counter()
-        loaded[(c.backend, c.precision)] = load(found[(c.backend, c.precision)], c.backend)
+        try:
+            loaded[(c.backend, c.precision)] = load(found[(c.backend, c.precision)], c.backend)
+        except BackendUnavailableError as e:
+            # the backend refused to compile this graph here (e.g. bf16 where its kernels are not available,
+            # as under ONEDNN_MAX_CPU_ISA=AVX2 on a bf16 CPU): one candidate fewer, not a failed start-up.
+            # Hash or manifest errors (BundleError) are not caught: they fail closed.
+            c.skipped = f"could not be loaded here: {e}"
+            continue
         c.load_ms = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         first[(c.backend, c.precision)] = loaded[(c.backend, c.precision)].run(feed)  # allocations, kernels
@@ -272,7 +300,11 @@ def choose_precision(bundle: Any, variant: str, backends: list[str], threads: in
         keep = load(found[(only.backend, only.precision)], only.backend)
     else:
         keep, first, probe_ms = _probe(runnable, found, load, feed, budget_s)
-        best, why = _pick([c for c in runnable if c.median_ms is not None], tolerance)
+        ran = [c for c in runnable if c.median_ms is not None]
+        if not ran:
+            have = "; ".join(f"{c.backend} {c.precision}: {c.skipped or c.not_probed}" for c in runnable)
+            raise BundleError(f"{bundle.dir}: precision='auto' could load none of the {variant} graphs ({have})")
+        best, why = _pick(ran, tolerance)
         keep, outputs = keep[(best.backend, best.precision)], first[(best.backend, best.precision)]
         rounds = len(best.times_ms)
         how = f"{rounds} interleaved rounds" if rounds else "first inferences only (no time for a second round)"
@@ -281,6 +313,9 @@ def choose_precision(bundle: Any, variant: str, backends: list[str], threads: in
         unreached = [f"{c.backend} {c.precision}" for c in runnable if c.not_probed]
         if unreached:
             why += f"; not probed (budget spent): {', '.join(unreached)}"
+        refused = [f"{c.backend} {c.precision}" for c in runnable if c.skipped]
+        if refused:
+            why += f"; could not be loaded here: {', '.join(refused)}"
     choice = PrecisionChoice(best.backend, best.precision, why, [c for c, _ in listed], False, probe_ms,
                              str(path) if path is not None else None)
     if path is not None:

@@ -6,6 +6,7 @@ with a margin; see the comments at each bound.
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -186,3 +187,23 @@ def test_demo_bundle_carries_the_shipped_probe(tmp_path):
     else:
         assert st.status == "uninformative_probe" and s.camera is None and pred.depth_m is None
         assert "k1 MAE" in st.reason and any("k1 MAE" in n for n in pred.notes)
+
+
+def test_make_demo_size_option_names_its_own_caches_and_keeps_the_demo_names():
+    """``make_demo --size`` (a world at another working size) must not reuse or rename the shipped demo's render
+    caches: the 126x84 default keeps the names the reproducible chain has always used."""
+    from benchmarks import make_demo as md
+
+    p = md.build_parser()
+    a = p.parse_args([])
+    assert tuple(a.size) == md.DEMO_SIZE == (DEMO_SIZE[1], DEMO_SIZE[0])
+    work = Path("/w")
+    assert md._teacher_paths(work, a) == (work / "teacher_train_20000_126x84.npz", work / "teacher_val_200_126x84.npz")
+    assert md._fov_folder(work, "ext_images", a) == work / "ext_images"
+    b = p.parse_args(["--size", "252x168", "--teacher-fov", "50,130"])
+    assert tuple(b.size) == (252, 168)
+    assert md._teacher_paths(work, b)[0] == work / "teacher_train_20000_252x168_fov50-130.npz"
+    assert md._fov_folder(work, "ext_images", b) == work / "ext_images_252x168"
+    for bad in ("250x168", "252", "0x14"):
+        with pytest.raises(SystemExit):
+            p.parse_args(["--size", bad])

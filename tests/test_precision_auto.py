@@ -54,7 +54,12 @@ def test_auto_times_every_gated_graph_and_reports_why(bundle, monkeypatch, cache
     s = Session(bundle, precision="auto")
     ch = s.info()["precision_choice"]
     got = {(c["backend"], c["precision"]) for c in ch["candidates"] if c["skipped"] is None}
-    assert got == {("openvino", "fp32"), ("openvino", "bf16"), ("onnxruntime", "fp32")}
+    # bf16 is listed (the faked CPU has it); OpenVINO may still refuse to build its kernels, as under
+    # ONEDNN_MAX_CPU_ISA=AVX2 on a bf16 CPU: then it is skipped with OpenVINO's reason, never a failed start
+    refused = {(c["backend"], c["precision"]) for c in ch["candidates"]
+               if (c["skipped"] or "").startswith("could not be loaded here: ")}
+    assert refused <= {("openvino", "bf16")} and ("could not be loaded here" in ch["why"]) == bool(refused)
+    assert got | refused == {("openvino", "fp32"), ("openvino", "bf16"), ("onnxruntime", "fp32")}
     timed = [c for c in ch["candidates"] if c["skipped"] is None]
     rounds = {len(c["times_ms"]) for c in timed}
     assert len(rounds) == 1 and 1 <= rounds.pop() <= P.MAX_ROUNDS       # interleaved: the same count each
@@ -83,6 +88,46 @@ def test_second_session_uses_the_cache_and_a_corrupt_cache_is_reprobed(bundle, m
     assert not third.cached
     f.write_text(json.dumps({"version": P.CACHE_VERSION, "backend": "openvino", "precision": "int8"}))
     assert not Session(bundle, precision="auto").precision_choice.cached   # names a graph the bundle lacks
+
+
+def test_a_graph_the_backend_refuses_to_compile_is_skipped_with_its_reason(bundle, monkeypatch, cache):
+    from dex_edge.runtime.bundle import Bundle
+    from dex_edge.runtime.errors import BackendUnavailableError
+
+    _cpu(monkeypatch, bf16=True)
+    real = Bundle.load_backend
+
+    def refuse_bf16(self, g, name, *a, **k):
+        if g.precision == "bf16":
+            raise BackendUnavailableError(f"{g.file}: OpenVINO could not compile with inference precision bf16")
+        return real(self, g, name, *a, **k)
+
+    monkeypatch.setattr(Bundle, "load_backend", refuse_bf16)
+    s = Session(bundle, precision="auto")
+    ch = s.precision_choice
+    by = {(c.backend, c.precision): c for c in ch.candidates}
+    assert by[("openvino", "bf16")].skipped.startswith("could not be loaded here: ")
+    assert "could not compile with inference precision bf16" in by[("openvino", "bf16")].skipped
+    assert by[("openvino", "bf16")].first_ms is None and "could not be loaded here: openvino bf16" in ch.why
+    assert ch.precision == "fp32" and s.run(np.zeros((H, W, 3), np.uint8)).range_m.shape == (H, W)
+    def refuse_all(self, g, *a, **k):
+        raise BackendUnavailableError(f"{g.file}: refused")
+
+    monkeypatch.setattr(Bundle, "load_backend", refuse_all)
+    for f in cache.glob("*.json"):   # the first choice is cached; without it every candidate is probed again
+        f.unlink()
+    with pytest.raises(BundleError, match=r"precision='auto' could load none of the dex graphs.*refused"):
+        Session(bundle, precision="auto", verify=False)
+
+
+def test_explicit_bf16_is_refused_where_the_cpu_lacks_it(bundle, monkeypatch):
+    from dex_edge.runtime.errors import BackendUnavailableError
+
+    _cpu(monkeypatch, bf16=False)
+    with pytest.raises(BackendUnavailableError, match=r"dex_fp32\.xml: precision='bf16' runs at OpenVINO inference "
+                                                      r"precision bf16, but this CPU has neither AMX.*precision='auto'"):
+        Session(bundle, backend="openvino", precision="bf16")
+    assert Session(bundle, backend="openvino", precision="fp32").inference_precision == "f32"
 
 
 def test_precisions_this_cpu_lacks_are_skipped_with_the_reason(bundle, monkeypatch):

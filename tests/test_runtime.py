@@ -97,6 +97,15 @@ def test_auto_prefers_openvino_and_settings(bundle, sessions):
 
 
 def test_bf16_graph_runs_close(bundle):
+    """bf16 runs where the CPU has the instructions (as cpu_info sees them, honouring ONEDNN_MAX_CPU_ISA); elsewhere
+    the explicit request is refused before compiling, naming the precision and why."""
+    from dex_edge.runtime.profiling import cpu_info
+
+    native, why = cpu_info().precision_support()["bf16"]
+    if not native:
+        with pytest.raises(BackendUnavailableError, match=r"dex_fp32\.xml: precision='bf16' .*neither AMX"):
+            Session(bundle, backend="openvino", precision="bf16")
+        return
     s = Session(bundle, backend="openvino", precision="bf16")
     assert s.inference_precision == "bf16"
     img = _img(H, W, 3)
