@@ -58,7 +58,8 @@ class Session:
     backend:    "auto" (OpenVINO when installed and the bundle has an OpenVINO graph, else ONNX Runtime),
                 "onnxruntime" or "openvino".
     precision:  "fp32" | "fp16" | "bf16" | "int8" | "int8-bf16" (INT8 with the unquantised operations at bf16,
-                OpenVINO) — which of the bundle's graphs to run; "auto": the fastest of
+                OpenVINO) — which of the bundle's graphs to run (bf16 and int8-bf16 need AMX or avx512_bf16:
+                elsewhere BackendUnavailableError before anything compiles); "auto": the fastest of
                 the bundle's gated graphs on this CPU by a short interleaved timed probe (≤ 1 s, cached; see
                 :mod:`runtime.precision`), reported in ``info()["precision_choice"]``; multi-size bundles choose
                 per size (each size's graphs compete, probed when that size first loads, cached per size).
