@@ -55,7 +55,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 WORLD = RESULTS / "world"
-SIZE = (126, 84)        # (W, H)
+from dex_edge.export.demo import DEMO_SIZE as _WORLD_HW  # noqa: E402  (the world's working size, its one owner)
+
+SIZE = _WORLD_HW[::-1]   # (W, H): 126x84 for the shipped demo
 EVAL_SCENE_SEED = 700_000
 DECODE_SCENE_SEED = 710_000
 WARP_SCENE_SEED = 720_000

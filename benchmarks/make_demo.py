@@ -45,14 +45,18 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-from dex_edge.export.demo import ASSETS  # noqa: E402  ($DEX_EDGE_DEMO_ASSETS: build a candidate world elsewhere)
+from dex_edge.export.demo import ASSETS, DEFAULT_DEMO_SIZE, WORLD_PATH, world_size  # noqa: E402
+# ($DEX_EDGE_DEMO_ASSETS: build a candidate world elsewhere)
 
 TEACHER = ASSETS / "demo_teacher.safetensors"
 EXTENDERS = ASSETS / "demo_extenders.safetensors"
 PROBE_NPZ = ASSETS / "demo_probe.npz"
 
-#: the demo's working size (W, H): 9 x 6 patches of 14 px, the 3:2 aspect of ScanNet++'s DSLR images
-DEMO_SIZE = (126, 84)
+#: the working size (W, H) of the asset folder's world (export.demo.world_size owns it): the shipped demo's is
+#: 126x84, 9 x 6 patches of 14 px, the 3:2 aspect of ScanNet++'s DSLR images
+DEMO_SIZE = world_size()[::-1]
+#: the size whose render caches and image folders keep the plain names (the shipped demo's); others get a suffix
+PLAIN_NAMES_WH = DEFAULT_DEMO_SIZE[::-1]
 TEACHER_FOV = (80.0, 100.0)       # default horizontal FOV range of the teacher's renders (--teacher-fov)
 SEED_TEACHER, SEED_VAL, SEED_EXT, SEED_PROBE, SEED_HELDOUT = 0, 999_331, 500_000, 600_000, 650_000
 HELDOUT_VIEWS = 64                # perspective renders of the Extenders' held-out consistency check
@@ -111,7 +115,7 @@ def _seed_suffix(a) -> str:
 
 def _size_suffix(a) -> str:
     """What names a render folder of another working size (the demo's 126x84 keeps the plain names)."""
-    return "" if tuple(a.size) == DEMO_SIZE else f"_{a.size[0]}x{a.size[1]}"
+    return "" if tuple(a.size) == PLAIN_NAMES_WH else f"_{a.size[0]}x{a.size[1]}"
 
 
 def _fov_folder(work: Path, name: str, a) -> Path:
@@ -149,7 +153,21 @@ def stage_teacher(work: Path, a) -> dict:
                       time_budget_s=a.teacher_budget_s, eval_every=250, size=tuple(a.size), threads=a.threads,
                       jitter=0.15, quiet=a.quiet, ckpt_every=250, state=state, resume=state.is_file(),
                       init=a.teacher_init)
+    _record_world(a)
     return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s, "init": a.teacher_init}
+
+
+def _record_world(a) -> None:
+    """A teacher trained at another size than the shipped demo's makes the asset folder a world of that size:
+    ``world.json`` tells every evaluator (``export.demo.world_size``); at the shipped size none is written (and a
+    stale one is replaced by the default's record)."""
+    from dex_edge.calib.atomic import write_bytes_atomic
+
+    w, h = a.size
+    if (h, w) == DEFAULT_DEMO_SIZE and not WORLD_PATH.is_file():
+        return
+    doc = {"size_hw": [h, w], "teacher_fov_deg": list(a.teacher_fov), "written_by": "benchmarks.make_demo"}
+    write_bytes_atomic(WORLD_PATH, (json.dumps(doc, indent=1) + "\n").encode())
 
 
 def stage_images(work: Path, a) -> dict:
@@ -268,8 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stages", default="render,teacher,images,extenders,probe")
     p.add_argument("--work", default="/tmp/dex_demo", help="working folder for renders and bundles")
     p.add_argument("--size", type=_size_wh, default=DEMO_SIZE,
-                   help="WxH working size of every render and training stage, multiples of 14 (default 126x84, "
-                        "the shipped demo's; another size gets its own render caches in --work: build such a "
+                   help="WxH working size of every render and training stage, multiples of 14 (default: the "
+                        "asset folder's world.json, else 126x84, the shipped demo's; another size gets its own "
+                        "render caches in --work, and the teacher stage records it in world.json: build such a "
                         "world in its own $DEX_EDGE_DEMO_ASSETS)")
     p.add_argument("--workers", type=int, default=2, help="render processes")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads for the training stages")

@@ -3,11 +3,13 @@
 Shipped assets (``export/assets/``, reproduced by ``python -m benchmarks.make_demo``; issue 10):
 
 - ``demo_teacher.safetensors``: the default ``tiny`` ViT (D = 192, 6 blocks, patch 14) trained, supervised, on
-  perspective renders of procedural rooms (:mod:`dex_edge.synth`, pinhole, horizontal FOV 60–90°) at 126×84, a
+  perspective renders of procedural rooms (:mod:`dex_edge.synth`, pinhole, horizontal FOV 80–100°) at 126×84, a
   perspective metric-depth "foundation model" in miniature (fp16 storage, loaded as fp32);
 - ``demo_extenders.safetensors``: Extenders after all 6 blocks (M = 12, d = 20) trained with ``dex-train`` on
   perspective renders only (synthetic KB warps), carrying the calibration probe (``probe.W_D``, ``probe.W_L``);
-- ``demo_probe.npz``: the same probe in the bundle's ``probe.npz`` format (``alpha``, ``W_L``, ``layers``).
+- ``demo_probe.npz``: the same probe in the bundle's ``probe.npz`` format (``alpha``, ``W_L``, ``layers``);
+- ``world.json`` (only in a world built at another working size): ``{"size_hw": [H, W], ...}``, see
+  :func:`world_size`.
 
 The demo was trained at 84×126 (H×W, :data:`DEMO_SIZE`): 6×9 patches, the 3:2 aspect of ScanNet++'s DSLR fisheye
 images; export it at that size (``dex-export --size 84x126``) for the accuracy ``benchmarks/eval_world.py``
@@ -37,8 +39,34 @@ ASSETS = Path(os.environ.get("DEX_EDGE_DEMO_ASSETS") or Path(__file__).resolve()
 TEACHER_PATH = ASSETS / "demo_teacher.safetensors"
 EXTENDERS_PATH = ASSETS / "demo_extenders.safetensors"
 PROBE_PATH = ASSETS / "demo_probe.npz"
+WORLD_PATH = ASSETS / "world.json"
+#: the shipped demo's working size (H, W); a world built at another size (``make_demo --size``) records its own
+#: in ``world.json`` beside its assets
+DEFAULT_DEMO_SIZE = (84, 126)
+
+
+def world_size(path: Path = WORLD_PATH) -> tuple[int, int]:
+    """The working size (H, W) the teacher and the Extenders of the asset folder were trained at: ``world.json``'s
+    ``size_hw`` when the folder has one (written by ``benchmarks.make_demo --size``), else
+    :data:`DEFAULT_DEMO_SIZE`. Every evaluator of the demo world reads its size here."""
+    if not path.is_file():
+        return DEFAULT_DEMO_SIZE
+    import json
+
+    from dex_edge.export.errors import ExportError
+
+    try:
+        hw = json.loads(path.read_text(encoding="utf-8"))["size_hw"]
+        h, w = (int(v) for v in hw)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ExportError(f"{path}: expected JSON with \"size_hw\": [H, W] ({type(e).__name__}: {e})") from None
+    if h < 14 or w < 14 or h % 14 or w % 14:
+        raise ExportError(f"{path}: size_hw {[h, w]}: H and W must be positive multiples of 14 (the patch size)")
+    return h, w
+
+
 #: size (H, W) the teacher and the Extenders were trained at: export the demo at this size for real accuracy
-DEMO_SIZE = (84, 126)
+DEMO_SIZE = world_size()
 #: the demo adapter's default export size (H, W). Kept at 224×224 for now because tests/test_export.py pins the
 #: demo bundle's size; switching it to DEMO_SIZE makes a plain ``dex-export`` use the trained size.
 DEMO_EXPORT_SIZE = DEMO_SIZE

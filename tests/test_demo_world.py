@@ -207,3 +207,23 @@ def test_make_demo_size_option_names_its_own_caches_and_keeps_the_demo_names():
     for bad in ("250x168", "252", "0x14"):
         with pytest.raises(SystemExit):
             p.parse_args(["--size", bad])
+
+
+def test_world_size_is_read_from_the_asset_folder_and_checked(tmp_path):
+    """One owner of the demo world's working size (export.demo.world_size): the shipped folder has no world.json
+    (84x126); a world built at another size records it, and a bad record is refused naming the file."""
+    import json as _json
+
+    from benchmarks import eval_world
+    from dex_edge.export.demo import DEFAULT_DEMO_SIZE, world_size
+    from dex_edge.export.errors import ExportError
+
+    assert DEMO_SIZE == DEFAULT_DEMO_SIZE == (84, 126) and eval_world.SIZE == (126, 84)
+    assert world_size(tmp_path / "absent.json") == (84, 126)
+    f = tmp_path / "world.json"
+    f.write_text(_json.dumps({"size_hw": [168, 252], "teacher_fov_deg": [50, 130]}))
+    assert world_size(f) == (168, 252)
+    for bad in ('{"size_hw": [168, 250]}', '{"size": [168, 252]}', "{not json"):
+        f.write_text(bad)
+        with pytest.raises(ExportError, match=r"world\.json: "):
+            world_size(f)
