@@ -148,13 +148,15 @@ def stage_teacher(work: Path, a) -> dict:
     # (--teacher-init: a further phase from those weights, with its own state file, fresh Adam and schedule)
     tr, va = _teacher_paths(work, a)
     phase = "" if a.teacher_init is None else f".from-{Path(a.teacher_init).stem}"
+    phase += "" if not a.teacher_ray_weight else f".rays{a.teacher_ray_weight:g}"   # its own state file
     state = work / (tr.stem + phase + ".teacher.state")
     r = train_teacher(tr, va, TEACHER, steps=a.teacher_steps, batch=16, lr=a.teacher_lr, seed=0,
                       time_budget_s=a.teacher_budget_s, eval_every=250, size=tuple(a.size), threads=a.threads,
                       jitter=0.15, quiet=a.quiet, ckpt_every=250, state=state, resume=state.is_file(),
-                      init=a.teacher_init)
+                      init=a.teacher_init, ray_weight=a.teacher_ray_weight)
     _record_world(a)
-    return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s, "init": a.teacher_init}
+    return {"phases": [asdict(r)], "val": r.val, "train_s": r.train_s, "init": a.teacher_init,
+            "ray_weight": a.teacher_ray_weight, "ray_err_deg": r.ray_err_deg}
 
 
 def _record_world(a) -> None:
@@ -301,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher-init", type=_existing_file, default=None,
                    help="start the teacher from these weights (a second phase) instead of the seeded initialisation")
     p.add_argument("--teacher-budget-s", type=float, default=1500.0, help="time cap of the teacher stage")
+    p.add_argument("--teacher-ray-weight", type=float, default=0.0,
+                   help="camera-aware teacher: weight of the auxiliary per-token ray-angle loss "
+                        "(train.teacher_rays; default 0 = the plain depth teacher)")
     p.add_argument("--n-ext", type=int, default=6000, help="Extender training images")
     p.add_argument("--ext-fov", type=float, default=90.0, help="horizontal FOV of the Extender images")
     p.add_argument("--ext-steps", type=int, default=1200, help="dex-train steps")

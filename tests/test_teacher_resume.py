@@ -74,3 +74,50 @@ def test_resume_refuses_a_missing_or_foreign_state_file(caches, tmp_path):
     torch.save({"format": "something-else"}, bad)
     with pytest.raises(TrainError, match="not a dex-teacher-state file"):
         teacher_mod.train_teacher(tr, va, out, steps=2, quiet=True, resume=True, state=bad)
+
+
+def test_camera_aware_teacher_trains_a_ray_head_it_does_not_ship(caches, tmp_path):
+    """ray_weight > 0 (train.teacher_rays): the head is in the training state (resumes bit-identically), not in
+    the teacher file (a plain tiny ViT that loads as one), and changes what the backbone learns."""
+    from safetensors import safe_open
+
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.train.teacher_rays import ray_targets
+
+    plain = _train(caches, tmp_path / "plain.safetensors")
+    straight = tmp_path / "rays.safetensors"
+    r0 = _train(caches, straight, ray_weight=1.0)
+    with safe_open(str(straight), "pt") as f:
+        keys = set(f.keys())
+    with safe_open(str(tmp_path / "plain.safetensors"), "pt") as f:
+        assert keys == set(f.keys())                          # no ray_head.* in the shipped file
+    create_backbone("tiny", weights=str(straight))            # strict load: a plain tiny ViT
+    assert straight.read_bytes() != (tmp_path / "plain.safetensors").read_bytes()
+    assert plain.ray_err_deg is None and r0.ray_err_deg is not None and 0.0 <= r0.ray_err_deg < 90.0
+    # the targets: a centred pinhole's θ = atan(r / f) at the patch centres (3 x 2 patches of the 42x28 view)
+    th = ray_targets(torch.tensor([90.0]), SIZE, 14)[0].double()
+    f = (SIZE[0] / 2) / 1.0
+    r = torch.tensor([[(u * 14 + 6.5 - 20.5) ** 2 + (v * 14 + 6.5 - 13.5) ** 2 for u in range(3)]
+                      for v in range(2)], dtype=torch.float64).reshape(-1).sqrt()
+    torch.testing.assert_close(th, torch.atan(r / f), rtol=1e-6, atol=1e-7)   # float32 of an exact value
+    # resumable like the plain teacher: interrupted after the checkpoint of step 4, then resumed
+    resumed = tmp_path / "rays_resumed.safetensors"
+    real_batch = teacher_mod._teacher_batch
+    calls = {"n": 0}
+
+    def failing_batch(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real_batch(*a, **k)
+
+    teacher_mod._teacher_batch = failing_batch
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            _train(caches, resumed, ckpt_every=2, ray_weight=1.0)
+    finally:
+        teacher_mod._teacher_batch = real_batch
+    r1 = _train(caches, resumed, ckpt_every=2, resume=True, ray_weight=1.0)
+    assert resumed.read_bytes() == straight.read_bytes() and r1.ray_err_deg == r0.ray_err_deg
+    with pytest.raises(TrainError, match="ray_weight"):      # a plain teacher's state is not a camera-aware one's
+        _train(caches, resumed, ckpt_every=2, resume=True)

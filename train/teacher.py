@@ -138,6 +138,7 @@ class TeacherResult:
     final_loss: float
     val: dict = field(default_factory=dict)
     history: list = field(default_factory=list)
+    ray_err_deg: float | None = None   # camera-aware teachers: the ray head's mean error on the validation views
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
@@ -193,7 +194,11 @@ def save_state_fp16(model, path: str | os.PathLike) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    sd = {k: v.detach().to(torch.float16).contiguous() for k, v in model.state_dict().items()}
+    from dex_edge.train.teacher_rays import RAY_HEAD_PREFIX
+
+    # the auxiliary ray head (train.teacher_rays) is training-only: the teacher file is a plain tiny ViT
+    sd = {k: v.detach().to(torch.float16).contiguous() for k, v in model.state_dict().items()
+          if not k.startswith(RAY_HEAD_PREFIX)}
     from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
@@ -202,10 +207,12 @@ def save_state_fp16(model, path: str | os.PathLike) -> Path:
 
 
 def _teacher_batch(tr: dict, rng: np.random.Generator, batch: int, jitter: float, adapter):
-    """One training batch: sampled views, a random horizontal flip, the photometric jitter; (x, gt) tensors."""
+    """One training batch: sampled views, a random horizontal flip, the photometric jitter; (x, gt, fov) tensors
+    (fov: the views' horizontal FOV in degrees, which a flip leaves unchanged)."""
     import torch
 
     idx = rng.integers(0, len(tr["rgb"]), batch)
+    fov = torch.from_numpy(np.asarray(tr["fov"][idx], np.float32))
     rgb = tr["rgb"][idx]
     gt = tr["depth"][idx].astype(np.float32)
     if rng.random() < 0.5:
@@ -215,7 +222,7 @@ def _teacher_batch(tr: dict, rng: np.random.Generator, batch: int, jitter: float
                                                                                        (batch, 1, 1, 1))
         rgb = np.clip(rgb.astype(np.float32) * gain, 0, 255).astype(np.uint8)
     x = _normalise(np.ascontiguousarray(rgb), adapter)
-    return x, torch.from_numpy(np.ascontiguousarray(gt)).unsqueeze(1)
+    return x, torch.from_numpy(np.ascontiguousarray(gt)).unsqueeze(1), fov
 
 
 def _adam_warmup_cosine(model, lr: float, steps: int):
@@ -243,7 +250,8 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
                   steps: int = 3000, batch: int = 16, lr: float = 1e-3, seed: int = 0, time_budget_s: float | None = None,
                   eval_every: int = 500, threads: int | None = 1, size: tuple[int, int] | None = None,
                   init: str | os.PathLike | None = None, jitter: float = 0.0, quiet: bool = False,
-                  ckpt_every: int = 0, state: str | os.PathLike | None = None, resume: bool = False) -> TeacherResult:
+                  ckpt_every: int = 0, state: str | os.PathLike | None = None, resume: bool = False,
+                  ray_weight: float = 0.0) -> TeacherResult:
     """Train the default ``tiny`` ViT on the cached renders; write ``out`` (fp16 safetensors).
 
     Adam (lr with 5 % warm-up and cosine decay), random horizontal flips, and with ``jitter`` > 0 a photometric
@@ -255,7 +263,10 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
     these weights (a second phase; fresh Adam state and schedule) instead of the seeded initialisation.
     ``ckpt_every`` > 0 writes the training state (:mod:`train.teacher_state`) to ``state`` (default
     ``<out>.state``) every that many steps and at the end; ``resume=True`` continues from it (bit-identical to an
-    uninterrupted run with the same threads; a state written with other arguments is refused)."""
+    uninterrupted run with the same threads; a state written with other arguments is refused).
+    ``ray_weight`` > 0 trains a camera-aware teacher: an auxiliary head predicts every patch token's ray angle
+    (:mod:`train.teacher_rays`), its L1 error in radians is added to the loss with this weight; the head is not
+    saved in ``out``, and the result's ``ray_err_deg`` is its mean error on the validation views."""
     import torch
     from tqdm import tqdm
 
@@ -269,11 +280,18 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
     config = {"train_npz": str(train_npz), "val_npz": str(val_npz), "steps": steps, "batch": batch, "lr": lr,
               "seed": seed, "size": list(size) if size is not None else None, "jitter": jitter,
               "init": str(init) if init is not None else None}
+    if ray_weight:
+        config["ray_weight"] = float(ray_weight)   # only when on: states of plain teachers keep their config
     st = ts.load_teacher_state(state_file, config) if resume else None   # checked before any long work
     tr = load_dataset(train_npz, size)
     va = load_dataset(val_npz, size)
     adapter = create_backbone("tiny", seed=seed, weights=str(init) if init is not None else None)
     model = adapter.model
+    rays = None
+    if ray_weight:
+        from dex_edge.train.teacher_rays import attach_ray_head
+
+        rays = attach_ray_head(model, seed)          # before the optimiser: Adam and the state hold the head
     model.train()
     opt, sched = _adam_warmup_cosine(model, lr, steps)
     rng = np.random.default_rng(seed)
@@ -291,8 +309,12 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
     for step in bar:
         if time_budget_s is not None and before_s + time.perf_counter() - t0 > time_budget_s:
             break
-        x, g = _teacher_batch(tr, rng, batch, jitter, adapter)
+        x, g, fov = _teacher_batch(tr, rng, batch, jitter, adapter)
         loss = _loss(adapter.forward(x)[adapter.output_name], g)
+        if rays is not None:
+            from dex_edge.train.teacher_rays import ray_loss
+
+            loss = loss + float(ray_weight) * ray_loss(model, rays, fov, (x.shape[-1], x.shape[-2]))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -309,13 +331,31 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
         save_state()
     train_s = before_s + time.perf_counter() - t0
     model.eval()
+    ray_err = None if rays is None else _ray_error_deg(adapter, rays, va)
     save_state_fp16(model, out)
     # evaluate what ships: reload the fp16 file
     shipped = create_backbone("tiny", weights=str(out))
     m = evaluate_teacher(shipped, va)
     return TeacherResult(out=str(out), steps=done, batch=batch, train_views=len(tr["rgb"]), val_views=len(va["rgb"]),
                          size_wh=[int(tr["rgb"].shape[2]), int(tr["rgb"].shape[1])], train_s=train_s,
-                         final_loss=float(ema if ema is not None else float("nan")), val=asdict(m), history=hist)
+                         final_loss=float(ema if ema is not None else float("nan")), val=asdict(m), history=hist,
+                         ray_err_deg=ray_err)
+
+
+def _ray_error_deg(adapter, hook, va: dict, batch: int = 32) -> float:
+    """Mean |θ error| in degrees of the ray head on the validation views (no grad)."""
+    import torch
+
+    from dex_edge.train.teacher_rays import deg, ray_loss
+
+    total = 0.0
+    with torch.no_grad():
+        for s in range(0, len(va["rgb"]), batch):
+            x = _normalise(va["rgb"][s:s + batch], adapter)
+            adapter.model(x)                                   # the hook keeps the last block's tokens
+            fov = torch.from_numpy(np.asarray(va["fov"][s:s + batch], np.float32))
+            total += float(ray_loss(adapter.model, hook, fov, (x.shape[-1], x.shape[-2]))) * len(x)
+    return deg(total / len(va["rgb"]))
 
 
 def build_parser() -> argparse.ArgumentParser:
