@@ -246,6 +246,36 @@ def _eval_row(adapter, va: dict, step: int, ema: float, elapsed_s: float, quiet:
     return {"step": step, "loss": ema, "val_abs_rel": m.abs_rel, "val_delta1": m.delta1, "elapsed_s": elapsed_s}
 
 
+def _run_config(train_npz, val_npz, steps, batch, lr, seed, size, jitter, init, ray_weight) -> dict:
+    """What a training state must match to be resumed (``ray_weight`` only when on: plain teachers' states keep
+    the config they were written with)."""
+    config = {"train_npz": str(train_npz), "val_npz": str(val_npz), "steps": steps, "batch": batch, "lr": lr,
+              "seed": seed, "size": list(size) if size is not None else None, "jitter": jitter,
+              "init": str(init) if init is not None else None}
+    if ray_weight:
+        config["ray_weight"] = float(ray_weight)
+    return config
+
+
+def _train_step(adapter, opt, sched, batch: tuple, rays, ray_weight: float) -> float:
+    """One optimiser step on ``batch`` = (x, gt, fov): depth loss (+ ``ray_weight`` x the ray-head loss when
+    ``rays`` hooks a camera-aware teacher), gradient clipping at norm 1; returns the loss."""
+    import torch
+
+    x, g, fov = batch
+    loss = _loss(adapter.forward(x)[adapter.output_name], g)
+    if rays is not None:
+        from dex_edge.train.teacher_rays import ray_loss
+
+        loss = loss + float(ray_weight) * ray_loss(adapter.model, rays, fov, (x.shape[-1], x.shape[-2]))
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(adapter.model.parameters(), 1.0)
+    opt.step()
+    sched.step()
+    return float(loss.detach())
+
+
 def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out: str | os.PathLike,
                   steps: int = 3000, batch: int = 16, lr: float = 1e-3, seed: int = 0, time_budget_s: float | None = None,
                   eval_every: int = 500, threads: int | None = 1, size: tuple[int, int] | None = None,
@@ -277,11 +307,7 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
         torch.set_num_threads(int(threads))
     torch.manual_seed(seed)
     state_file = Path(state) if state is not None else ts.teacher_state_path(out)
-    config = {"train_npz": str(train_npz), "val_npz": str(val_npz), "steps": steps, "batch": batch, "lr": lr,
-              "seed": seed, "size": list(size) if size is not None else None, "jitter": jitter,
-              "init": str(init) if init is not None else None}
-    if ray_weight:
-        config["ray_weight"] = float(ray_weight)   # only when on: states of plain teachers keep their config
+    config = _run_config(train_npz, val_npz, steps, batch, lr, seed, size, jitter, init, ray_weight)
     st = ts.load_teacher_state(state_file, config) if resume else None   # checked before any long work
     tr = load_dataset(train_npz, size)
     va = load_dataset(val_npz, size)
@@ -309,19 +335,9 @@ def train_teacher(train_npz: str | os.PathLike, val_npz: str | os.PathLike, out:
     for step in bar:
         if time_budget_s is not None and before_s + time.perf_counter() - t0 > time_budget_s:
             break
-        x, g, fov = _teacher_batch(tr, rng, batch, jitter, adapter)
-        loss = _loss(adapter.forward(x)[adapter.output_name], g)
-        if rays is not None:
-            from dex_edge.train.teacher_rays import ray_loss
-
-            loss = loss + float(ray_weight) * ray_loss(model, rays, fov, (x.shape[-1], x.shape[-2]))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        sched.step()
+        loss = _train_step(adapter, opt, sched, _teacher_batch(tr, rng, batch, jitter, adapter), rays, ray_weight)
         done = step + 1
-        ema = float(loss.detach()) if ema is None else 0.98 * ema + 0.02 * float(loss.detach())
+        ema = loss if ema is None else 0.98 * ema + 0.02 * loss
         bar.set_postfix(loss=f"{ema:.4f}")
         if eval_every and done % eval_every == 0:
             hist.append(_eval_row(adapter, va, done, ema, before_s + time.perf_counter() - t0, quiet))
