@@ -26,13 +26,8 @@ def _train(caches, out, **kw):
                                      jitter=0.1, quiet=True, **kw)
 
 
-def test_resumed_run_writes_the_same_weights_as_an_uninterrupted_one(caches, tmp_path, monkeypatch):
-    straight = tmp_path / "straight.safetensors"
-    r0 = _train(caches, straight)
-    assert r0.steps == 6
-
-    # interrupt the second run inside step 5 (after the checkpoint of step 4): it leaves the state, no weights
-    resumed = tmp_path / "resumed.safetensors"
+def _interrupted_at_step_5(caches, out, monkeypatch, **kw) -> None:
+    """Run ``_train`` and interrupt it inside step 5 (after the checkpoint of step 4 with ``ckpt_every=2``)."""
     real_batch = teacher_mod._teacher_batch
     calls = {"n": 0}
 
@@ -42,12 +37,22 @@ def test_resumed_run_writes_the_same_weights_as_an_uninterrupted_one(caches, tmp
             raise KeyboardInterrupt
         return real_batch(*a, **k)
 
-    monkeypatch.setattr(teacher_mod, "_teacher_batch", failing_batch)
-    with pytest.raises(KeyboardInterrupt):
-        _train(caches, resumed, ckpt_every=2)
+    with monkeypatch.context() as m:
+        m.setattr(teacher_mod, "_teacher_batch", failing_batch)
+        with pytest.raises(KeyboardInterrupt):
+            _train(caches, out, **kw)
+
+
+def test_resumed_run_writes_the_same_weights_as_an_uninterrupted_one(caches, tmp_path, monkeypatch):
+    straight = tmp_path / "straight.safetensors"
+    r0 = _train(caches, straight)
+    assert r0.steps == 6
+
+    # interrupt the second run inside step 5 (after the checkpoint of step 4): it leaves the state, no weights
+    resumed = tmp_path / "resumed.safetensors"
+    _interrupted_at_step_5(caches, resumed, monkeypatch, ckpt_every=2)
     assert not resumed.exists()
     assert resumed.with_name(resumed.name + ".state").is_file()
-    monkeypatch.setattr(teacher_mod, "_teacher_batch", real_batch)
 
     r1 = _train(caches, resumed, ckpt_every=2, resume=True)
     assert r1.steps == 6
@@ -76,7 +81,7 @@ def test_resume_refuses_a_missing_or_foreign_state_file(caches, tmp_path):
         teacher_mod.train_teacher(tr, va, out, steps=2, quiet=True, resume=True, state=bad)
 
 
-def test_camera_aware_teacher_trains_a_ray_head_it_does_not_ship(caches, tmp_path):
+def test_camera_aware_teacher_trains_a_ray_head_it_does_not_ship(caches, tmp_path, monkeypatch):
     """ray_weight > 0 (train.teacher_rays): the head is in the training state (resumes bit-identically), not in
     the teacher file (a plain tiny ViT that loads as one), and changes what the backbone learns."""
     from safetensors import safe_open
@@ -102,21 +107,7 @@ def test_camera_aware_teacher_trains_a_ray_head_it_does_not_ship(caches, tmp_pat
     torch.testing.assert_close(th, torch.atan(r / f), rtol=1e-6, atol=1e-7)   # float32 of an exact value
     # resumable like the plain teacher: interrupted after the checkpoint of step 4, then resumed
     resumed = tmp_path / "rays_resumed.safetensors"
-    real_batch = teacher_mod._teacher_batch
-    calls = {"n": 0}
-
-    def failing_batch(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 5:
-            raise KeyboardInterrupt
-        return real_batch(*a, **k)
-
-    teacher_mod._teacher_batch = failing_batch
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            _train(caches, resumed, ckpt_every=2, ray_weight=1.0)
-    finally:
-        teacher_mod._teacher_batch = real_batch
+    _interrupted_at_step_5(caches, resumed, monkeypatch, ckpt_every=2, ray_weight=1.0)
     r1 = _train(caches, resumed, ckpt_every=2, resume=True, ray_weight=1.0)
     assert resumed.read_bytes() == straight.read_bytes() and r1.ray_err_deg == r0.ray_err_deg
     with pytest.raises(TrainError, match="ray_weight"):      # a plain teacher's state is not a camera-aware one's

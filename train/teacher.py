@@ -362,7 +362,7 @@ def _ray_error_deg(adapter, hook, va: dict, batch: int = 32) -> float:
     """Mean |θ error| in degrees of the ray head on the validation views (no grad)."""
     import torch
 
-    from dex_edge.train.teacher_rays import deg, ray_loss
+    from dex_edge.train.teacher_rays import ray_loss
 
     total = 0.0
     with torch.no_grad():
@@ -371,7 +371,7 @@ def _ray_error_deg(adapter, hook, va: dict, batch: int = 32) -> float:
             adapter.model(x)                                   # the hook keeps the last block's tokens
             fov = torch.from_numpy(np.asarray(va["fov"][s:s + batch], np.float32))
             total += float(ray_loss(adapter.model, hook, fov, (x.shape[-1], x.shape[-2]))) * len(x)
-    return deg(total / len(va["rgb"]))
+    return math.degrees(total / len(va["rgb"]))
 
 
 def build_parser() -> argparse.ArgumentParser:

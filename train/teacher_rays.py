@@ -21,8 +21,6 @@ a plain ``tiny`` ViT.
 """
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -87,6 +85,3 @@ def ray_loss(model: nn.Module, hook: _LastTokens, fov_h_deg: torch.Tensor, size_
     pred = model.ray_head(hook.tokens[:, 1:])                                        # drop the class token
     return (pred - ray_targets(fov_h_deg, size_wh, model.patch)).abs().mean()
 
-
-def deg(rad: float) -> float:
-    return rad * 180.0 / math.pi
