@@ -1,7 +1,8 @@
 """Same model, every engine: torch eager vs ONNX Runtime vs OpenVINO (fp32, bf16, int8, int8-bf16), and agreement.
 
 All engines are loaded side by side and called round-robin (one call each per round, the order rotated every
-round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post.
+round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post. ONNX
+Runtime sessions are built without spin-waiting (``ORT_NO_SPIN``), so none steals the next engine's cores.
 Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and δ1 of the range output, as the
 export gate measures it (δ1 over the reference's positive pixels; the range is not aligned, even for a relative
 backbone, as the gate does not align it).
@@ -12,6 +13,12 @@ bf16, as that recipe does: what NNCF leaves unquantised (attention inside the fu
 bf16 instead of f32 (CPUs with AMX / avx512_bf16 only; elsewhere the row says why it was not measured).
 
     python -m benchmarks.latency_bench [--model tiny|da-small|unidepthv2-vits14] [--size HxW] [--runs 20] [--threads T]
+                                       [--precisions fp32,bf16,int8,int8-bf16] [--formats onnx,openvino]
+
+"speed-up vs torch" is the ratio of medians; "vs torch, per round" the median over rounds of torch's time over the
+engine's in the same round, with a 95 % bootstrap interval over rounds (``runtime.profiling.paired_ratio``): on a
+shared machine whose speed drifts between rounds (absolute times here moved 2x within an hour) the per-round ratio
+is the statistic to quote.
 
 Beside each engine's p50 the table gives its speed-up over the same backend's fp32 graph (the issue-17 goal:
 best gated precision >= 2x fp32 on a CPU that has the instructions) and the gate the export recorded for it.
@@ -37,6 +44,12 @@ from benchmarks.common import (random_extenders, runnable_precisions, small_dept
                                unidepthv2_random_weights, write_result)
 
 
+#: ONNX Runtime's intra-op threads spin-wait after each run by default, and here the next engine in the round
+#: (torch, OpenVINO) runs right after on the same cores: measured on UniDepthV2 at 518² on the 2-core Zen 4, torch
+#: eager took 1491 ms (p50 of 10) alone and 1844 ms interleaved with spinning ORT sessions. Every engine here is
+#: called back to back, so none may keep cores busy between its calls.
+ORT_NO_SPIN = {"session.intra_op.allow_spinning": "0"}
+
 #: --onnx-int8-sweep rows: label -> ORT static QDQ tuning (one setting changed from export.formats.ONNX_INT8_TUNING)
 ONNX_INT8_SWEEP = {
     " (static, int8 activations)": {"activation_type": "int8"},
@@ -58,16 +71,35 @@ def _set_aside(work: Path, files, prefix: str) -> Path:
     return work / (prefix + files.main)
 
 
+def requested_precisions(a: argparse.Namespace) -> tuple[str, ...]:
+    """The precisions to build, fp32 first; unknown names are a usage error naming them."""
+    known = ("fp32", "bf16", "int8", "int8-bf16")
+    asked = ["fp32", "bf16"] if a.no_int8 else [p.strip() for p in a.precisions.split(",") if p.strip()]
+    bad = sorted(set(asked) - set(known))
+    if bad:
+        raise SystemExit(f"latency_bench: --precisions {','.join(bad)}: expected names among {', '.join(known)}")
+    if "int8-bf16" in asked and "int8" not in asked:
+        asked.append("int8")          # int8-bf16 runs the int8 recipe's IR
+    return tuple(["fp32"] + [p for p in known[1:] if p in asked])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="tiny", choices=("tiny", "da-small", "unidepthv2-vits14"))
     ap.add_argument("--size", default=None, help="HxW (default: 224x224 tiny, 518x518 da-small)")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--no-int8", action="store_true")
+    ap.add_argument("--no-int8", action="store_true", help="same as --precisions fp32,bf16")
+    ap.add_argument("--precisions", default="fp32,bf16,int8,int8-bf16",
+                    help="comma list of the precisions to build and time (fp32 is always there: the baseline); fewer "
+                         "engines make a round shorter, so each engine's call sits closer in time to torch's")
     ap.add_argument("--onnx-int8-sweep", action="store_true", help="static QDQ rows with one setting changed each")
+    ap.add_argument("--formats", default="onnx,openvino", help="comma list: onnx (ONNX Runtime), openvino")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
+    formats = tuple(f for f in ("onnx", "openvino") if f in a.formats.split(","))
+    if not formats or set(a.formats.split(",")) - {"onnx", "openvino"}:
+        raise SystemExit(f"latency_bench: --formats {a.formats}: expected a comma list of onnx, openvino")
 
     import torch
 
@@ -80,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     from dex_edge.export.parity import GATES, compare_arrays, gate_images, to_nchw_float
     from dex_edge.runtime.backends import load_backend
     from dex_edge.runtime.manifest import read_manifest
-    from dex_edge.runtime.profiling import latency_stats
+    from dex_edge.runtime.profiling import latency_stats, paired_ratio
 
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -100,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         adapter = create_backbone(family, variant=variant, weights=weights)
         ck = random_extenders(adapter, td / "ext.safetensors")
         stack = load_extenders(ck).stack.eval()
-        precs, skipped = runnable_precisions(("fp32", "bf16") if a.no_int8 else ("fp32", "bf16", "int8", "int8-bf16"))
+        precs, skipped = runnable_precisions(requested_precisions(a))
         t0 = time.perf_counter()
         opts = ExportOptions(out=td / "b", backbone=family, variant=variant, weights=weights, ckpt=str(ck),
                              size=size, precisions=("fp32",), calib_samples=16, quiet=True, threads=a.threads)
@@ -114,11 +146,11 @@ def main(argv: list[str] | None = None) -> int:
                            lambda: calibration_inputs(opts, *size), tuple(adapter.int8_sensitive_patterns),
                            tuple(adapter.bf16_sensitive_patterns))
         graphs = [(e["format"], e["precision"], "", td / "b" / e["file"], e.get("inference_precision"))
-                  for e in m.raw["graphs"] if e["variant"] == "dex"]
+                  for e in m.raw["graphs"] if e["variant"] == "dex" and e["format"] in formats]
         notes = {}
         weights = {}            # graph path -> its weights file (a bf16 graph's marked XML shares another's)
         for prec in precs:
-            for fmt in ("onnx", "openvino"):
+            for fmt in formats:
                 recipe = RECIPES.get((fmt, prec))
                 if prec in ("fp32", "int8-bf16") or recipe is None:   # int8-bf16: the int8 graphs, below
                     continue
@@ -150,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                 graphs.append((f, "int8-bf16", lab, td / "b" / files.main,
                                RECIPES[(f, "int8-bf16")].inference_precision))
                 weights[td / "b" / files.main] = td / "b" / files.weights
-        if "int8" in precs and a.onnx_int8_sweep:
+        if "int8" in precs and a.onnx_int8_sweep and "onnx" in formats:
             for label, tuning in ONNX_INT8_SWEEP.items():
                 print(f"[latency_bench] building onnx int8{label}", file=sys.stderr, flush=True)
                 dst = td / "b" / f"sweep{len(graphs)}.onnx"
@@ -173,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         for fmt, prec, label, path, inf_prec in graphs:
             name = {"onnx": "onnxruntime", "openvino": "openvino"}[fmt]
             be = load_backend(name, path, threads=a.threads, inference_precision=inf_prec,
-                              weights_path=weights.get(path))
+                              weights_path=weights.get(path), options=ORT_NO_SPIN if fmt == "onnx" else None)
             engines[f"{name} {prec}{label}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
             kinds[f"{name} {prec}{label}"] = (name, prec)
         for f in engines.values():  # warm-up
@@ -192,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         # as the gate measures the dex variant's range output: not aligned (export.api._variant_kind: "range"),
         # even for a relative backbone; only an embedding primary would be compared otherwise
         relative = False
-        rows = []
+        rows, paired = [], {}
         base = np.median(samples["torch eager fp32"])
         for n in names:
             st = latency_stats(samples[n])
@@ -206,18 +238,23 @@ def main(argv: list[str] | None = None) -> int:
                 "gated at export" if prec == "fp32" else
                 (f"δ1 ≥ {need}: " + ("passes" if d1 >= need else "FAILS (dex-export would not write it)"))
                 if need else "max-rel gate")
+            vs_torch = paired_ratio(samples[n], samples["torch eager fp32"])   # torch / engine, per round
+            paired[n] = vs_torch.to_dict()
             rows.append([n, f"{st.p50:.1f}", f"{st.p90:.1f}", f"{base / st.p50:.2f}x",
+                         f"{vs_torch.ratio:.2f}x [{vs_torch.lo:.2f}, {vs_torch.hi:.2f}]",
                          "-" if vs_fp32 is None else f"{vs_fp32:.2f}x",
                          f"{max(p.max_rel for p in agree):.1e}", f"{d1:.4f}", verdict])
-        rows += [[f"{b} {prec}", "-", "-", "-", "-", "-", "-", why] for prec, why in skipped for b in ("openvino",)]
+        rows += [[f"{b} {prec}", "-", "-", "-", "-", "-", "-", "-", why] for prec, why in skipped for b in ("openvino",)]
         ref_ctx.__exit__(None, None, None)
         del xt
-    write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch", "vs same-backend fp32",
+    write_result(f"latency_{a.model}", ["engine", "p50 ms", "p90 ms", "speed-up vs torch",
+                                        "vs torch, per round [95 %]", "vs same-backend fp32",
                                         "max-rel vs torch", "δ1 vs torch (4 gate images)", "gate"], rows,
                  {"model": a.model, "size": list(size), "runs": a.runs, "threads": a.threads or "default",
-                  "export_s": export_s, "samples_ms": samples, "notes": notes,
+                  "export_s": export_s, "samples_ms": samples, "notes": notes, "vs_torch_paired": paired,
                   "onnx_int8_sweep": dict(ONNX_INT8_SWEEP) if a.onnx_int8_sweep else None,
-                  "what": "graph call only, engines round-robin with rotating order; agreement on 4 gate images"},
+                  "what": ("graph call only, engines round-robin with rotating order, ONNX Runtime without spin-waiting; "
+                           "agreement on 4 gate images")},
                  out=a.out)
     return 0
 

@@ -381,5 +381,11 @@ def build_unidepthv2(variant: str | None = None, weights: str | Path | None = No
                            "meaning": "predicted pinhole K at the network input size, pixel centres at +0.5"},
         },
         source=source,
-        int8_float_patterns=("/depth_layer/to_depth_lr/", "/depth_layer/to_depth_hr/",
-                             "/depth_layer/to_confidence_lr/", "/depth_layer/to_confidence_hr/"))
+        # INT8: only the two 1x1 output convolutions (32 -> 1, the log-depth and log-confidence) are always float;
+        # the 3x3 head convolutions at 296² and 518² quantise within the gate on the fixture-filled subject
+        # (δ1 0.9992-0.9994 at 518², benchmarks/latency_bench) and run ~2x faster at INT8, so they are
+        # sensitive scopes: float only if the all-INT8 graph fails its gate
+        int8_float_patterns=("/depth_layer/to_depth_hr/to_depth_hr.2/",
+                             "/depth_layer/to_confidence_hr/to_confidence_hr.2/"),
+        int8_sensitive_patterns=("/depth_layer/to_depth_lr/", "/depth_layer/to_depth_hr/",
+                                 "/depth_layer/to_confidence_lr/", "/depth_layer/to_confidence_hr/"))
