@@ -1,8 +1,7 @@
 """Same model, every engine: torch eager vs ONNX Runtime vs OpenVINO (fp32, bf16, int8, int8-bf16), and agreement.
 
 All engines are loaded side by side and called round-robin (one call each per round, the order rotated every
-round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post. ONNX
-Runtime sessions are built without spin-waiting (``ORT_NO_SPIN``), so none steals the next engine's cores.
+round) on the same (1,3,H,W) input, so machine noise hits them equally; graph call only, no pre/post.
 Agreement is measured against torch fp32 on 4 fisheye gate images: max-rel and δ1 of the range output, as the
 export gate measures it (δ1 over the reference's positive pixels; the range is not aligned, even for a relative
 backbone, as the gate does not align it).
@@ -43,12 +42,6 @@ import numpy as np
 from benchmarks.common import (random_extenders, runnable_precisions, small_depthanything_like,
                                unidepthv2_random_weights, write_result)
 
-
-#: ONNX Runtime's intra-op threads spin-wait after each run by default, and here the next engine in the round
-#: (torch, OpenVINO) runs right after on the same cores: measured on UniDepthV2 at 518² on the 2-core Zen 4, torch
-#: eager took 1491 ms (p50 of 10) alone and 1844 ms interleaved with spinning ORT sessions. Every engine here is
-#: called back to back, so none may keep cores busy between its calls.
-ORT_NO_SPIN = {"session.intra_op.allow_spinning": "0"}
 
 #: --onnx-int8-sweep rows: label -> ORT static QDQ tuning (one setting changed from export.formats.ONNX_INT8_TUNING)
 ONNX_INT8_SWEEP = {
@@ -205,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         for fmt, prec, label, path, inf_prec in graphs:
             name = {"onnx": "onnxruntime", "openvino": "openvino"}[fmt]
             be = load_backend(name, path, threads=a.threads, inference_precision=inf_prec,
-                              weights_path=weights.get(path), options=ORT_NO_SPIN if fmt == "onnx" else None)
+                              weights_path=weights.get(path))
             engines[f"{name} {prec}{label}"] = (lambda b: (lambda inp: b.run({"image": inp})))(be)
             kinds[f"{name} {prec}{label}"] = (name, prec)
         for f in engines.values():  # warm-up
@@ -253,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                  {"model": a.model, "size": list(size), "runs": a.runs, "threads": a.threads or "default",
                   "export_s": export_s, "samples_ms": samples, "notes": notes, "vs_torch_paired": paired,
                   "onnx_int8_sweep": dict(ONNX_INT8_SWEEP) if a.onnx_int8_sweep else None,
-                  "what": ("graph call only, engines round-robin with rotating order, ONNX Runtime without spin-waiting; "
+                  "what": ("graph call only, engines round-robin with rotating order; "
                            "agreement on 4 gate images")},
                  out=a.out)
     return 0
