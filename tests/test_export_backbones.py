@@ -100,3 +100,50 @@ def test_unidepthv2_small_random_exports_and_passes(tmp_path, small_unidepth):
     assert m.outputs["intrinsics"]["unit"] == "px"
     assert m.extenders["dims"] == [48] * 4
     _assert_float_scopes_match(adapter, out / "dex_fp32.onnx")
+
+
+def _quantised_convolutions(xml) -> dict[str, bool]:
+    """{Convolution node name: whether its weights are stored as int8} of an OpenVINO IR (NNCF compresses a
+    quantised convolution's weights to an i8 Constant followed by Convert; a float one keeps f32 weights)."""
+    import openvino as ov
+
+    def int8_weights(node) -> bool:
+        src = node.input_value(1).get_node()
+        for _ in range(6):                     # Constant(i8) -> Convert -> (Subtract) -> Multiply -> FakeQuantize
+            if src.get_type_name() == "Constant":
+                return src.get_element_type() == ov.Type.i8
+            src = src.input_value(0).get_node()
+        return False
+
+    model = ov.Core().read_model(str(xml))
+    return {op.get_friendly_name(): int8_weights(op) for op in model.get_ordered_ops()
+            if op.get_type_name() == "Convolution"}
+
+
+def test_unidepthv2_int8_quantises_the_head_convolutions_but_not_the_outputs(tmp_path, small_unidepth):
+    """UniDepthV2's INT8 choice (``int8_float_patterns`` / ``int8_sensitive_patterns``): NNCF quantises the 3x3
+    depth and confidence head convolutions (sensitive: float only in the gate's fallback) and keeps the two 1x1
+    output convolutions float; the fallback's float scopes keep the whole head float."""
+    import numpy as np
+
+    from dex_edge.export import formats as F
+
+    adapter = create_backbone("unidepthv2", variant=small_unidepth, weights="random")
+    ck = tmp_path / "ext.pt"
+    _ckpt(adapter, ck, seed=2)
+    out = tmp_path / "b"
+    export_bundle(ExportOptions(out=out, backbone="unidepthv2", variant=small_unidepth, weights="random",
+                                ckpt=str(ck), size=(84, 112), formats=("openvino",), quiet=True))
+    calib = [np.random.default_rng(i).uniform(0, 255, (1, 3, 84, 112)).astype(np.float32) for i in range(4)]
+    heads = ("to_depth_lr/", "to_confidence_lr/", "to_depth_hr.0/", "to_confidence_hr.0/")
+    outputs = ("to_depth_hr.2/", "to_confidence_hr.2/")
+    for stem, scopes in (("recipe", adapter.int8_float_patterns),
+                         ("fallback", adapter.int8_float_patterns + adapter.int8_sensitive_patterns)):
+        files, _ = F.openvino_to_int8(out / "dex_fp32.xml", tmp_path, stem, calib, model_type_transformer=True,
+                                      quiet=True, float_scopes=list(scopes))
+        q = _quantised_convolutions(tmp_path / files.main)
+        head = {h: [v for n, v in q.items() if h in n] for h in heads + outputs}
+        assert all(len(v) == 1 for v in head.values()), head          # each names exactly one convolution
+        assert all(not head[o][0] for o in outputs), (stem, head)
+        assert all(head[h][0] is (stem == "recipe") for h in heads), (stem, head)
+        assert any(v for n, v in q.items() if "/ups." in n)            # the decoder's convolutions are INT8 in both
