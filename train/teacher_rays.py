@@ -84,4 +84,3 @@ def ray_loss(model: nn.Module, hook: _LastTokens, fov_h_deg: torch.Tensor, size_
     """Mean absolute θ error (radians) of ``model.ray_head`` on the hooked tokens of the latest forward."""
     pred = model.ray_head(hook.tokens[:, 1:])                                        # drop the class token
     return (pred - ray_targets(fov_h_deg, size_wh, model.patch)).abs().mean()
-
