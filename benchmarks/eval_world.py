@@ -56,6 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 WORLD = RESULTS / "world"
 from dex_edge.export.demo import DEMO_SIZE as _WORLD_HW  # noqa: E402  (the world's working size, its one owner)
+from dex_edge.export.demo import DEMO_ROOMS  # noqa: E402  (and its rooms)
 
 SIZE = _WORLD_HW[::-1]   # (W, H): 126x84 for the shipped demo
 EVAL_SCENE_SEED = 700_000
@@ -88,14 +89,14 @@ def kitti360_mei():
 
 # ----------------------------------------------------------------------------------------------- rendering
 def render_set(camera, n: int, seed: int, cameras_per_view=None, size: tuple[int, int] = SIZE):
-    """n held-out views (scene ``Scene.random(scene_seed(seed, i))``) through ``camera`` (or cameras_per_view[i]),
+    """n held-out views (scene ``Scene.random(scene_seed(seed, i), DEMO_ROOMS)``) through ``camera`` (or cameras_per_view[i]),
     ``size`` (W, H) pixels (default the demo's working size; the camera must be calibrated at that size)."""
     from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
 
     out = []
     for i in range(n):
         cam = cameras_per_view[i] if cameras_per_view is not None else camera
-        scene = Scene.random(scene_seed(seed, i))
+        scene = Scene.random(scene_seed(seed, i), DEMO_ROOMS)
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
         r = render(scene, cam, size[0], size[1], pose)
         out.append({"rgb": r.rgb, "range": r.range, "valid": r.valid & np.isfinite(r.range)})
@@ -391,7 +392,7 @@ def warped_set_scores(tm: "TorchModels", n: int, seed: int = WARP_SCENE_SEED, fo
         return [float(np.sqrt(np.mean((p[v] - g[v]) ** 2))), float(np.mean(np.abs(np.log(p[v] / g[v]))))]
 
     for i in range(n):
-        scene = Scene.random(scene_seed(seed, i))
+        scene = Scene.random(scene_seed(seed, i), DEMO_ROOMS)
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
         pin = Pinhole.from_fov(SIZE[0], SIZE[1], fov_deg)
         r = render(scene, pin, SIZE[0], SIZE[1], pose)

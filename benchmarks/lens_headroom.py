@@ -189,11 +189,12 @@ def score_camera(teacher: Teacher, views: list, cameras: list, pinhole, size_wh:
 # ----------------------------------------------------------------------------------------------- driver
 def held_out_poses(n: int, seed: int) -> list:
     """The held-out (scene, pose) pairs of :func:`benchmarks.eval_world.render_set` for the same seed."""
+    from dex_edge.export.demo import DEMO_ROOMS
     from dex_edge.synth import DEMO_POSE, Scene, random_pose, scene_seed
 
     out = []
     for i in range(n):
-        scene = Scene.random(scene_seed(seed, i))
+        scene = Scene.random(scene_seed(seed, i), DEMO_ROOMS)
         out.append((scene, random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)))
     return out
 

@@ -45,7 +45,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-from dex_edge.export.demo import ASSETS, DEFAULT_DEMO_SIZE, WORLD_PATH, world_size  # noqa: E402
+from dex_edge.synth.rooms import WORLDS  # noqa: E402
+from dex_edge.export.demo import ASSETS, DEFAULT_DEMO_SIZE, WORLD_PATH, world_rooms, world_size  # noqa: E402
 # ($DEX_EDGE_DEMO_ASSETS: build a candidate world elsewhere)
 
 TEACHER = ASSETS / "demo_teacher.safetensors"
@@ -68,9 +69,9 @@ def _png_chunk(args: tuple) -> int:
     from dex_edge.synth import DEMO_POSE, Scene, random_pose, render, scene_seed
     from dex_edge.calib.cameras import Pinhole
 
-    folder, seed, start, stop, w, h, fov_kind, fov = args
+    folder, seed, start, stop, w, h, fov_kind, fov, rooms = args
     for i in range(start, stop):
-        scene = Scene.random(scene_seed(seed, i))
+        scene = Scene.random(scene_seed(seed, i), rooms)
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **DEMO_POSE)
         if fov_kind == "h":
             cam = Pinhole.from_fov(w, h, fov)
@@ -85,8 +86,9 @@ def _png_chunk(args: tuple) -> int:
 
 
 def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[int, int], fov_kind: str,
-                      fov: float, workers: int = 1, quiet: bool = False) -> Path:
-    """``n`` perspective renders as PNGs ``00000.png`` ... (skips the files already there)."""
+                      fov: float, workers: int = 1, quiet: bool = False, rooms: str = "rooms") -> Path:
+    """``n`` perspective renders of ``rooms`` (``dex_edge.synth.rooms.WORLDS``) as PNGs ``00000.png`` ... (skips
+    the files already there)."""
     from concurrent.futures import ProcessPoolExecutor
 
     from tqdm import tqdm
@@ -94,7 +96,7 @@ def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     have = {p.name for p in folder.glob("*.png")}
-    jobs = [(str(folder), seed, s, min(s + 20, n), size[0], size[1], fov_kind, fov) for s in range(0, n, 20)
+    jobs = [(str(folder), seed, s, min(s + 20, n), size[0], size[1], fov_kind, fov, rooms) for s in range(0, n, 20)
             if any(f"{i:05d}.png" not in have for i in range(s, min(s + 20, n)))]
     if jobs:
         with ProcessPoolExecutor(max_workers=max(1, workers)) as ex:
@@ -105,7 +107,13 @@ def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[
 def _teacher_paths(work: Path, a) -> tuple[Path, Path]:
     w, h = a.size
     fov = "" if tuple(a.teacher_fov) == TEACHER_FOV else f"_fov{a.teacher_fov[0]:g}-{a.teacher_fov[1]:g}"
+    fov += _rooms_suffix(a)
     return (work / f"teacher_train_{a.n_train}_{w}x{h}{fov}.npz", work / f"teacher_val_{a.n_val}_{w}x{h}{fov}.npz")
+
+
+def _rooms_suffix(a) -> str:
+    """What names a render cache or folder of other rooms than the demo's (``--rooms grid`` -> ``_grid``)."""
+    return "" if a.rooms == "rooms" else f"_{a.rooms}"
 
 
 def _seed_suffix(a) -> str:
@@ -114,8 +122,9 @@ def _seed_suffix(a) -> str:
 
 
 def _size_suffix(a) -> str:
-    """What names a render folder of another working size (the demo's 126x84 keeps the plain names)."""
-    return "" if tuple(a.size) == PLAIN_NAMES_WH else f"_{a.size[0]}x{a.size[1]}"
+    """What names a render folder of another working size or other rooms (the demo's 126x84 rooms keep the plain
+    names)."""
+    return ("" if tuple(a.size) == PLAIN_NAMES_WH else f"_{a.size[0]}x{a.size[1]}") + _rooms_suffix(a)
 
 
 def _fov_folder(work: Path, name: str, a) -> Path:
@@ -130,12 +139,13 @@ def stage_render(work: Path, a) -> dict:
     trp, vap = _teacher_paths(work, a)
     if not vap.exists():
         render_dataset(vap, a.n_val, seed=SEED_VAL, size=tuple(a.size), fov_range=tuple(a.teacher_fov),
-                       workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
+                       workers=a.workers, quiet=a.quiet, pose=DEMO_POSE, rooms=a.rooms)
     if not trp.exists():
         render_dataset(trp, a.n_train, seed=SEED_TEACHER, size=tuple(a.size), fov_range=tuple(a.teacher_fov),
-                       workers=a.workers, quiet=a.quiet, pose=DEMO_POSE)
+                       workers=a.workers, quiet=a.quiet, pose=DEMO_POSE, rooms=a.rooms)
     return {"train": str(trp), "val": str(vap), "train_views": a.n_train, "val_views": a.n_val,
-            "size_wh": list(a.size), "fov_deg": list(a.teacher_fov), "pose": DEMO_POSE, "workers": a.workers}
+            "size_wh": list(a.size), "fov_deg": list(a.teacher_fov), "pose": DEMO_POSE, "workers": a.workers,
+            "rooms": a.rooms}
 
 
 def stage_teacher(work: Path, a) -> dict:
@@ -160,27 +170,28 @@ def stage_teacher(work: Path, a) -> dict:
 
 
 def _record_world(a) -> None:
-    """A teacher trained at another size than the shipped demo's makes the asset folder a world of that size:
-    ``world.json`` tells every evaluator (``export.demo.world_size``); at the shipped size none is written (and a
-    stale one is replaced by the default's record)."""
+    """A teacher trained at another size than the shipped demo's, or on other rooms, makes the asset folder a world
+    of that size and those rooms: ``world.json`` tells every evaluator (``export.demo.world_size`` and
+    ``world_rooms``); for the shipped demo's world none is written (and a stale one is replaced by the default's
+    record)."""
     from dex_edge.calib.atomic import write_bytes_atomic
 
     w, h = a.size
-    if (h, w) == DEFAULT_DEMO_SIZE and not WORLD_PATH.is_file():
+    if (h, w) == DEFAULT_DEMO_SIZE and a.rooms == "rooms" and not WORLD_PATH.is_file():
         return
-    doc = {"size_hw": [h, w], "teacher_fov_deg": list(a.teacher_fov), "written_by": "benchmarks.make_demo"}
+    doc = {"size_hw": [h, w], "rooms": a.rooms, "teacher_fov_deg": list(a.teacher_fov),
+           "written_by": "benchmarks.make_demo"}
     write_bytes_atomic(WORLD_PATH, (json.dumps(doc, indent=1) + "\n").encode())
 
 
 def stage_images(work: Path, a) -> dict:
-    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, tuple(a.size), "h", a.ext_fov, a.workers,
-                            a.quiet)
+    ext = render_png_folder(_fov_folder(work, "ext_images", a), a.n_ext, SEED_EXT, tuple(a.size), "h", a.ext_fov,
+                            a.workers, a.quiet, a.rooms)
     prb = render_png_folder(work / ("probe_images" + _size_suffix(a)), a.n_probe_images, SEED_PROBE, tuple(a.size),
-                            "half_short", 45.0,
-                            a.workers, a.quiet)
+                            "half_short", 45.0, a.workers, a.quiet, a.rooms)
     # the held-out consistency renders too, so that Extender seeds run side by side only read shared folders
     held = render_png_folder(_fov_folder(work, "heldout_ext", a), HELDOUT_VIEWS, SEED_HELDOUT, tuple(a.size), "h",
-                             a.ext_fov, a.workers, a.quiet)
+                             a.ext_fov, a.workers, a.quiet, a.rooms)
     return {"ext_images": str(ext), "probe_images": str(prb), "heldout_images": str(held), "ext_fov_deg": a.ext_fov}
 
 
@@ -218,7 +229,7 @@ def heldout_consistency(work: Path, a, n: int = HELDOUT_VIEWS) -> dict:
     from dex_edge.train.trainer import evaluate
 
     folder = render_png_folder(_fov_folder(work, "heldout_ext", a), n, SEED_HELDOUT, tuple(a.size), "h", a.ext_fov,
-                               a.workers, True)
+                               a.workers, True, a.rooms)
     ck = load_extenders(EXTENDERS)
     ad = create_backbone("tiny", weights=str(TEACHER))
     ds = PerspectiveDataset(str(folder), size=tuple(a.size), fov_deg=a.ext_fov, seed=4242, fill=tuple(a.ext_fill),
@@ -292,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "asset folder's world.json, else 126x84, the shipped demo's; another size gets its own "
                         "render caches in --work, and the teacher stage records it in world.json: build such a "
                         "world in its own $DEX_EDGE_DEMO_ASSETS)")
+    p.add_argument("--rooms", default=world_rooms(), choices=WORLDS,
+                   help="the rooms every stage renders (default: the asset folder's world.json, else rooms, the "
+                        "shipped demo's; grid: every face ruled in 0.5 m cells; other rooms get their own render "
+                        "caches in --work, and the teacher stage records them in world.json)")
     p.add_argument("--workers", type=int, default=2, help="render processes")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads for the training stages")
     p.add_argument("--n-train", type=int, default=20000)

@@ -8,8 +8,8 @@ Shipped assets (``export/assets/``, reproduced by ``python -m benchmarks.make_de
 - ``demo_extenders.safetensors``: Extenders after all 6 blocks (M = 12, d = 20) trained with ``dex-train`` on
   perspective renders only (synthetic KB warps), carrying the calibration probe (``probe.W_D``, ``probe.W_L``);
 - ``demo_probe.npz``: the same probe in the bundle's ``probe.npz`` format (``alpha``, ``W_L``, ``layers``);
-- ``world.json`` (only in a world built at another working size): ``{"size_hw": [H, W], ...}``, see
-  :func:`world_size`.
+- ``world.json`` (only in a world built at another working size or of other rooms): ``{"size_hw": [H, W],
+  "rooms": NAME, ...}``, see :func:`world_size` and :func:`world_rooms`.
 
 The demo was trained at 84×126 (H×W, :data:`DEMO_SIZE`): 6×9 patches, the 3:2 aspect of ScanNet++'s DSLR fisheye
 images; export it at that size (``dex-export --size 84x126``) for the accuracy ``benchmarks/eval_world.py``
@@ -45,28 +45,60 @@ WORLD_PATH = ASSETS / "world.json"
 DEFAULT_DEMO_SIZE = (84, 126)
 
 
-def world_size(path: Path = WORLD_PATH) -> tuple[int, int]:
-    """The working size (H, W) the teacher and the Extenders of the asset folder were trained at: ``world.json``'s
-    ``size_hw`` when the folder has one (written by ``benchmarks.make_demo --size``), else
-    :data:`DEFAULT_DEMO_SIZE`. Every evaluator of the demo world reads its size here."""
+def _world_doc(path: Path) -> dict | None:
+    """``world.json`` as a dict, None when the asset folder has none."""
     if not path.is_file():
-        return DEFAULT_DEMO_SIZE
+        return None
     import json
 
     from dex_edge.export.errors import ExportError
 
     try:
-        hw = json.loads(path.read_text(encoding="utf-8"))["size_hw"]
-        h, w = (int(v) for v in hw)
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise ExportError(f"{path}: expected a JSON object ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict):
+        raise ExportError(f"{path}: expected a JSON object, got {type(doc).__name__}")
+    return doc
+
+
+def world_size(path: Path = WORLD_PATH) -> tuple[int, int]:
+    """The working size (H, W) the teacher and the Extenders of the asset folder were trained at: ``world.json``'s
+    ``size_hw`` when the folder has one (written by ``benchmarks.make_demo --size``), else
+    :data:`DEFAULT_DEMO_SIZE`. Every evaluator of the demo world reads its size here."""
+    doc = _world_doc(path)
+    if doc is None:
+        return DEFAULT_DEMO_SIZE
+    from dex_edge.export.errors import ExportError
+
+    try:
+        h, w = (int(v) for v in doc["size_hw"])
+    except (ValueError, KeyError, TypeError) as e:
         raise ExportError(f"{path}: expected JSON with \"size_hw\": [H, W] ({type(e).__name__}: {e})") from None
     if h < 14 or w < 14 or h % 14 or w % 14:
         raise ExportError(f"{path}: size_hw {[h, w]}: H and W must be positive multiples of 14 (the patch size)")
     return h, w
 
 
+def world_rooms(path: Path = WORLD_PATH) -> str:
+    """The rooms (one of :data:`dex_edge.synth.rooms.WORLDS`) the asset folder's world renders: ``world.json``'s
+    ``rooms`` when present (``benchmarks.make_demo --rooms``), else ``"rooms"``, the shipped demo's. Every stage
+    and evaluator of the demo world draws its scenes from here."""
+    from dex_edge.synth.rooms import WORLDS
+
+    doc = _world_doc(path) or {}
+    rooms = doc.get("rooms", "rooms")
+    if rooms not in WORLDS:
+        from dex_edge.export.errors import ExportError
+
+        raise ExportError(f"{path}: \"rooms\": expected one of {', '.join(WORLDS)}, got {rooms!r}")
+    return str(rooms)
+
+
 #: size (H, W) the teacher and the Extenders were trained at: export the demo at this size for real accuracy
 DEMO_SIZE = world_size()
+#: the rooms of the asset folder's world (``"rooms"`` for the shipped demo)
+DEMO_ROOMS = world_rooms()
 #: the demo adapter's default export size (H, W). Kept at 224×224 for now because tests/test_export.py pins the
 #: demo bundle's size; switching it to DEMO_SIZE makes a plain ``dex-export`` use the trained size.
 DEMO_EXPORT_SIZE = DEMO_SIZE

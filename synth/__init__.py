@@ -16,7 +16,7 @@ the pixel's footprint), so images carry perspective texture gradients and occlus
 
 Everything is seeded and deterministic: ``Scene.random(seed)`` and ``render(...)`` give bit-identical results
 for the same inputs, whatever the chunk size, the process or the order of earlier renders. Textures come from a
-procedural bank (6 kinds x 32, tileable, generated lazily or by :func:`warm_texture_bank`), tinted and scaled per
+procedural bank (7 kinds x 32, tileable, generated lazily or by :func:`warm_texture_bank`), tinted and scaled per
 scene. Speed: ~30 views/s of CPU time at 256x256 in one process (``benchmarks/render_speed.py``); rays are
 unprojected once per (camera, size) and cached, objects are culled per ray by bounding spheres.
 

@@ -4,6 +4,12 @@ One seed, one room: every draw comes from one ``numpy.random.Generator`` in a fi
 textures, object textures, floor boxes, a table, wall decorations, a rotated box, spheres, cylinders, lights,
 ambient, light falloff, exposure), so a seed gives the same scene in every process and version. The steps are
 methods of :class:`_RoomBuilder` called in that order by :func:`random_room_fields`.
+
+``world`` picks the look of the room's own faces (:data:`WORLDS`): ``"rooms"`` (the default, the demo world:
+plaster, stripes, brick, tiles and wood of random scale) or ``"grid"``: every wall, the floor and the ceiling
+covered with square cells of one known size (:data:`GRID_CELL_M`) between thin dark lines, so long straight lines
+run across the whole view and their spacing is known (what a lens reader needs to tell a lens's compression from
+the room's size; issue 16). Furniture, lights and poses are drawn the same way in both.
 """
 from __future__ import annotations
 
@@ -12,7 +18,13 @@ from typing import Any
 
 import numpy as np
 
-from dex_edge.synth.textures import Texture, _make_texture
+from dex_edge.synth.errors import RenderError
+from dex_edge.synth.textures import GRID_CELLS, Texture, _make_texture
+
+#: the looks a random room can have (see the module docstring)
+WORLDS: tuple[str, ...] = ("rooms", "grid")
+#: the side of one cell of a ``"grid"`` room's faces, metres
+GRID_CELL_M = 0.5
 
 
 def _rot_z(a: float) -> np.ndarray:
@@ -50,7 +62,8 @@ class _RoomBuilder:
     """The room of one seed, built step by step (lists of boxes ``b*``, spheres ``s*``, cylinders ``c*``: centre,
     half size / radius, rotation, texture index)."""
 
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, world: str = "rooms") -> None:
+        self.world = world
         self.rng = rng = np.random.default_rng(int(seed))
         self.W, self.D = rng.uniform(3.0, 8.0, 2)
         self.H = rng.uniform(2.4, 3.5)
@@ -79,6 +92,10 @@ class _RoomBuilder:
     def room_textures(self) -> np.ndarray:
         """Texture index per room face (x=0, x=W, y=0, y=D, floor, ceiling): one wall may differ."""
         rng = self.rng
+        if self.world == "grid":
+            period = GRID_CELLS * GRID_CELL_M
+            walls = [self.new_tex(["grid"], [1], (period, period))] * 4
+            return np.array(walls + [self.new_tex(["grid"], [1], (period, period)) for _ in range(2)])
         wall_a = self.new_tex(["plaster", "stripes", "brick", "tiles", "plain"], [4, 2, 1.5, 1, 1], (0.8, 2.5))
         wall_b = wall_a if rng.random() < 0.6 else self.new_tex(["plaster", "stripes", "brick", "tiles", "wood"],
                                                                 [3, 2, 2, 1, 1], (0.8, 2.5))
@@ -279,9 +296,17 @@ def _rows(a: list, n: int) -> np.ndarray:
     return np.asarray(a, dtype=np.float64).reshape(-1, n) if len(a) else np.zeros((0, n))
 
 
-def random_room_fields(seed: int) -> dict[str, Any]:
-    """The :class:`~dex_edge.synth.Scene` fields of the random room of ``seed`` (see the module docstring)."""
-    b = _RoomBuilder(seed)
+def check_world(world: Any) -> str:
+    """``world`` if it names one of :data:`WORLDS`, else :class:`RenderError`."""
+    if world not in WORLDS:
+        raise RenderError(f"world: expected one of {', '.join(WORLDS)}, got {world!r}")
+    return str(world)
+
+
+def random_room_fields(seed: int, world: str = "rooms") -> dict[str, Any]:
+    """The :class:`~dex_edge.synth.Scene` fields of the random room of ``seed`` in ``world`` (see the module
+    docstring)."""
+    b = _RoomBuilder(seed, check_world(world))
     room_tex = b.room_textures()
     b.object_textures()
     for _ in range(int(b.rng.integers(2, 7))):

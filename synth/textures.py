@@ -1,4 +1,5 @@
-"""Procedural textures: six kinds (tiles, stripes, wood, brick, plaster, plain) × 32 seeded variants, tileable,
+"""Procedural textures: seven kinds (tiles, stripes, wood, brick, plaster, plain, and the grid world's ``grid``) × 32
+seeded variants, tileable,
 linear-light RGB float32 with a mip pyramid, packed into one lazily filled gather table, and their bilinear lookup.
 
 Every bank texture is a pure function of its id (kind, index), whatever the order of generation."""
@@ -159,9 +160,26 @@ def _tex_plain(rng: np.random.Generator, res: int) -> np.ndarray:
     return base[None, None, :] * (0.96 + 0.08 * _fbm(rng, res, 8, 2))[..., None]
 
 
+def _tex_grid(rng: np.random.Generator, res: int) -> np.ndarray:
+    """The grid world's surface: exactly ``GRID_CELLS`` x ``GRID_CELLS`` square cells per period, separated by thin
+    dark lines of one fixed width, so every face shows long straight lines at a known spacing."""
+    c = _random_colour(rng, "wall")
+    x = (np.arange(res) + 0.5) * (GRID_CELLS / res)
+    ix = np.floor(x).astype(int)
+    fx = x - ix
+    tone = rng.uniform(0.92, 1.08, (GRID_CELLS, GRID_CELLS, 1))
+    img = c[None, None, :] * tone[ix[:, None], ix[None, :]]
+    line = np.minimum(fx, 1 - fx) < 0.06
+    img = np.where((line[:, None] | line[None, :])[..., None], c * 0.18, img)
+    return img * (0.95 + 0.1 * _fbm(rng, res, 8, 2))[..., None]
+
+
+#: cells per period of a ``grid`` texture (a grid room's faces use one period, so cells have one known size)
+GRID_CELLS = 4
+
 _TEXTURE_KINDS = {
     "tiles": _tex_tiles, "stripes": _tex_stripes, "wood": _tex_wood, "brick": _tex_brick,
-    "plaster": _tex_plaster, "plain": _tex_plain,
+    "plaster": _tex_plaster, "plain": _tex_plain, "grid": _tex_grid,
 }
 
 
@@ -188,7 +206,8 @@ class Texture:
         return _BANK_TABLE[o:o + r * r].view(np.float32).reshape(r, r, 4)[..., :3].copy()
 
 
-_KIND_NAMES = sorted(_TEXTURE_KINDS)
+# the six original kinds keep their sorted order (and so their bank ids and textures); later kinds are appended
+_KIND_NAMES = sorted(set(_TEXTURE_KINDS) - {"grid"}) + ["grid"]
 _BANK_PER_KIND = 32
 _BANK_SEED = 0x0DE7
 _N_LEVELS = int(math.log2(_TEX_RES)) + 1

@@ -207,6 +207,12 @@ def test_make_demo_size_option_names_its_own_caches_and_keeps_the_demo_names():
     for bad in ("250x168", "252", "0x14"):
         with pytest.raises(SystemExit):
             p.parse_args(["--size", bad])
+    assert a.rooms == "rooms"
+    g = p.parse_args(["--rooms", "grid", "--teacher-fov", "60,130", "--ext-fov", "110"])
+    assert md._teacher_paths(work, g)[0] == work / "teacher_train_20000_126x84_fov60-130_grid.npz"
+    assert md._fov_folder(work, "ext_images", g) == work / "ext_images_fov110_grid"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--rooms", "maze"])
 
 
 def test_world_size_is_read_from_the_asset_folder_and_checked(tmp_path):
@@ -223,7 +229,25 @@ def test_world_size_is_read_from_the_asset_folder_and_checked(tmp_path):
     f = tmp_path / "world.json"
     f.write_text(_json.dumps({"size_hw": [168, 252], "teacher_fov_deg": [50, 130]}))
     assert world_size(f) == (168, 252)
-    for bad in ('{"size_hw": [168, 250]}', '{"size": [168, 252]}', "{not json"):
+    for bad in ('{"size_hw": [168, 250]}', '{"size": [168, 252]}', "{not json", "[1, 2]"):
         f.write_text(bad)
         with pytest.raises(ExportError, match=r"world\.json: "):
             world_size(f)
+
+
+def test_world_rooms_is_read_from_the_asset_folder_and_checked(tmp_path):
+    """The same owner for the world's rooms (export.demo.world_rooms): absent means the demo's rooms."""
+    import json as _json
+
+    from dex_edge.export.demo import DEMO_ROOMS, world_rooms
+    from dex_edge.export.errors import ExportError
+
+    assert DEMO_ROOMS == "rooms" == world_rooms(tmp_path / "absent.json")
+    f = tmp_path / "world.json"
+    f.write_text(_json.dumps({"size_hw": [84, 126], "rooms": "grid"}))
+    assert world_rooms(f) == "grid"
+    f.write_text(_json.dumps({"size_hw": [84, 126]}))
+    assert world_rooms(f) == "rooms"
+    f.write_text(_json.dumps({"size_hw": [84, 126], "rooms": "maze"}))
+    with pytest.raises(ExportError, match=r"world\.json: \"rooms\": expected one of rooms, grid, got 'maze'"):
+        world_rooms(f)

@@ -302,7 +302,7 @@ def test_texture_bank_does_not_depend_on_generation_order():
     assert out.returncode == 0, out.stderr
     import hashlib
 
-    assert warm_texture_bank() == 192
+    assert warm_texture_bank() == 7 * 32          # seven kinds (the grid world's appended) x 32 variants
     t = Texture(kind="wood", bank_index=7, period_m=1.0, tint=(1.0, 1.0, 1.0))
     img = t.image(0)
     assert img.shape == (128, 128, 3) and 0.0 <= img.min() and img.max() <= 1.0 and img.std() > 0.01
@@ -351,3 +351,36 @@ def test_shadows():
                                   b.rgb[floor & ~under & (np.hypot(P[..., 0] - 2.0, P[..., 1] - 2.0) > 1.0)])
     # geometry is the same with and without shadows
     np.testing.assert_array_equal(a.range, b.range)
+
+
+def test_grid_world_rules_every_room_face_in_cells_of_one_known_size():
+    """The grid world (issue 16): all six faces use ``grid`` textures whose period holds GRID_CELLS cells of
+    GRID_CELL_M each, dark lines between bright cells; the default world is untouched (test_synth_identity)."""
+    from dex_edge.synth.rooms import GRID_CELL_M, WORLDS
+    from dex_edge.synth.textures import GRID_CELLS
+
+    assert WORLDS == ("rooms", "grid")
+    a, b = Scene.random(21, "grid"), Scene.random(21, "grid")
+    np.testing.assert_array_equal(a.box_center, b.box_center)
+    faces = [a.textures[int(i)] for i in a.room_tex]
+    assert [t.kind for t in faces] == ["grid"] * 6
+    assert all(t.period_m == GRID_CELLS * GRID_CELL_M == 2.0 for t in faces)
+    assert "grid" not in {t.kind for t in Scene.random(21).textures[:4]}
+    img = faces[0].image(0).mean(axis=2)                 # (128, 128): one period
+    row = img[img.shape[0] // GRID_CELLS // 2]           # through the middle of the first row of cells
+    dark = row < 0.5 * np.median(row)
+    starts = np.flatnonzero(dark & ~np.roll(dark, 1))    # dark runs, counted cyclically (the texture tiles)
+    assert len(starts) == GRID_CELLS
+    widths = np.diff(np.r_[starts, starts[0] + img.shape[1]])
+    assert np.all(np.abs(widths - img.shape[1] / GRID_CELLS) <= 1)   # equal cells, one texel of rounding
+    view = render(a, Pinhole(40.0, 40.0, 31.5, 23.5), 64, 48, random_pose(a, np.random.default_rng(3)))
+    assert view.valid.all() and view.rgb.std() > 20
+
+
+def test_unknown_world_is_refused():
+    from dex_edge.runtime.probe_fit import builtin_images
+
+    with pytest.raises(RenderError, match="world: expected one of rooms, grid, got 'maze'"):
+        Scene.random(3, "maze")
+    with pytest.raises(RenderError, match="world"):
+        builtin_images(1, world="maze")

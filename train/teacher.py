@@ -34,7 +34,7 @@ __all__ = ["render_dataset", "load_dataset", "train_teacher", "evaluate_teacher"
 
 
 def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    seed, start, stop, width, height, fov_lo, fov_hi, pose_kw = args
+    seed, start, stop, width, height, fov_lo, fov_hi, pose_kw, rooms = args
     from dex_edge.calib.cameras import Pinhole
     from dex_edge.synth import Scene, random_pose, render, scene_seed
 
@@ -45,7 +45,7 @@ def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for j, i in enumerate(range(start, stop)):
         rng = np.random.default_rng(scene_seed(seed + 7, i))
         f = float(rng.uniform(fov_lo, fov_hi)) if fov_hi > fov_lo else float(fov_lo)
-        scene = Scene.random(scene_seed(seed, i))
+        scene = Scene.random(scene_seed(seed, i), rooms)
         pose = random_pose(scene, np.random.default_rng(scene_seed(seed + 1_000_003, i)), **pose_kw)
         r = render(scene, Pinhole.from_fov(width, height, f), width, height, pose)
         ok = r.valid & np.isfinite(r.depth_z) & (r.depth_z > 0)
@@ -57,10 +57,10 @@ def _render_chunk(args: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[int, int] = (168, 112),
                    fov_range: tuple[float, float] = (60.0, 90.0), workers: int = 2, quiet: bool = False,
-                   pose: dict | None = None) -> Path:
+                   pose: dict | None = None, rooms: str = "rooms") -> Path:
     """Render ``n`` perspective views (``size`` = (W, H)) to the ``.npz`` cache ``path`` (atomic write).
 
-    View ``i``: scene ``Scene.random(scene_seed(seed, i))``, its ``random_pose``, horizontal FOV uniform in
+    View ``i``: scene ``Scene.random(scene_seed(seed, i), rooms)`` (``rooms``: ``dex_edge.synth.rooms.WORLDS``), its ``random_pose``, horizontal FOV uniform in
     ``fov_range``; ``pose``: keyword arguments of :func:`dex_edge.synth.random_pose` (its prior, e.g.
     :data:`dex_edge.synth.DEMO_POSE`; default: its defaults). Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
     from concurrent.futures import ProcessPoolExecutor
@@ -69,8 +69,11 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
 
     w, h = int(size[0]), int(size[1])
     step = 25
-    jobs = [(int(seed), s, min(s + step, n), w, h, float(fov_range[0]), float(fov_range[1]), dict(pose or {}))
-            for s in range(0, n, step)]
+    from dex_edge.synth.rooms import check_world
+
+    rooms = check_world(rooms)
+    jobs = [(int(seed), s, min(s + step, n), w, h, float(fov_range[0]), float(fov_range[1]), dict(pose or {}),
+             rooms) for s in range(0, n, step)]
     parts = []
     with ProcessPoolExecutor(max_workers=max(1, workers)) as ex:
         for res in tqdm(ex.map(_render_chunk, jobs), total=len(jobs), disable=quiet, desc=f"render {n}"):
