@@ -233,44 +233,63 @@ def _mean(rows: list[dict]) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------- pictures
-def _colour(r: np.ndarray, valid: np.ndarray, lo: float, hi: float) -> np.ndarray:
+FIGURE_COLUMNS = ("input", "ground truth", "base", "DEX", "undistortion", "|error| base", "|error| DEX",
+                  "|error| undistortion")
+_CAMERA_TITLES = {"kb_scannetpp": "ScanNet++-like KB", "mei_kitti360": "KITTI-360-like MEI"}
+
+
+def _title_strip(width: int, text: str, height: int, scale: float) -> np.ndarray:
+    """A white (height, width, 3) strip with ``text`` centred in black."""
     import cv2
 
-    x = np.clip((np.nan_to_num(r) - lo) / max(hi - lo, 1e-6), 0, 1)
-    c = cv2.applyColorMap((255 * (1 - x)).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1]
-    c[~valid] = 0
-    return c
+    strip = np.full((height, width, 3), 255, np.uint8)
+    (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.putText(strip, text, (max(0, (width - tw) // 2), (height + th) // 2), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
 
 
-def _err_colour(e: np.ndarray, valid: np.ndarray, hi: float) -> np.ndarray:
+def write_figure(path: Path, rows: list[dict], scale: int = 3) -> Path:
+    """rows: {"label", "rgb", "gt", "valid", "preds": {name: (R, valid)}} -> one PNG grid (atomic): per row a title
+    (the camera), the input, the ground-truth range and the three predictions on one Turbo scale (near = blue; the
+    row's 2nd–98th percentile of the ground truth) with its colour bar in metres, then the three absolute errors
+    on an Inferno scale (0 to half the range scale's top) with theirs; column titles on top
+    (:data:`FIGURE_COLUMNS`)."""
     import cv2
 
-    x = np.clip(np.nan_to_num(e) / hi, 0, 1)
-    c = cv2.applyColorMap((255 * x).astype(np.uint8), cv2.COLORMAP_INFERNO)[:, :, ::-1]
-    c[~valid] = 0
-    return c
+    from dex_edge.runtime.viz import colorize, colour_bar
 
-
-def write_figure(path: Path, rows: list[dict], scale: int = 2) -> Path:
-    """rows: {"label", "rgb", "gt", "valid", "preds": {name: (R, valid)}} -> one PNG grid (atomic)."""
-    import cv2
-
-    tiles_rows = []
+    font = 0.45
+    blocks, widths = [], None
     for row in rows:
         v = row["valid"]
-        lo, hi = np.nanpercentile(row["gt"][v], 2), np.nanpercentile(row["gt"][v], 98)
-        tiles = [row["rgb"], _colour(row["gt"], v, lo, hi)]
+        lo, hi = float(np.nanpercentile(row["gt"][v], 2)), float(np.nanpercentile(row["gt"][v], 98))
+        up = lambda a: cv2.resize(a, (a.shape[1] * scale, a.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+        big = lambda a: cv2.resize(a.astype(np.float32), (a.shape[1] * scale, a.shape[0] * scale),
+                                   interpolation=cv2.INTER_NEAREST)
+        vb = big(v.astype(np.float32)) > 0.5
+        tiles = [up(np.ascontiguousarray(row["rgb"][..., ::-1])), colorize(big(row["gt"]), vb, lo, hi)]
         errs = []
-        for name, (R, pv) in [(k, row["preds"][k]) for k in ("base", "dex", "undistort")]:
-            tiles.append(_colour(R, pv & v, lo, hi))
-            errs.append(_err_colour(np.abs(R - row["gt"]), pv & v, 0.5 * hi))
-        tiles_rows.append(np.concatenate(tiles + errs, axis=1))
-    img = np.concatenate(tiles_rows, axis=0)
-    img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+        for name in ("base", "dex", "undistort"):
+            R, pv = row["preds"][name]
+            m = big((pv & v).astype(np.float32)) > 0.5
+            tiles.append(colorize(big(R), m, lo, hi))
+            errs.append(colorize(big(np.abs(R - row["gt"])), m, 0.0, 0.5 * hi, cv2.COLORMAP_INFERNO))
+        h = tiles[0].shape[0]
+        parts = tiles + [colour_bar(h, lo, hi, "range (m)")] + errs + [
+            colour_bar(h, 0.0, 0.5 * hi, "|error| (m)", cv2.COLORMAP_INFERNO)]
+        body = np.concatenate(parts, axis=1)
+        widths = [p_.shape[1] for p_ in parts]
+        title = _title_strip(body.shape[1], f"{_CAMERA_TITLES.get(row['label'], row['label'])}: one held-out view",
+                             24, font)
+        blocks += [title, body]
+    names = list(FIGURE_COLUMNS[:5]) + [""] + list(FIGURE_COLUMNS[5:]) + [""]
+    header = np.concatenate([_title_strip(w, n, 24, font) for w, n in zip(widths, names)], axis=1)
+    img = np.concatenate([header] + blocks, axis=0)
     from dex_edge.calib.atomic import atomic_path
 
     with atomic_path(path) as tmp:
-        cv2.imwrite(str(tmp), img[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        cv2.imwrite(str(tmp), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     return path
 
 
@@ -533,8 +552,7 @@ def main(argv: list[str] | None = None) -> int:
             write_ply(world / "ply" / f"{cname}_{name}.ply", (R[..., None] * lut.rays)[m], v0["rgb"][m])
     fig = write_figure(world / "fisheye_world.png", fig_rows)
     doc["figure"] = str(fig.relative_to(ROOT)) if fig.is_relative_to(ROOT) else str(fig)
-    doc["figure_columns"] = ["input", "ground truth R", "base", "DEX", "undistortion", "|err| base", "|err| DEX",
-                             "|err| undistortion"]
+    doc["figure_columns"] = list(FIGURE_COLUMNS)
     # calibration decoding (Table 6): native KB renders with sampled k
     if probe is not None:
         from dex_edge.calib.warp import sample_kb

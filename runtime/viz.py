@@ -35,15 +35,17 @@ def auto_range(values: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
     return (lo, lo + 0.1) if hi <= lo else (lo, hi)
 
 
-def colorize(values: np.ndarray, valid: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """(H, W) float → (H, W, 3) uint8 BGR Turbo colours over [lo, hi]; invalid or non-finite pixels black."""
+def colorize(values: np.ndarray, valid: np.ndarray, lo: float, hi: float,
+             colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """(H, W) float → (H, W, 3) uint8 BGR colours of ``colormap`` (an OpenCV map; Turbo by default) over [lo, hi],
+    ``lo`` at the map's first colour; invalid or non-finite pixels black."""
     ok = valid & np.isfinite(values)
     scaled = np.subtract(values, np.float32(lo), dtype=np.float32)
     scaled *= np.float32(255.0 / (hi - lo))
     np.clip(scaled, 0.0, 255.0, out=scaled)
     with np.errstate(invalid="ignore"):
         idx = scaled.astype(np.uint8)  # NaN casts to anything: those pixels are blacked out below
-    out = cv2.applyColorMap(idx, cv2.COLORMAP_TURBO)
+    out = cv2.applyColorMap(idx, colormap)
     return cv2.bitwise_and(out, out, mask=ok.view(np.uint8))
 
 
@@ -61,9 +63,11 @@ def _nice_ticks(lo: float, hi: float, target: int = 5) -> list[float]:
     return ticks
 
 
-def colour_bar(height: int, lo: float, hi: float, label: str = "range (m)") -> np.ndarray:
-    """A (height, w, 3) uint8 BGR strip: a vertical Turbo bar (far at the top), tick labels in metres and
-    ``label`` at the top. ``w`` grows with the image height (text stays legible)."""
+def colour_bar(height: int, lo: float, hi: float, label: str = "range (m)",
+               colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """A (height, w, 3) uint8 BGR strip: a vertical bar of ``colormap`` as :func:`colorize` uses it (``hi`` at the
+    top), tick labels in metres and ``label`` at the top. ``w`` grows with the image height (text stays
+    legible)."""
     scale = max(0.3, min(1.2, height / 700.0))
     font = cv2.FONT_HERSHEY_SIMPLEX
     thick = 1 if scale < 0.7 else 2
@@ -81,7 +85,7 @@ def colour_bar(height: int, lo: float, hi: float, label: str = "range (m)") -> n
     bottom = max(top + 2, height - pad - label_h // 2)
     n = bottom - top
     grad = np.linspace(255.0, 0.0, n).astype(np.uint8).reshape(n, 1)
-    strip[top:bottom, pad:pad + bar_w] = cv2.applyColorMap(grad, cv2.COLORMAP_TURBO)[:, :1, :]
+    strip[top:bottom, pad:pad + bar_w] = cv2.applyColorMap(grad, colormap)[:, :1, :]
     cv2.putText(strip, label, (pad, label_h + pad), font, scale, (0, 0, 0), thick, cv2.LINE_AA)
     for t, s in zip(ticks, texts):
         y = int(round(bottom - 1 - (t - lo) / (hi - lo) * (n - 1)))

@@ -251,3 +251,31 @@ def test_world_rooms_is_read_from_the_asset_folder_and_checked(tmp_path):
     f.write_text(_json.dumps({"size_hw": [84, 126], "rooms": "maze"}))
     with pytest.raises(ExportError, match=r"world\.json: \"rooms\": expected one of rooms, grid, got 'maze'"):
         world_rooms(f)
+
+
+def test_eval_world_figure_names_its_columns_and_rows_and_has_two_colour_bars(tmp_path):
+    """The README's figure must be readable without its caption: column titles, a title per camera row, a range
+    colour bar after the range maps and an error colour bar after the error maps (house rule on figures)."""
+    import cv2
+
+    from benchmarks.eval_world import FIGURE_COLUMNS, write_figure
+
+    h, w, scale = 12, 18, 3
+    yy, xx = np.mgrid[0:h, 0:w]
+    gt = (1.0 + xx / 6.0).astype(np.float32)
+    valid = np.ones((h, w), bool)
+    preds = {k: (gt + 0.1 * i, valid) for i, k in enumerate(("base", "dex", "undistort"))}
+    rows = [{"label": c, "rgb": np.full((h, w, 3), 90, np.uint8), "gt": gt, "valid": valid, "preds": preds}
+            for c in ("kb_scannetpp", "mei_kitti360")]
+    img = cv2.imread(str(write_figure(tmp_path / "f.png", rows, scale=scale)))
+    assert len(FIGURE_COLUMNS) == 8
+    assert img.shape[0] == 24 + 2 * (24 + h * scale)                 # header, then (title, maps) per camera
+    tile = w * scale
+    header, title = img[:24], img[24:48]
+    for c in range(5):                                               # every map column has its title above it
+        assert (header[:, c * tile:(c + 1) * tile] < 128).any(), FIGURE_COLUMNS[c]
+    assert (title < 128).any()                                       # the camera's row title
+    body = img[48:48 + h * scale]
+    bar = body[:, 5 * tile:5 * tile + 40]                            # the range bar: white strip with Turbo colours
+    assert (bar == 255).all(axis=2).mean() > 0.3 and (np.ptp(bar.astype(int), axis=2) > 60).any()
+    np.testing.assert_array_equal(body[:, tile:2 * tile][0, 0], cv2.applyColorMap(np.uint8([[0]]), cv2.COLORMAP_TURBO)[0, 0])
