@@ -264,17 +264,15 @@ def write_figure(path: Path, rows: list[dict], scale: int = 3) -> Path:
     for row in rows:
         v = row["valid"]
         lo, hi = float(np.nanpercentile(row["gt"][v], 2)), float(np.nanpercentile(row["gt"][v], 98))
-        up = lambda a: cv2.resize(a, (a.shape[1] * scale, a.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
-        big = lambda a: cv2.resize(a.astype(np.float32), (a.shape[1] * scale, a.shape[0] * scale),
-                                   interpolation=cv2.INTER_NEAREST)
-        vb = big(v.astype(np.float32)) > 0.5
-        tiles = [up(np.ascontiguousarray(row["rgb"][..., ::-1])), colorize(big(row["gt"]), vb, lo, hi)]
+        up = lambda a: np.repeat(np.repeat(a, scale, axis=0), scale, axis=1)   # nearest, any dtype
+        vb = up(v)
+        tiles = [up(np.ascontiguousarray(row["rgb"][..., ::-1])), colorize(up(row["gt"]), vb, lo, hi)]
         errs = []
         for name in ("base", "dex", "undistort"):
             R, pv = row["preds"][name]
-            m = big((pv & v).astype(np.float32)) > 0.5
-            tiles.append(colorize(big(R), m, lo, hi))
-            errs.append(colorize(big(np.abs(R - row["gt"])), m, 0.0, 0.5 * hi, cv2.COLORMAP_INFERNO))
+            m = up(pv & v)
+            tiles.append(colorize(up(R), m, lo, hi))
+            errs.append(colorize(up(np.abs(R - row["gt"])), m, 0.0, 0.5 * hi, cv2.COLORMAP_INFERNO))
         h = tiles[0].shape[0]
         parts = tiles + [colour_bar(h, lo, hi, "range (m)")] + errs + [
             colour_bar(h, 0.0, 0.5 * hi, "|error| (m)", cv2.COLORMAP_INFERNO)]
