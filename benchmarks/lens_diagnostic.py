@@ -443,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     big_h, big_w = max(h for h, _ in sizes), max(w for _, w in sizes)
     src = (max(2 * big_w, 4 * sizes[0][1]), max(2 * big_h, 4 * sizes[0][0]))
     print(f"rendering {a.images} perspective sources at {src[0]}x{src[1]} ...", file=sys.stderr, flush=True)
-    sources = builtin_images(a.images, seed=a.seed, size=src, world=DEMO_ROOMS)   # the asset folder's rooms
+    sources = builtin_images(a.images, seed=a.seed, size=src, rooms=DEMO_ROOMS)   # the asset folder's rooms
     ks = sample_kb(a.seed, a.samples).k
     k1, groups = ks[:, 0], np.arange(a.samples) % a.images
     records, layer_tab, probe_tab, detail = [], [], [], {}

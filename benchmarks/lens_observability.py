@@ -29,7 +29,7 @@ the training images, never chosen on the held-out ones. Reported on held-out ima
   or its training.
 
     python -m benchmarks.lens_observability [--images 600] [--per-image 6] [--sizes 84x126] [--epochs 25]
-                                            [--unmasked] [--world rooms|grid] [--threads 2] [--out F.json]
+                                            [--unmasked] [--rooms rooms|grid] [--threads 2] [--out F.json]
                                             [--quiet]
 
 Writes ``benchmarks/results/lens_observability.json``.
@@ -45,7 +45,7 @@ import numpy as np
 
 from benchmarks import lens_stats as st
 from benchmarks.common import write_result
-from dex_edge.synth.rooms import WORLDS
+from dex_edge.synth.rooms import ROOM_KINDS
 
 #: fractions of the inscribed circle's radius where the projection curve θ(ρ) is sampled (ρ = 1 is the rim)
 CURVE_RADII: tuple[float, ...] = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 1.0)
@@ -228,7 +228,7 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--heldout", type=float, default=0.2, help="fraction of source images held out")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--unmasked", action="store_true", help="also the positive control on unmasked warps")
-    ap.add_argument("--world", default="rooms", choices=WORLDS,
+    ap.add_argument("--rooms", default="rooms", choices=ROOM_KINDS,
                     help="the rooms the source images show (grid: every face ruled in 0.5 m cells)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--out", help="result JSON (default results/lens_observability.json)")
@@ -254,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     big_h, big_w = max(h for h, _ in sizes), max(w for _, w in sizes)
     src = (max(2 * big_w, 504), max(2 * big_h, 336))
-    sources = builtin_images(a.images, seed=a.seed, size=src, world=a.world)
+    sources = builtin_images(a.images, seed=a.seed, size=src, rooms=a.rooms)
     render_s = time.time() - t0
     n = a.images * a.per_image
     ks = sample_kb(a.seed, n).k
@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
             detail[f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"] = d
             print(" | ".join(map(str, row)), file=sys.stderr, flush=True)
     extra = {"conditions": detail, "images": a.images, "per_image": a.per_image, "epochs": a.epochs,
-             "seed": a.seed, "world": a.world, "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
+             "seed": a.seed, "rooms": a.rooms, "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
              "torch_threads": a.threads, "render_s": round(render_s, 1), "wall_s": round(time.time() - t0, 1),
              "what": "a CNN trained to read the lens (k1 and θ at CURVE_RADII of the inscribed circle) from the lens "
                      "diagnostic's KB warps; R² of k1 over the training-mean baseline and the decoded curve's ray-angle "

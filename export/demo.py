@@ -81,17 +81,17 @@ def world_size(path: Path = WORLD_PATH) -> tuple[int, int]:
 
 
 def world_rooms(path: Path = WORLD_PATH) -> str:
-    """The rooms (one of :data:`dex_edge.synth.rooms.WORLDS`) the asset folder's world renders: ``world.json``'s
+    """The rooms (one of :data:`dex_edge.synth.rooms.ROOM_KINDS`) the asset folder's world renders: ``world.json``'s
     ``rooms`` when present (``benchmarks.make_demo --rooms``), else ``"rooms"``, the shipped demo's. Every stage
     and evaluator of the demo world draws its scenes from here."""
-    from dex_edge.synth.rooms import WORLDS
+    from dex_edge.synth.rooms import ROOM_KINDS
 
     doc = _world_doc(path) or {}
     rooms = doc.get("rooms", "rooms")
-    if rooms not in WORLDS:
+    if rooms not in ROOM_KINDS:
         from dex_edge.export.errors import ExportError
 
-        raise ExportError(f"{path}: \"rooms\": expected one of {', '.join(WORLDS)}, got {rooms!r}")
+        raise ExportError(f"{path}: \"rooms\": expected one of {', '.join(ROOM_KINDS)}, got {rooms!r}")
     return str(rooms)
 
 

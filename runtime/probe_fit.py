@@ -112,8 +112,8 @@ def probe_from_checkpoint(bundle: Bundle, ckpt: str | os.PathLike) -> Probe:
 
 # --- samples ------------------------------------------------------------------------------------------------------
 def builtin_images(n: int, seed: int = 0, size: tuple[int, int] = (320, 240),
-                   theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG, world: str = "rooms") -> list[np.ndarray]:
-    """``n`` perspective renders (w×h uint8 RGB) of procedural rooms of ``world`` (``dex_edge.synth.rooms.WORLDS``),
+                   theta_edge_deg: float = DEFAULT_THETA_EDGE_DEG, rooms: str = "rooms") -> list[np.ndarray]:
+    """``n`` perspective renders (w×h uint8 RGB) of procedural rooms of kind ``rooms`` (``dex_edge.synth.rooms.ROOM_KINDS``),
     seeded; the pinhole has the half field of view ``theta_edge_deg`` on its shorter side (the fitting
     convention)."""
     from dex_edge.calib.cameras import Pinhole
@@ -121,7 +121,7 @@ def builtin_images(n: int, seed: int = 0, size: tuple[int, int] = (320, 240),
 
     w, h = size
     cam = Pinhole.from_fov(w, h, 2 * theta_edge_deg, side="shorter")
-    return [r.rgb for r in render_views(seed, cam, w, h, n, world=world)]
+    return [r.rgb for r in render_views(seed, cam, w, h, n, rooms=rooms)]
 
 
 @dataclass

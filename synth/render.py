@@ -144,9 +144,9 @@ def _check_count(name: str, v: Any, lo: int) -> int:
 
 
 def render_views(seed: int, camera: Any, width: int, height: int, n: int, views_per_scene: int = 1,
-                 chunk: int = 16384, start: int = 0, world: str = "rooms") -> Iterator[Render]:
+                 chunk: int = 16384, start: int = 0, rooms: str = "rooms") -> Iterator[Render]:
     """Yield views ``start .. start+n-1`` of the stream ``seed``: view ``i`` shows scene
-    ``Scene.random(scene_seed(seed, i // views_per_scene), world)`` from ``random_pose`` seeded by
+    ``Scene.random(scene_seed(seed, i // views_per_scene), rooms)`` from ``random_pose`` seeded by
     ``scene_seed(seed + 1_000_003, i)``. Deterministic in (seed, i), so workers can render disjoint ``start``
     ranges in parallel and reproduce exactly the stream one process would."""
     n = _check_count("render_views: n", n, 0)
@@ -157,7 +157,7 @@ def render_views(seed: int, camera: Any, width: int, height: int, n: int, views_
     for i in range(start, start + n):
         si = i // vps
         if si != scene_index:
-            scene, scene_index = Scene.random(scene_seed(seed, si), world), si
+            scene, scene_index = Scene.random(scene_seed(seed, si), rooms), si
         pose = random_pose(scene, np.random.default_rng(scene_seed(int(seed) + 1_000_003, i)))
         yield render(scene, camera, width, height, pose, chunk=chunk)
 

@@ -5,7 +5,7 @@ textures, object textures, floor boxes, a table, wall decorations, a rotated box
 ambient, light falloff, exposure), so a seed gives the same scene in every process and version. The steps are
 methods of :class:`_RoomBuilder` called in that order by :func:`random_room_fields`.
 
-``world`` picks the look of the room's own faces (:data:`WORLDS`): ``"rooms"`` (the default, the demo world:
+``rooms`` picks the look of the room's own faces (:data:`ROOM_KINDS`): ``"rooms"`` (the default, the demo world:
 plaster, stripes, brick, tiles and wood of random scale) or ``"grid"``: every wall, the floor and the ceiling
 covered with square cells of one known size (:data:`GRID_CELL_M`) between thin dark lines, so long straight lines
 run across the whole view and their spacing is known (what a lens reader needs to tell a lens's compression from
@@ -22,7 +22,7 @@ from dex_edge.synth.errors import RenderError
 from dex_edge.synth.textures import GRID_CELLS, Texture, _make_texture
 
 #: the looks a random room can have (see the module docstring)
-WORLDS: tuple[str, ...] = ("rooms", "grid")
+ROOM_KINDS: tuple[str, ...] = ("rooms", "grid")
 #: the side of one cell of a ``"grid"`` room's faces, metres
 GRID_CELL_M = 0.5
 
@@ -62,8 +62,8 @@ class _RoomBuilder:
     """The room of one seed, built step by step (lists of boxes ``b*``, spheres ``s*``, cylinders ``c*``: centre,
     half size / radius, rotation, texture index)."""
 
-    def __init__(self, seed: int, world: str = "rooms") -> None:
-        self.world = world
+    def __init__(self, seed: int, rooms: str = "rooms") -> None:
+        self.rooms = rooms
         self.rng = rng = np.random.default_rng(int(seed))
         self.W, self.D = rng.uniform(3.0, 8.0, 2)
         self.H = rng.uniform(2.4, 3.5)
@@ -92,7 +92,7 @@ class _RoomBuilder:
     def room_textures(self) -> np.ndarray:
         """Texture index per room face (x=0, x=W, y=0, y=D, floor, ceiling): one wall may differ."""
         rng = self.rng
-        if self.world == "grid":
+        if self.rooms == "grid":
             period = GRID_CELLS * GRID_CELL_M
             walls = [self.new_tex(["grid"], [1], (period, period))] * 4
             return np.array(walls + [self.new_tex(["grid"], [1], (period, period)) for _ in range(2)])
@@ -296,17 +296,17 @@ def _rows(a: list, n: int) -> np.ndarray:
     return np.asarray(a, dtype=np.float64).reshape(-1, n) if len(a) else np.zeros((0, n))
 
 
-def check_world(world: Any) -> str:
-    """``world`` if it names one of :data:`WORLDS`, else :class:`RenderError`."""
-    if world not in WORLDS:
-        raise RenderError(f"world: expected one of {', '.join(WORLDS)}, got {world!r}")
-    return str(world)
+def check_rooms(rooms: Any) -> str:
+    """``rooms`` if it names one of :data:`ROOM_KINDS`, else :class:`RenderError`."""
+    if rooms not in ROOM_KINDS:
+        raise RenderError(f"rooms: expected one of {', '.join(ROOM_KINDS)}, got {rooms!r}")
+    return str(rooms)
 
 
-def random_room_fields(seed: int, world: str = "rooms") -> dict[str, Any]:
-    """The :class:`~dex_edge.synth.Scene` fields of the random room of ``seed`` in ``world`` (see the module
+def random_room_fields(seed: int, rooms: str = "rooms") -> dict[str, Any]:
+    """The :class:`~dex_edge.synth.Scene` fields of the random room of ``seed`` of kind ``rooms`` (see the module
     docstring)."""
-    b = _RoomBuilder(seed, check_world(world))
+    b = _RoomBuilder(seed, check_rooms(rooms))
     room_tex = b.room_textures()
     b.object_textures()
     for _ in range(int(b.rng.integers(2, 7))):

@@ -80,12 +80,12 @@ class Scene:
 
 
     @staticmethod
-    def random(seed: int, world: str = "rooms") -> "Scene":
-        """A random furnished room, deterministic in ``seed`` (same seed -> identical scene); ``world`` one of
-        :data:`dex_edge.synth.rooms.WORLDS`; see :mod:`dex_edge.synth.rooms` for what it holds."""
+    def random(seed: int, rooms: str = "rooms") -> "Scene":
+        """A random furnished room, deterministic in ``seed`` (same seed -> identical scene); ``rooms`` one of
+        :data:`dex_edge.synth.rooms.ROOM_KINDS`; see :mod:`dex_edge.synth.rooms` for what it holds."""
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise RenderError(f"Scene.random: seed must be a non-negative int, got {seed!r}")
-        return Scene(**random_room_fields(int(seed), world))
+        return Scene(**random_room_fields(int(seed), rooms))
 
     # ---------------- queries ----------------
     @property

@@ -356,10 +356,10 @@ def test_shadows():
 def test_grid_world_rules_every_room_face_in_cells_of_one_known_size():
     """The grid world (issue 16): all six faces use ``grid`` textures whose period holds GRID_CELLS cells of
     GRID_CELL_M each, dark lines between bright cells; the default world is untouched (test_synth_identity)."""
-    from dex_edge.synth.rooms import GRID_CELL_M, WORLDS
+    from dex_edge.synth.rooms import GRID_CELL_M, ROOM_KINDS
     from dex_edge.synth.textures import GRID_CELLS
 
-    assert WORLDS == ("rooms", "grid")
+    assert ROOM_KINDS == ("rooms", "grid")
     a, b = Scene.random(21, "grid"), Scene.random(21, "grid")
     np.testing.assert_array_equal(a.box_center, b.box_center)
     faces = [a.textures[int(i)] for i in a.room_tex]
@@ -377,10 +377,10 @@ def test_grid_world_rules_every_room_face_in_cells_of_one_known_size():
     assert view.valid.all() and view.rgb.std() > 20
 
 
-def test_unknown_world_is_refused():
+def test_unknown_rooms_are_refused():
     from dex_edge.runtime.probe_fit import builtin_images
 
-    with pytest.raises(RenderError, match="world: expected one of rooms, grid, got 'maze'"):
+    with pytest.raises(RenderError, match="rooms: expected one of rooms, grid, got 'maze'"):
         Scene.random(3, "maze")
-    with pytest.raises(RenderError, match="world"):
-        builtin_images(1, world="maze")
+    with pytest.raises(RenderError, match="rooms: expected one of"):
+        builtin_images(1, rooms="maze")

@@ -60,7 +60,7 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
                    pose: dict | None = None, rooms: str = "rooms") -> Path:
     """Render ``n`` perspective views (``size`` = (W, H)) to the ``.npz`` cache ``path`` (atomic write).
 
-    View ``i``: scene ``Scene.random(scene_seed(seed, i), rooms)`` (``rooms``: ``dex_edge.synth.rooms.WORLDS``), its ``random_pose``, horizontal FOV uniform in
+    View ``i``: scene ``Scene.random(scene_seed(seed, i), rooms)`` (``rooms``: ``dex_edge.synth.rooms.ROOM_KINDS``), its ``random_pose``, horizontal FOV uniform in
     ``fov_range``; ``pose``: keyword arguments of :func:`dex_edge.synth.random_pose` (its prior, e.g.
     :data:`dex_edge.synth.DEMO_POSE`; default: its defaults). Keys: ``rgb`` (N,H,W,3) uint8, ``depth`` (N,H,W) float16 z metres (0 = invalid), ``fov`` (N,)."""
     from concurrent.futures import ProcessPoolExecutor
@@ -69,9 +69,9 @@ def render_dataset(path: str | os.PathLike, n: int, seed: int = 0, size: tuple[i
 
     w, h = int(size[0]), int(size[1])
     step = 25
-    from dex_edge.synth.rooms import check_world
+    from dex_edge.synth.rooms import check_rooms
 
-    rooms = check_world(rooms)
+    rooms = check_rooms(rooms)
     jobs = [(int(seed), s, min(s + step, n), w, h, float(fov_range[0]), float(fov_range[1]), dict(pose or {}),
              rooms) for s in range(0, n, step)]
     parts = []
