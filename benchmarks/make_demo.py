@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-from dex_edge.synth.rooms import WORLDS  # noqa: E402
+from dex_edge.synth.rooms import ROOM_KINDS  # noqa: E402
 from dex_edge.export.demo import ASSETS, DEFAULT_DEMO_SIZE, WORLD_PATH, world_rooms, world_size  # noqa: E402
 # ($DEX_EDGE_DEMO_ASSETS: build a candidate world elsewhere)
 
@@ -87,7 +87,7 @@ def _png_chunk(args: tuple) -> int:
 
 def render_png_folder(folder: str | os.PathLike, n: int, seed: int, size: tuple[int, int], fov_kind: str,
                       fov: float, workers: int = 1, quiet: bool = False, rooms: str = "rooms") -> Path:
-    """``n`` perspective renders of ``rooms`` (``dex_edge.synth.rooms.WORLDS``) as PNGs ``00000.png`` ... (skips
+    """``n`` perspective renders of ``rooms`` (``dex_edge.synth.rooms.ROOM_KINDS``) as PNGs ``00000.png`` ... (skips
     the files already there)."""
     from concurrent.futures import ProcessPoolExecutor
 
@@ -117,8 +117,10 @@ def _rooms_suffix(a) -> str:
 
 
 def _seed_suffix(a) -> str:
-    """What names an Extender seed's files in the work folder (seed 0 keeps the plain names)."""
-    return "" if a.ext_seed == 0 else f"_s{a.ext_seed}"
+    """What names an Extender run's files in the work folder: its seed (seed 0 keeps the plain names) and a joint
+    probe weight (``--ext-probe-weight 1`` -> ``_pw1``)."""
+    pw = getattr(a, "ext_probe_weight", 0.0)
+    return ("" if a.ext_seed == 0 else f"_s{a.ext_seed}") + (f"_pw{pw:g}" if pw > 0 else "")
 
 
 def _size_suffix(a) -> str:
@@ -207,8 +209,8 @@ def stage_extenders(work: Path, a) -> dict:
                       out=str(trained),
                       layers=list(range(6)), num_extenders=12, rank=20, steps=a.ext_steps, batch=a.ext_batch,
                       lr=a.ext_lr, seed=a.ext_seed, fov_deg=a.ext_fov, fill=tuple(a.ext_fill), k_ranges=a.ext_k_ranges,
-                      size=(a.size[1], a.size[0]), ckpt_every=25, resume=state_path(trained).is_file(), device="cpu",
-                      quiet=a.quiet)
+                      size=(a.size[1], a.size[0]), probe_weight=a.ext_probe_weight, ckpt_every=25,
+                      resume=state_path(trained).is_file(), device="cpu", quiet=a.quiet)
     r = train(cfg)
     from dex_edge.calib.atomic import write_bytes_atomic
 
@@ -303,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "asset folder's world.json, else 126x84, the shipped demo's; another size gets its own "
                         "render caches in --work, and the teacher stage records it in world.json: build such a "
                         "world in its own $DEX_EDGE_DEMO_ASSETS)")
-    p.add_argument("--rooms", default=world_rooms(), choices=WORLDS,
+    p.add_argument("--rooms", default=world_rooms(), choices=ROOM_KINDS,
                    help="the rooms every stage renders (default: the asset folder's world.json, else rooms, the "
                         "shipped demo's; grid: every face ruled in 0.5 m cells; other rooms get their own render "
                         "caches in --work, and the teacher stage records them in world.json)")
@@ -331,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dex-train --fill: fraction of the fisheye circle the perspective FOV fills (default 0.5,1)")
     p.add_argument("--ext-k-ranges", type=parse_k_ranges, default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
     p.add_argument("--ext-batch", type=int, default=16)
+    p.add_argument("--ext-probe-weight", type=float, default=0.0,
+                   help="dex-train --probe-weight: train the probe structure with the Extenders (default 0)")
     p.add_argument("--ext-seed", type=int, default=0, help="dex-train seed (its own checkpoint in --work per seed)")
     p.add_argument("--n-probe-images", type=int, default=120)
     p.add_argument("--n-probe", type=int, default=400, help="synthetic warps for the probe (80 %% fit, 20 %% held out)")

@@ -120,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--batch", type=int, default=32, help="batch size (default 32; global under torchrun)")
     g.add_argument("--micro-batch", type=int, help="images per forward (default: automatic from free memory)")
     g.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    g.add_argument("--probe-weight", type=float, default=0.0, metavar="W",
+                   help="also train the paper's calibration-probe structure (k = sum_l W_L[l] a(l) E(l) W_D) with "
+                        "the Extenders, adding W x its standardised k MSE to the loss, so that the affinities carry "
+                        "the camera (our addition, not the paper's recipe; default 0: the consistency loss only). "
+                        "The bundle's probe is still fitted afterwards on held-out warps")
     g.add_argument("--seed", type=int, default=0, help="seed of Extender init, data order and fisheye cameras")
     g.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
     g.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; on a CPU shared with other "
@@ -154,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
                           steps=args.steps, epochs=args.epochs, batch=args.batch, micro_batch=args.micro_batch,
                           lr=args.lr, seed=args.seed, fov_deg=args.fov_deg, camera=args.camera, size=args.size,
                           fill=args.fill, k_ranges=args.k_ranges, objective=args.objective,
+                          probe_weight=args.probe_weight,
                           ckpt_every=args.ckpt_every, resume=args.resume, workers=args.workers, device=args.device,
                           quiet=args.quiet or args.json)
         res = train(cfg)

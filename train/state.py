@@ -75,4 +75,4 @@ def load_state(path: str | os.PathLike) -> dict:
 
 # fields that must match between the run that wrote a state and the run resuming it
 _RESUME_KEYS = ("backbone", "variant", "weights", "images", "layers", "num_extenders", "rank", "batch", "lr",
-                "seed", "fov_deg", "camera", "size", "objective", "fill", "k_ranges")
+                "seed", "fov_deg", "camera", "size", "objective", "fill", "k_ranges", "probe_weight")

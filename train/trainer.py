@@ -26,6 +26,7 @@ import torch
 from dex_edge.calib.errors import DexError
 from dex_edge.train.data import EpochSampler, PerspectiveDataset, collate, k_ranges
 from dex_edge.train.objective import ConsistencyObjective, FisheyeBranch, resolve_objective
+from dex_edge.train.probe_term import JointProbe
 
 from dex_edge.train.errors import TrainError  # noqa: F401 - re-exported
 from dex_edge.train.resources import (activation_bytes_per_image, available_bytes,  # noqa: F401
@@ -72,6 +73,7 @@ class TrainConfig:
     init_zero_E: bool = False
     fill: tuple[float, float] = (1.0, 1.0)        # fraction of the fisheye inscribed circle the FOV fills
     k_ranges: list | None = None                  # [[lo, hi]] x 4 for k1..k4; None: the paper's
+    probe_weight: float = 0.0                     # > 0: train the paper's probe structure jointly (train.probe_term)
 
 
 @dataclass
@@ -98,6 +100,8 @@ class TrainResult:
     rank: int
     objective: str
     k_ranges: list[list[float]]
+    probe_weight: float = 0.0
+    probe_loss_last: float | None = None          # mean joint-probe term over the last 10 steps (standardised k²)
     notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> str:
@@ -147,6 +151,8 @@ class Trainer:
                              "Extenders)")
         if c.epochs is not None and not (c.epochs > 0 and math.isfinite(c.epochs)):
             raise TrainError(f"--epochs {c.epochs}: expected a positive number")
+        if not (math.isfinite(c.probe_weight) and c.probe_weight >= 0):
+            raise TrainError(f"--probe-weight {c.probe_weight}: expected a number >= 0 (0: the paper's objective only)")
         check_out_path(c.out)
         self.dist = init_distributed(c.device)
         self.device = resolve_device(c.device, self.dist)
@@ -182,7 +188,16 @@ class Trainer:
         else:
             self.branch = self.branch_base
         self.objective = ConsistencyObjective(self.branch, self.objective_kind)
-        self.optimizer = torch.optim.Adam(self.stack.parameters(), lr=c.lr)
+        self.probe_head: JointProbe | None = None
+        params = list(self.stack.parameters())
+        if c.probe_weight > 0:
+            if self.dist.world_size > 1:
+                raise TrainError("--probe-weight: the joint probe term is single-process only (not under torchrun)")
+            self.probe_head = JointProbe(self.stack, k_ranges(c.k_ranges)).to(self.device)
+            self.stack.set_record_affinity(True)
+            params += list(self.probe_head.parameters())
+        self.optimizer = torch.optim.Adam(params, lr=c.lr)
+        self.probe_history: list[float] = []
 
         # data
         if c.batch % self.dist.world_size:
@@ -218,7 +233,8 @@ class Trainer:
                 "layers": list(self.stack.layers), "num_extenders": self._num_extenders_record(), "rank": c.rank,
                 "batch": c.batch, "lr": float(c.lr), "seed": c.seed, "fov_deg": float(c.fov_deg),
                 "camera": c.camera, "size": list(self.size_hw), "objective": self.objective_kind,
-                "fill": [float(x) for x in c.fill], "k_ranges": k_ranges(c.k_ranges)}
+                "fill": [float(x) for x in c.fill], "k_ranges": k_ranges(c.k_ranges),
+                "probe_weight": float(c.probe_weight)}
 
     @property
     def num_extenders(self) -> int:
@@ -247,11 +263,16 @@ class Trainer:
                 if tuple(sd[k].shape) != tuple(v.shape):
                     raise TrainError(f"--resume {sp}: {k} is {tuple(sd[k].shape)}, expected {tuple(v.shape)}")
                 v.copy_(sd[k].to(v.device))
+        if self.probe_head is not None:
+            if "probe_head" not in st:
+                raise TrainError(f"--resume {sp}: it has no joint probe state (written without --probe-weight)")
+            self.probe_head.load_state_dict(st["probe_head"])
         self.optimizer.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
         if self.config.micro_batch is None and st.get("micro_batch"):
             self.micro_batch = int(st["micro_batch"])
         self.loss_history = [float(x) for x in st.get("loss_history", [])]
+        self.probe_history = [float(x) for x in st.get("probe_history", [])]
         if "torch_rng" in st:
             torch.set_rng_state(st["torch_rng"])
         self.log(f"resumed from {sp} at step {self.step}")
@@ -269,6 +290,8 @@ class Trainer:
             "fov_deg": None if c.camera else float(c.fov_deg), "camera": c.camera, "world_size": self.dist.world_size,
             "images_seen": int(self.step * c.batch), "epochs": float(self.step * c.batch / max(1, len(self.dataset))),
             "trainer": "dex-train",
+            **({"probe_weight": float(c.probe_weight),
+                "probe_loss_tail": [float(x) for x in self.probe_history[-20:]]} if self.probe_head is not None else {}),
         }
 
     def save_checkpoint(self, final_loss: float | None) -> None:
@@ -285,6 +308,9 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "config": self._config_record(),
                 "loss_history": [float(x) for x in self.loss_history], "torch_rng": torch.get_rng_state(),
             }
+            if self.probe_head is not None:
+                state["probe_head"] = {k: v.detach().cpu().clone() for k, v in self.probe_head.state_dict().items()}
+                state["probe_history"] = [float(x) for x in self.probe_history]
             _atomic_torch_save(state, state_path(out))
             meta = ExtenderMeta.for_adapter(self.adapter, cpu_stack, training=self.training_meta(final_loss))
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -329,6 +355,8 @@ class Trainer:
         count = self.objective.valid_count(batch).clamp(min=1.0)
         B = next(iter(batch.values())).shape[0]
         total = torch.zeros((), device=self.device)
+        probe_total = torch.zeros((), device=self.device)
+        w = float(self.config.probe_weight)
         chunks = [(a, min(B, a + mb)) for a in range(0, B, mb)]
         for j, (a, b) in enumerate(chunks):
             part = _slice(batch, a, b)
@@ -336,12 +364,19 @@ class Trainer:
             ctx = self.branch.no_sync() if (self.dist.world_size > 1 and not last) else _null()
             with ctx:
                 parts = self.objective(part)
-                (parts.total / count).backward()
+                loss = parts.total / count
+                if self.probe_head is not None:      # affinities of this chunk's fisheye (Extender) pass
+                    probe = self.probe_head.loss(self.stack.affinities(), part["k"]).sum()
+                    loss = loss + w * probe / B
+                    probe_total = probe_total + probe.detach()
+                loss.backward()
             total = total + parts.total.detach()
         for p in self.stack.parameters():
             if p.grad is not None and not torch.isfinite(p.grad).all():
                 raise TrainError(f"non-finite gradient at step {self.step} (try a smaller --lr)")
         self.optimizer.step()
+        if self.probe_head is not None:
+            self.probe_history.append(float(probe_total / B))
         mean = (total / count).detach()
         if self.dist.world_size > 1:                       # log the mean over ranks
             import torch.distributed as dist
@@ -383,7 +418,8 @@ class Trainer:
                     self.step += 1
                     images += c.batch
                     rate = images / max(time.perf_counter() - t_loop, 1e-9)
-                    bar.set_postfix(loss=f"{loss:.4f}", img_s=f"{rate:.1f}")
+                    extra = {"probe": f"{self.probe_history[-1]:.3f}"} if self.probe_history else {}
+                    bar.set_postfix(loss=f"{loss:.4f}", img_s=f"{rate:.1f}", **extra)
                     bar.update(1)
                     if c.ckpt_every and self.step % c.ckpt_every == 0 and self.step < self.total_steps:
                         self.save_checkpoint(loss)
@@ -408,7 +444,9 @@ class Trainer:
             batch=c.batch, micro_batch=int(self.micro_batch or self.local_batch), world_size=self.dist.world_size,
             device=str(self.device), seconds=time.perf_counter() - t0, layers=list(self.stack.layers),
             num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=self.objective_kind,
-            k_ranges=k_ranges(c.k_ranges),
+            k_ranges=k_ranges(c.k_ranges), probe_weight=float(c.probe_weight),
+            probe_loss_last=(sum(self.probe_history[-10:]) / len(self.probe_history[-10:]))
+            if self.probe_history else None,
             notes=list(self.notes))
 
     def close(self) -> None:
