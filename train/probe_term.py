@@ -3,16 +3,25 @@
 The paper fits its calibration probe after training (§5): ``k = Σ_l W_L[l] · ā(l) E(l) W_D``, where ``ā(l)`` (M,)
 is an image's mean affinity at layer ``l`` and ``E(l)`` (M, D) its Extender vectors. If the consistency objective
 alone never needs the lens, nothing makes ``ā`` depend on k and that probe has nothing to read (measured on the
-demo world: held-out k1 MAE 0.89–0.95 × the mean-k baseline). With ``dex-train --probe-weight W`` the same probe
-structure (parameters ``W_D`` (D, 4) and ``W_L`` (L,)) is trained *with* the Extenders, and each step adds
+demo world: held-out k1 MAE 0.89–0.95 × the mean-k baseline). With ``dex-train --probe-weight W`` a linear read of
+the mean affinities is trained *with* the Extenders, and each step adds
 
-    W · mean over the batch of  Σ_c w_c ((k̂_c − k_c) / s_c)² / Σ_c w_c
+    W · mean over the batch of  Σ_c w_c ((k̂_c − k_c) / s_c)² / Σ_c w_c,    k̂ / s = Σ_{l,m} ã[l, m] A[l, m] + b
 
-to the consistency loss, where ``s_c`` is the standard deviation of coefficient ``c`` under the k sampling
-(uniform on [lo, hi]: (hi − lo)/√12) and ``w_c`` = 1 for a sampled coefficient, 0 for a fixed one. The gradient
-reaches the Extenders through both ``ā`` (what their affinities respond to) and ``E`` (α = E W_D). Nothing of the
-head is exported: the bundle's probe is still fitted afterwards, on held-out warps, by the same
-``calib.probe.fit_probe`` as always, so its skill is measured, not assumed.
+to the consistency loss. ``ã`` is ``ā`` standardised per (layer, Extender) by running statistics (set from the
+first batch, then an exponential average over steps, fixed within a step so micro-batches add up exactly), ``s_c``
+the standard deviation of coefficient ``c`` under the k sampling (uniform on [lo, hi]: (hi − lo)/√12), ``w_c`` = 1
+for a sampled coefficient and 0 for a fixed one. ``A`` (L, M, 4) is free: that is the family the paper's probe
+spans (with D ≥ M, ``α(l) = W_L[l] E(l) W_D`` can be any M×4 matrix per layer), while the standardisation keeps the
+read scale-free. (A first version read ``ā E W_D`` unstandardised, the paper's own parameterisation: ``ā`` moves
+by ~1e-4 between images and ``E`` is ~0.02, so its read starts tiny and Adam's bounded steps grow it slowly; on the
+grid world it reached a held-out R² of 0.023, this one 0.028.) The gradient reaches the Extenders through ``ā``. Nothing of the head is
+exported: the bundle's probe is still fitted afterwards, on held-out warps, by the same ``calib.probe.fit_probe``
+as always, so its skill is measured, not assumed.
+
+Skill while training (``TrainResult.probe_skill``): every batch is scored before the step that learns from it, so
+``1 − Σ loss / Σ null_loss`` over the last quarter of the steps (``null_loss``: always predicting the sampling's
+mean k) is a held-out R² of the standardised k (prequential evaluation; 0 = no better than the mean).
 
 This is our addition, not the paper's recipe (its Extenders see only the consistency loss).
 """
@@ -38,54 +47,112 @@ def _k_scale(k_ranges: Sequence[Sequence[float]]) -> tuple[torch.Tensor, torch.T
 
 
 class JointProbe(nn.Module):
-    """The paper's probe structure as a trainable head over an :class:`export.extender.ExtenderStack`.
+    """A linear read of an :class:`export.extender.ExtenderStack`'s standardised mean affinities, trained with it.
 
     Args:
-        stack: the Extenders being trained (their ``E`` are read live, so gradients reach them).
-        k_ranges: the four (lo, hi) sampling ranges of k1..k4 (standardises the target).
+        num_layers, num_extenders: L and M of ``stack.affinities()`` (B, L, M).
+        k_ranges: the four (lo, hi) sampling ranges of k1..k4 (standardise the target).
+        momentum: weight of a new step's statistics in the running mean and variance of ``ā``.
 
-    ``forward(affinities)`` with ``affinities`` (B, L, M) (``stack.affinities()``) returns the standardised
-    prediction (B, 4); :meth:`loss` returns the per-sample weighted squared error (B,).
+    ``forward(affinities (B, L, M))`` returns the standardised prediction (B, 4); :meth:`loss` the per-sample
+    weighted squared error (B,); :meth:`k_from` k in its own units. Call :meth:`update_stats` once per step with
+    that step's affinities (the first call sets the statistics).
     """
 
-    def __init__(self, stack, k_ranges: Sequence[Sequence[float]]) -> None:
+    def __init__(self, num_layers: int, num_extenders: int, k_ranges: Sequence[Sequence[float]],
+                 momentum: float = 0.05) -> None:
         super().__init__()
         if len(k_ranges) != 4:
             raise TrainError(f"--probe-weight: expected four k ranges, got {len(k_ranges)}")
-        self.stack = [stack]                                  # not a submodule: its parameters are the trainer's
-        dims = stack.dims
-        self.D = max(int(dims[i]) for i in stack.layers)
-        L = len(stack.layers)
-        g = torch.Generator().manual_seed(0x9B0E)
-        self.W_D = nn.Parameter(torch.randn(self.D, 4, generator=g) / math.sqrt(self.D))
-        self.W_L = nn.Parameter(torch.ones(L))
+        L, M = int(num_layers), int(num_extenders)
+        self.momentum = float(momentum)
+        self.A = nn.Parameter(torch.zeros(L, M, 4))
+        self.b = nn.Parameter(torch.zeros(4))
         mean, std, weight = _k_scale(k_ranges)
         if float(weight.sum()) == 0:
             raise TrainError("--probe-weight: every k range is fixed (lo == hi), so there is no camera to learn")
         self.register_buffer("k_mean", mean)
         self.register_buffer("k_std", std)
         self.register_buffer("k_weight", weight)
+        self.register_buffer("a_mean", torch.zeros(L, M))
+        self.register_buffer("a_var", torch.ones(L, M))
+        self.register_buffer("steps_seen", torch.zeros((), dtype=torch.int64))
+        self.history: list[float] = []           # per step: the batch's mean term, scored before the step
+        self.null_history: list[float] = []      # the same batches' mean term of always predicting the mean k
 
-    def extenders(self) -> torch.Tensor:
-        """(L, M, D): every layer's E, zero-padded to the largest M and D (as the probe file's rule)."""
-        st = self.stack[0]
-        Es = [st[i].E for i in st.layers]
-        M = max(e.shape[0] for e in Es)
-        return torch.stack([nn.functional.pad(e, (0, self.D - e.shape[1], 0, M - e.shape[0])) for e in Es])
+    @property
+    def ready(self) -> bool:
+        """Whether the affinity statistics have been set (by the first :meth:`update_stats`)."""
+        return int(self.steps_seen) > 0
+
+    @torch.no_grad()
+    def update_stats(self, affinities: torch.Tensor) -> None:
+        """Fold one step's (B, L, M) affinities into the running mean and variance (the first call sets them)."""
+        a = affinities.detach().to(self.a_mean.dtype)
+        mean, var = a.mean(dim=0), a.var(dim=0, unbiased=False)
+        if not self.ready:
+            self.a_mean.copy_(mean)
+            self.a_var.copy_(var)
+        else:
+            m = self.momentum
+            self.a_mean.mul_(1 - m).add_(m * mean)
+            self.a_var.mul_(1 - m).add_(m * var)
+        self.steps_seen.add_(1)
+
+    def standardised(self, affinities: torch.Tensor) -> torch.Tensor:
+        """ã (B, L, M) = (ā − mean) / std; an Extender whose affinity never moves (a padded one) reads 0."""
+        std = torch.sqrt(self.a_var + 1e-20)
+        return (affinities - self.a_mean) / std
 
     def forward(self, affinities: torch.Tensor) -> torch.Tensor:
-        """(B, L, M) mean affinities -> standardised k̂ (B, 4) = Σ_l W_L[l] ā(l) E(l) W_D."""
-        E = self.extenders().to(affinities.dtype)
-        feats = torch.einsum("blm,lmd->bld", affinities, E)
-        return torch.einsum("bld,l,dc->bc", feats, self.W_L, self.W_D)
+        """(B, L, M) mean affinities -> standardised k̂ (B, 4)."""
+        return torch.einsum("blm,lmc->bc", self.standardised(affinities), self.A) + self.b
+
+    def _weighted_mean(self, err: torch.Tensor) -> torch.Tensor:
+        return (err * self.k_weight).sum(dim=1) / self.k_weight.sum()
+
+    def _target(self, k: torch.Tensor) -> torch.Tensor:
+        return (k.to(self.k_mean.dtype) - self.k_mean) / self.k_std
 
     def loss(self, affinities: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """(B,) weighted mean over k1..k4 of the squared error in units of the sampling's std."""
-        target = (k.to(self.k_mean.dtype) - self.k_mean) / self.k_std
-        err = (self(affinities) - target) ** 2
-        return (err * self.k_weight).sum(dim=1) / self.k_weight.sum()
+        return self._weighted_mean((self(affinities) - self._target(k)) ** 2)
+
+    @torch.no_grad()
+    def null_loss(self, k: torch.Tensor) -> torch.Tensor:
+        """(B,) the loss of always predicting the sampling's mean k: what :meth:`loss` is compared against."""
+        return self._weighted_mean(self._target(k) ** 2)
 
     @torch.no_grad()
     def k_from(self, affinities: torch.Tensor) -> torch.Tensor:
         """Decoded k (B, 4) in the coefficients' own units."""
         return self(affinities) * self.k_std + self.k_mean
+
+    # -- bookkeeping (what dex-train records, saves in its .state and reports) ------------------------------
+    def record(self, term: float, null: float) -> None:
+        """Append one step's mean term and its mean-k null."""
+        self.history.append(float(term))
+        self.null_history.append(float(null))
+
+    def skill(self) -> float | None:
+        """Held-out R² of the standardised k: 1 − Σ term / Σ null over the last quarter of the recorded steps
+        (each batch was scored before the step that learned from it); None before any step."""
+        n = len(self.history)
+        if n == 0 or len(self.null_history) != n:
+            return None
+        tail = slice(n - max(1, n // 4), n)
+        null = sum(self.null_history[tail])
+        return None if null <= 0 else 1.0 - sum(self.history[tail]) / null
+
+    def train_state(self) -> dict:
+        """What the trainer's ``.state`` file holds for this head (tensors and histories)."""
+        return {"probe_head": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+                "probe_history": list(self.history), "probe_null_history": list(self.null_history)}
+
+    def load_train_state(self, state: dict, where: str) -> None:
+        """Restore :meth:`train_state` from a ``.state`` file (TrainError naming ``where`` if it has none)."""
+        if "probe_head" not in state:
+            raise TrainError(f"--resume {where}: it has no joint probe state (written without --probe-weight)")
+        self.load_state_dict(state["probe_head"])
+        self.history = [float(x) for x in state.get("probe_history", [])]
+        self.null_history = [float(x) for x in state.get("probe_null_history", [])]

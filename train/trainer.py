@@ -9,6 +9,9 @@ bit-exactly (same tensors as an uninterrupted run on the same machine and thread
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised from the environment, each rank takes
 its share of every global batch (DistributedSampler order), the Extender branch is wrapped in
 ``DistributedDataParallel`` (it registers only the Extender parameters), and rank 0 writes the files.
+
+``--probe-weight`` adds the joint probe term of :mod:`train.probe_term` to each step (single-process). The file is
+just over 500 lines because the loop, its micro-batching, checkpoints and resume are one piece of state.
 """
 from __future__ import annotations
 
@@ -102,6 +105,7 @@ class TrainResult:
     k_ranges: list[list[float]]
     probe_weight: float = 0.0
     probe_loss_last: float | None = None          # mean joint-probe term over the last 10 steps (standardised k²)
+    probe_skill: float | None = None              # 1 - Σ term / Σ mean-k term over the last quarter (held-out R²)
     notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> str:
@@ -193,11 +197,11 @@ class Trainer:
         if c.probe_weight > 0:
             if self.dist.world_size > 1:
                 raise TrainError("--probe-weight: the joint probe term is single-process only (not under torchrun)")
-            self.probe_head = JointProbe(self.stack, k_ranges(c.k_ranges)).to(self.device)
+            self.probe_head = JointProbe(len(self.stack.layers), self.stack.num_extenders,
+                                         k_ranges(c.k_ranges)).to(self.device)
             self.stack.set_record_affinity(True)
             params += list(self.probe_head.parameters())
         self.optimizer = torch.optim.Adam(params, lr=c.lr)
-        self.probe_history: list[float] = []
 
         # data
         if c.batch % self.dist.world_size:
@@ -264,15 +268,12 @@ class Trainer:
                     raise TrainError(f"--resume {sp}: {k} is {tuple(sd[k].shape)}, expected {tuple(v.shape)}")
                 v.copy_(sd[k].to(v.device))
         if self.probe_head is not None:
-            if "probe_head" not in st:
-                raise TrainError(f"--resume {sp}: it has no joint probe state (written without --probe-weight)")
-            self.probe_head.load_state_dict(st["probe_head"])
+            self.probe_head.load_train_state(st, str(sp))
         self.optimizer.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
         if self.config.micro_batch is None and st.get("micro_batch"):
             self.micro_batch = int(st["micro_batch"])
         self.loss_history = [float(x) for x in st.get("loss_history", [])]
-        self.probe_history = [float(x) for x in st.get("probe_history", [])]
         if "torch_rng" in st:
             torch.set_rng_state(st["torch_rng"])
         self.log(f"resumed from {sp} at step {self.step}")
@@ -291,7 +292,8 @@ class Trainer:
             "images_seen": int(self.step * c.batch), "epochs": float(self.step * c.batch / max(1, len(self.dataset))),
             "trainer": "dex-train",
             **({"probe_weight": float(c.probe_weight),
-                "probe_loss_tail": [float(x) for x in self.probe_history[-20:]]} if self.probe_head is not None else {}),
+                "probe_loss_tail": self.probe_head.history[-20:],
+                "probe_skill": self.probe_head.skill()} if self.probe_head is not None else {}),
         }
 
     def save_checkpoint(self, final_loss: float | None) -> None:
@@ -309,8 +311,7 @@ class Trainer:
                 "loss_history": [float(x) for x in self.loss_history], "torch_rng": torch.get_rng_state(),
             }
             if self.probe_head is not None:
-                state["probe_head"] = {k: v.detach().cpu().clone() for k, v in self.probe_head.state_dict().items()}
-                state["probe_history"] = [float(x) for x in self.probe_history]
+                state.update(self.probe_head.train_state())
             _atomic_torch_save(state, state_path(out))
             meta = ExtenderMeta.for_adapter(self.adapter, cpu_stack, training=self.training_meta(final_loss))
             out.parent.mkdir(parents=True, exist_ok=True)
@@ -356,8 +357,17 @@ class Trainer:
         B = next(iter(batch.values())).shape[0]
         total = torch.zeros((), device=self.device)
         probe_total = torch.zeros((), device=self.device)
+        probe_null = torch.zeros((), device=self.device)
         w = float(self.config.probe_weight)
         chunks = [(a, min(B, a + mb)) for a in range(0, B, mb)]
+        step_affinities = []
+        if self.probe_head is not None and not self.probe_head.ready:   # first step: statistics of this batch
+            with torch.no_grad():
+                for a, b in chunks:
+                    self.objective(_slice(batch, a, b))
+                    step_affinities.append(self.stack.affinities())
+            self.probe_head.update_stats(torch.cat(step_affinities))
+            step_affinities = []
         for j, (a, b) in enumerate(chunks):
             part = _slice(batch, a, b)
             last = j == len(chunks) - 1
@@ -366,9 +376,12 @@ class Trainer:
                 parts = self.objective(part)
                 loss = parts.total / count
                 if self.probe_head is not None:      # affinities of this chunk's fisheye (Extender) pass
-                    probe = self.probe_head.loss(self.stack.affinities(), part["k"]).sum()
+                    aff = self.stack.affinities()
+                    probe = self.probe_head.loss(aff, part["k"]).sum()
+                    step_affinities.append(aff.detach())
                     loss = loss + w * probe / B
                     probe_total = probe_total + probe.detach()
+                    probe_null = probe_null + self.probe_head.null_loss(part["k"]).sum()
                 loss.backward()
             total = total + parts.total.detach()
         for p in self.stack.parameters():
@@ -376,7 +389,8 @@ class Trainer:
                 raise TrainError(f"non-finite gradient at step {self.step} (try a smaller --lr)")
         self.optimizer.step()
         if self.probe_head is not None:
-            self.probe_history.append(float(probe_total / B))
+            self.probe_head.record(float(probe_total / B), float(probe_null / B))
+            self.probe_head.update_stats(torch.cat(step_affinities))
         mean = (total / count).detach()
         if self.dist.world_size > 1:                       # log the mean over ranks
             import torch.distributed as dist
@@ -418,7 +432,7 @@ class Trainer:
                     self.step += 1
                     images += c.batch
                     rate = images / max(time.perf_counter() - t_loop, 1e-9)
-                    extra = {"probe": f"{self.probe_history[-1]:.3f}"} if self.probe_history else {}
+                    extra = {"probe": f"{self.probe_head.history[-1]:.3f}"} if self.probe_head is not None else {}
                     bar.set_postfix(loss=f"{loss:.4f}", img_s=f"{rate:.1f}", **extra)
                     bar.update(1)
                     if c.ckpt_every and self.step % c.ckpt_every == 0 and self.step < self.total_steps:
@@ -436,6 +450,7 @@ class Trainer:
         final = self.loss_history[-1] if self.loss_history else None
         self.save_checkpoint(final)
         tail = self.loss_history[-10:]
+        ph = self.probe_head.history if self.probe_head is not None else []
         return TrainResult(
             out=str(c.out), state=str(state_path(c.out)), steps=self.step, is_main=self.dist.is_main,
             start_step=start,
@@ -445,8 +460,8 @@ class Trainer:
             device=str(self.device), seconds=time.perf_counter() - t0, layers=list(self.stack.layers),
             num_extenders=self.stack.num_extenders, rank=int(c.rank), objective=self.objective_kind,
             k_ranges=k_ranges(c.k_ranges), probe_weight=float(c.probe_weight),
-            probe_loss_last=(sum(self.probe_history[-10:]) / len(self.probe_history[-10:]))
-            if self.probe_history else None,
+            probe_loss_last=(sum(ph[-10:]) / len(ph[-10:])) if ph else None,
+            probe_skill=self.probe_head.skill() if self.probe_head is not None else None,
             notes=list(self.notes))
 
     def close(self) -> None:
