@@ -23,3 +23,15 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     return shared_path()
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run the test with one torch thread (restored after): on a shared 2-core machine two OpenMP threads run
+    ~10x slower than one under contention. Use with ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

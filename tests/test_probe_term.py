@@ -14,12 +14,7 @@ from dex_edge.train.probe_term import JointProbe, _k_scale
 from dex_edge.train.trainer import TrainConfig, Trainer, TrainError, load_state, state_path
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cfg(tmp_path, **kw) -> TrainConfig:

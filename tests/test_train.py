@@ -22,13 +22,7 @@ from dex_edge.train.trainer import (TrainConfig, Trainer, TrainError, choose_mic
                            state_path, train)
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    # one thread: on a shared 2-core machine two OpenMP threads run ~10x slower than one under contention
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cfg(tmp_path, **kw) -> TrainConfig:

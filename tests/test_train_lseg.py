@@ -26,12 +26,7 @@ from dex_edge.train.trainer import TrainConfig, Trainer, TrainError, evaluate
 REDUCTION = 0.10
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -28,12 +28,7 @@ PER_STAGE_M = {0: 24, 1: 12, 2: 6, 3: 3}
 FIT_REDUCTION = 0.08     # fixed-batch fit after 30 Adam steps at lr 3e-2 (measured 13 %)
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -15,12 +15,7 @@ from dex_edge.export.checkpoint import ExtenderMeta, load_extenders, save_extend
 from dex_edge.export.extender import ExtenderStack
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
