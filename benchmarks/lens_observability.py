@@ -28,9 +28,17 @@ the training images, never chosen on the held-out ones. Reported on held-out ima
   away (the valid mask alone gives R² 0.87 at 216 tokens), so a low masked score cannot be blamed on the network
   or its training.
 
+``--reader tokens:L[,L...]`` reads the same warps through the asset folder's frozen teacher instead of its pixels:
+the output tokens of block ``L`` (class token dropped), each with its patch centre's x, y, r, go through a
+per-token MLP (D+3 → 128 → 128), mean + max pooling over tokens and the same two-layer head. That is the
+*nonlinear* ceiling of what the teacher's tokens at that block carry of the lens (``lens_diagnostic`` reads them
+linearly), so it tells where along the teacher the lens is lost: if the pixels (``--reader pixels``, the default)
+give the camera and block 0 does too but the last block does not, the teacher drops it; if even block 0 does not,
+the 14-pixel patch embedding already does.
+
     python -m benchmarks.lens_observability [--images 600] [--per-image 6] [--sizes 84x126] [--epochs 25]
-                                            [--unmasked] [--rooms rooms|grid] [--threads 2] [--out F.json]
-                                            [--quiet]
+                                            [--unmasked] [--rooms rooms|grid] [--reader pixels|tokens:L,...]
+                                            [--threads 2] [--out F.json] [--quiet]
 
 Writes ``benchmarks/results/lens_observability.json``.
 """
@@ -128,6 +136,68 @@ def _net(n_out: int):
     return LensNet()
 
 
+def _token_net(d_in: int, n_out: int):
+    """Input (B, N, d_in): tokens with their patch centre's x, y, r, each feature standardised over the training set
+    (no per-token normalisation: a token's norm may carry the lens). A per-token MLP (d_in → 128 → 128), mean + max
+    pooling over the tokens, the CNN reader's two-layer head."""
+    import torch
+    import torch.nn as nn
+
+    class TokenLensNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.tokens = nn.Sequential(nn.Linear(d_in, 128), nn.ReLU(True), nn.Linear(128, 128), nn.ReLU(True))
+            self.head = nn.Sequential(nn.Linear(256, 128), nn.ReLU(True), nn.Linear(128, n_out))
+
+        def forward(self, x):
+            f = self.tokens(x)
+            return self.head(torch.cat([f.mean(1), f.amax(1)], 1))
+
+    return TokenLensNet()
+
+
+def teacher_tokens(images: np.ndarray, blocks: list[int], batch: int = 64, progress=None) -> dict[int, np.ndarray]:
+    """Output tokens of the asset folder's frozen teacher (``export.demo.TEACHER_PATH``) at each of ``blocks`` for
+    uint8 warps (S, H, W, 3), class token dropped, each with its patch centre's x, y, r appended (the CNN reader's
+    coordinate convention): {block: float32 (S, N, D + 3)}."""
+    import torch
+
+    from dex_edge.export.backbones import create_backbone
+    from dex_edge.export.demo import TEACHER_PATH
+
+    s, h, w, _ = images.shape
+    adapter = create_backbone("tiny", weights=str(TEACHER_PATH), size=(h, w))
+    adapter.check_size(h, w)
+    patch = adapter.model.patch
+    gh, gw = h // patch, w // patch
+    sites = adapter.sites()
+    bad = [b for b in blocks if not 0 <= b < len(sites)]
+    if bad:
+        raise SystemExit(f"--reader tokens:{bad}: the teacher has blocks 0..{len(sites) - 1}")
+    yc = ((np.arange(gh) + 0.5) * patch - 0.5) / (h - 1) * 2 - 1
+    xc = ((np.arange(gw) + 0.5) * patch - 0.5) / (w - 1) * 2 - 1
+    yy, xx = np.meshgrid(yc * (h / max(h, w)), xc * (w / max(h, w)), indexing="ij")
+    coords = np.stack([xx, yy, np.sqrt(xx ** 2 + yy ** 2)], -1).reshape(1, gh * gw, 3).astype(np.float32)
+    got: dict[int, list[np.ndarray]] = {b: [] for b in blocks}
+    seen: dict[int, torch.Tensor] = {}
+    hooks = [sites[b].module.register_forward_hook(
+        lambda m, a, out, b=b: seen.__setitem__(b, out[0] if isinstance(out, (tuple, list)) else out)) for b in blocks]
+    mean = torch.tensor(adapter.mean).view(1, 3, 1, 1)
+    std = torch.tensor(adapter.std).view(1, 3, 1, 1)
+    try:
+        for s0 in (progress or _silent)(range(0, s, batch), desc="teacher tokens"):
+            x = (torch.from_numpy(images[s0:s0 + batch]).permute(0, 3, 1, 2).float() / 255.0 - mean) / std
+            with torch.no_grad():
+                adapter.forward(x)
+            for b in blocks:
+                t = seen[b][:, -gh * gw:].numpy().astype(np.float32)       # patch tokens (the class token is first)
+                got[b].append(np.concatenate([t, np.broadcast_to(coords, (t.shape[0],) + coords.shape[1:])], -1))
+    finally:
+        for hk in hooks:
+            hk.remove()
+    return {b: np.concatenate(v) for b, v in got.items()}
+
+
 def _inputs(images: np.ndarray):
     """uint8 (S, H, W, 3) -> float32 (S, 6, H, W) with the coordinate channels."""
     import torch
@@ -145,14 +215,24 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
                       ) -> tuple[np.ndarray, int, float, list[float]]:
     """Train on ``tr`` (standardised y), keep the epoch with the lowest validation loss on ``va``, predict ``te``.
     Returns (predictions (len(te), n_out) in y's units, best epoch, training seconds, validation loss per epoch in
-    standardised units: 1.0 is the training-mean predictor). Flips are augmentation: a centred radial lens is
-    symmetric under both."""
+    standardised units: 1.0 is the training-mean predictor). ``images`` are uint8 warps (S, H, W, 3) for the CNN
+    reader, where flips are augmentation (a centred radial lens is symmetric under both), or float32 teacher tokens
+    (S, N, D + 3) for the token reader (no augmentation: a flipped image's tokens are not flipped tokens)."""
     import torch
 
     torch.manual_seed(seed)
     mu, sd = y[tr].mean(0), y[tr].std(0) + 1e-12
     yz = torch.from_numpy(((y - mu) / sd).astype(np.float32))
-    net = _net(y.shape[1])
+    pixels = images.dtype == np.uint8
+    net = _net(y.shape[1]) if pixels else _token_net(images.shape[-1], y.shape[1])
+    if pixels:
+        to_input = _inputs
+    else:                                   # tokens: standardise each feature by the training set's statistics
+        fmu = images[tr].mean((0, 1), dtype=np.float64).astype(np.float32)
+        fsd = (images[tr].std((0, 1), dtype=np.float64) + 1e-6).astype(np.float32)
+
+        def to_input(a):
+            return torch.from_numpy((a - fmu) / fsd)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * math.ceil(len(tr) / batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.15)
@@ -162,17 +242,17 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
     def predict(idx):
         net.eval()
         with torch.no_grad():
-            return torch.cat([net(_inputs(images[idx[i:i + 128]])) for i in range(0, len(idx), 128)]).numpy()
+            return torch.cat([net(to_input(images[idx[i:i + 128]])) for i in range(0, len(idx), 128)]).numpy()
 
-    for epoch in progress(range(epochs), desc=f"train {images.shape[1]}x{images.shape[2]}"):
+    for epoch in progress(range(epochs), desc=f"train {'x'.join(map(str, images.shape[1:3]))}"):
         net.train()
         order = rng.permutation(tr)
         for i in range(0, len(order), batch):
             idx = order[i:i + batch]
-            xb = _inputs(images[idx])  # per batch: the uint8 warps stay the only full-size copy
-            if rng.random() < 0.5:
+            xb = to_input(images[idx])  # per batch: the uint8 warps stay the only full-size copy
+            if pixels and rng.random() < 0.5:
                 xb = torch.cat([xb[:, :3].flip(3), xb[:, 3:]], 1)
-            if rng.random() < 0.5:
+            if pixels and rng.random() < 0.5:
                 xb = torch.cat([xb[:, :3].flip(2), xb[:, 3:]], 1)
             loss = torch.nn.functional.mse_loss(net(xb), yz[idx])
             opt.zero_grad()
@@ -217,6 +297,20 @@ def evaluate(images: np.ndarray, k1: np.ndarray, curve: np.ndarray, groups: np.n
     return row, detail
 
 
+def _reader(text: str) -> list[int] | None:
+    """``pixels`` -> None; ``tokens:L[,L...]`` -> the block indices."""
+    if text == "pixels":
+        return None
+    head, _, rest = text.partition(":")
+    try:
+        blocks = [int(b) for b in rest.split(",")] if head == "tokens" and rest else None
+    except ValueError:
+        blocks = None
+    if not blocks or any(b < 0 for b in blocks):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected pixels or tokens:L[,L...] with block indices >= 0")
+    return blocks
+
+
 def _args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", type=int, default=600, help="perspective source renders (held out by image)")
@@ -230,6 +324,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--unmasked", action="store_true", help="also the positive control on unmasked warps")
     ap.add_argument("--rooms", default="rooms", choices=ROOM_KINDS,
                     help="the rooms the source images show (grid: every face ruled in 0.5 m cells)")
+    ap.add_argument("--reader", default="pixels", type=_reader,
+                    help="pixels (the CNN reader, default) or tokens:L[,L...] (the asset folder's teacher's block-L "
+                         "output tokens through a per-token MLP: the nonlinear ceiling of what they carry)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--out", help="result JSON (default results/lens_observability.json)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -264,13 +361,19 @@ def main(argv: list[str] | None = None) -> int:
         for masked in ([True, False] if a.unmasked else [True]):
             warps = make_warps(sources, ks, hw, "edge_theta", progress, mask_circle=masked)
             curve = curve_targets(warps.cameras, hw)
-            row, d = evaluate(warps.images, k1, curve, groups, hw, a, progress)
-            row[1] = "masked circle" if masked else "unmasked (border visible)"
-            rows.append(row)
-            detail[f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"] = d
-            print(" | ".join(map(str, row)), file=sys.stderr, flush=True)
+            cond = "masked circle" if masked else "unmasked (border visible)"
+            inputs = ({"pixels": warps.images} if a.reader is None else
+                      {f"tokens {b}": t for b, t in teacher_tokens(warps.images, a.reader, progress=progress).items()})
+            for name, data in inputs.items():
+                row, d = evaluate(data, k1, curve, groups, hw, a, progress)
+                row[1] = cond if name == "pixels" else f"{cond}, teacher block {name.split()[1]} tokens"
+                rows.append(row)
+                key = f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"
+                detail[key if name == "pixels" else f"{key}/{name.replace(' ', '_')}"] = d
+                print(" | ".join(map(str, row)), file=sys.stderr, flush=True)
     extra = {"conditions": detail, "images": a.images, "per_image": a.per_image, "epochs": a.epochs,
-             "seed": a.seed, "rooms": a.rooms, "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
+             "seed": a.seed, "rooms": a.rooms, "reader": "pixels" if a.reader is None else
+             f"tokens:{','.join(map(str, a.reader))}", "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
              "torch_threads": a.threads, "render_s": round(render_s, 1), "wall_s": round(time.time() - t0, 1),
              "what": "a CNN trained to read the lens (k1 and θ at CURVE_RADII of the inscribed circle) from the lens "
                      "diagnostic's KB warps; R² of k1 over the training-mean baseline and the decoded curve's ray-angle "
