@@ -136,10 +136,16 @@ def _net(n_out: int):
     return LensNet()
 
 
-def _token_net(d_in: int, n_out: int):
-    """Input (B, N, d_in): tokens with their patch centre's x, y, r, each feature standardised over the training set
-    (no per-token normalisation: a token's norm may carry the lens). A per-token MLP (d_in → 128 → 128), mean + max
-    pooling over the tokens, the CNN reader's two-layer head."""
+#: the token readers: ``pooled`` has the Extenders' structure (each token on its own, then a mean over tokens, here
+#: nonlinear and with a max too); ``grid`` also lets neighbouring tokens meet (3x3 convolutions over the token grid)
+TOKEN_READERS: tuple[str, ...] = ("pooled", "grid")
+
+
+def _token_net(d_in: int, n_out: int, kind: str):
+    """Input (B, gh, gw, d_in): the token grid, each token with its patch centre's x, y, r, each feature
+    standardised over the training set (no per-token normalisation: a token's norm may carry the lens). A per-token
+    MLP (d_in → 128 → 128); for ``kind="grid"`` then two 3×3 convolutions over the token grid (128 channels); mean +
+    max pooling over the tokens and the CNN reader's two-layer head."""
     import torch
     import torch.nn as nn
 
@@ -147,11 +153,15 @@ def _token_net(d_in: int, n_out: int):
         def __init__(self) -> None:
             super().__init__()
             self.tokens = nn.Sequential(nn.Linear(d_in, 128), nn.ReLU(True), nn.Linear(128, 128), nn.ReLU(True))
+            self.grid = (nn.Sequential(nn.Conv2d(128, 128, 3, 1, 1), nn.ReLU(True), nn.Conv2d(128, 128, 3, 1, 1),
+                                       nn.ReLU(True)) if kind == "grid" else None)
             self.head = nn.Sequential(nn.Linear(256, 128), nn.ReLU(True), nn.Linear(128, n_out))
 
         def forward(self, x):
-            f = self.tokens(x)
-            return self.head(torch.cat([f.mean(1), f.amax(1)], 1))
+            f = self.tokens(x)                                   # (B, gh, gw, 128)
+            if self.grid is not None:
+                f = self.grid(f.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+            return self.head(torch.cat([f.mean((1, 2)), f.amax((1, 2))], 1))
 
     return TokenLensNet()
 
@@ -159,7 +169,7 @@ def _token_net(d_in: int, n_out: int):
 def teacher_tokens(images: np.ndarray, blocks: list[int], batch: int = 64, progress=None) -> dict[int, np.ndarray]:
     """Output tokens of the asset folder's frozen teacher (``export.demo.TEACHER_PATH``) at each of ``blocks`` for
     uint8 warps (S, H, W, 3), class token dropped, each with its patch centre's x, y, r appended (the CNN reader's
-    coordinate convention): {block: float32 (S, N, D + 3)}."""
+    coordinate convention): {block: float32 (S, gh, gw, D + 3)}, the tokens in row-major grid order."""
     import torch
 
     from dex_edge.export.backbones import create_backbone
@@ -177,7 +187,7 @@ def teacher_tokens(images: np.ndarray, blocks: list[int], batch: int = 64, progr
     yc = ((np.arange(gh) + 0.5) * patch - 0.5) / (h - 1) * 2 - 1
     xc = ((np.arange(gw) + 0.5) * patch - 0.5) / (w - 1) * 2 - 1
     yy, xx = np.meshgrid(yc * (h / max(h, w)), xc * (w / max(h, w)), indexing="ij")
-    coords = np.stack([xx, yy, np.sqrt(xx ** 2 + yy ** 2)], -1).reshape(1, gh * gw, 3).astype(np.float32)
+    coords = np.stack([xx, yy, np.sqrt(xx ** 2 + yy ** 2)], -1)[None].astype(np.float32)      # (1, gh, gw, 3)
     got: dict[int, list[np.ndarray]] = {b: [] for b in blocks}
     seen: dict[int, torch.Tensor] = {}
     hooks = [sites[b].module.register_forward_hook(
@@ -190,7 +200,7 @@ def teacher_tokens(images: np.ndarray, blocks: list[int], batch: int = 64, progr
             with torch.no_grad():
                 adapter.forward(x)
             for b in blocks:
-                t = seen[b][:, -gh * gw:].numpy().astype(np.float32)       # patch tokens (the class token is first)
+                t = seen[b][:, -gh * gw:].numpy().astype(np.float32).reshape(-1, gh, gw, seen[b].shape[-1])
                 got[b].append(np.concatenate([t, np.broadcast_to(coords, (t.shape[0],) + coords.shape[1:])], -1))
     finally:
         for hk in hooks:
@@ -211,25 +221,26 @@ def _inputs(images: np.ndarray):
 
 
 def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.ndarray, te: np.ndarray,
-                      epochs: int, batch: int, lr: float, seed: int, progress
+                      epochs: int, batch: int, lr: float, seed: int, progress, token_reader: str = "pooled"
                       ) -> tuple[np.ndarray, int, float, list[float]]:
     """Train on ``tr`` (standardised y), keep the epoch with the lowest validation loss on ``va``, predict ``te``.
     Returns (predictions (len(te), n_out) in y's units, best epoch, training seconds, validation loss per epoch in
     standardised units: 1.0 is the training-mean predictor). ``images`` are uint8 warps (S, H, W, 3) for the CNN
     reader, where flips are augmentation (a centred radial lens is symmetric under both), or float32 teacher tokens
-    (S, N, D + 3) for the token reader (no augmentation: a flipped image's tokens are not flipped tokens)."""
+    (S, gh, gw, D + 3) for the ``token_reader`` (no augmentation: a flipped image's tokens are not flipped
+    tokens)."""
     import torch
 
     torch.manual_seed(seed)
     mu, sd = y[tr].mean(0), y[tr].std(0) + 1e-12
     yz = torch.from_numpy(((y - mu) / sd).astype(np.float32))
     pixels = images.dtype == np.uint8
-    net = _net(y.shape[1]) if pixels else _token_net(images.shape[-1], y.shape[1])
+    net = _net(y.shape[1]) if pixels else _token_net(images.shape[-1], y.shape[1], token_reader)
     if pixels:
         to_input = _inputs
     else:                                   # tokens: standardise each feature by the training set's statistics
-        fmu = images[tr].mean((0, 1), dtype=np.float64).astype(np.float32)
-        fsd = (images[tr].std((0, 1), dtype=np.float64) + 1e-6).astype(np.float32)
+        fmu = images[tr].mean((0, 1, 2), dtype=np.float64).astype(np.float32)
+        fsd = (images[tr].std((0, 1, 2), dtype=np.float64) + 1e-6).astype(np.float32)
 
         def to_input(a):
             return torch.from_numpy((a - fmu) / fsd)
@@ -271,13 +282,14 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
 
 
 # --- one condition ----------------------------------------------------------------------------------------------
-def evaluate(images: np.ndarray, k1: np.ndarray, curve: np.ndarray, groups: np.ndarray, size_hw, a, progress
-             ) -> tuple[list, dict]:
+def evaluate(images: np.ndarray, k1: np.ndarray, curve: np.ndarray, groups: np.ndarray, size_hw, a, progress,
+             token_reader: str = "pooled") -> tuple[list, dict]:
     tr_all, te = st.grouped_split(groups, a.heldout, a.seed)
     tr_pos, va_pos = st.grouped_split(groups[tr_all], 0.1, a.seed + 1)
     tr, va = tr_all[tr_pos], tr_all[va_pos]
     y = np.concatenate([k1[:, None], curve], 1)
-    pred, best_epoch, secs, history = train_and_predict(images, y, tr, va, te, a.epochs, a.batch, a.lr, a.seed, progress)
+    pred, best_epoch, secs, history = train_and_predict(images, y, tr, va, te, a.epochs, a.batch, a.lr, a.seed, progress,
+                                                        token_reader)
     k1_mean = float(k1[tr].mean())
     r2 = st.heldout_r2(k1[te], pred[:, 0], k1_mean)
     lo, hi = st.group_bootstrap_r2(k1[te], pred[:, 0], k1_mean, groups[te], a.seed)
@@ -362,14 +374,16 @@ def main(argv: list[str] | None = None) -> int:
             warps = make_warps(sources, ks, hw, "edge_theta", progress, mask_circle=masked)
             curve = curve_targets(warps.cameras, hw)
             cond = "masked circle" if masked else "unmasked (border visible)"
-            inputs = ({"pixels": warps.images} if a.reader is None else
-                      {f"tokens {b}": t for b, t in teacher_tokens(warps.images, a.reader, progress=progress).items()})
-            for name, data in inputs.items():
-                row, d = evaluate(data, k1, curve, groups, hw, a, progress)
-                row[1] = cond if name == "pixels" else f"{cond}, teacher block {name.split()[1]} tokens"
+            key = f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"
+            runs = ([(key, cond, warps.images, "pooled")] if a.reader is None else
+                    [(f"{key}/tokens_{b}_{kind}", f"{cond}, teacher block {b} tokens, {kind} reader", t, kind)
+                     for b, t in teacher_tokens(warps.images, a.reader, progress=progress).items()
+                     for kind in TOKEN_READERS])
+            for name, label, data, kind in runs:
+                row, d = evaluate(data, k1, curve, groups, hw, a, progress, kind)
+                row[1] = label
                 rows.append(row)
-                key = f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"
-                detail[key if name == "pixels" else f"{key}/{name.replace(' ', '_')}"] = d
+                detail[name] = d
                 print(" | ".join(map(str, row)), file=sys.stderr, flush=True)
     extra = {"conditions": detail, "images": a.images, "per_image": a.per_image, "epochs": a.epochs,
              "seed": a.seed, "rooms": a.rooms, "reader": "pixels" if a.reader is None else

@@ -89,7 +89,7 @@ def test_teacher_tokens_are_the_blocks_patch_tokens_with_their_centres(tmp_path,
     rng = np.random.default_rng(1)
     images = rng.integers(0, 256, (3, 28, 42, 3), dtype=np.uint8)
     got = lo.teacher_tokens(images, [0, 5], batch=3)      # one forward, as the reference below: same kernels
-    assert set(got) == {0, 5} and got[0].shape == (3, 6, ad.model.state_dict()["cls_token"].shape[-1] + 3)
+    assert set(got) == {0, 5} and got[0].shape == (3, 2, 3, ad.model.state_dict()["cls_token"].shape[-1] + 3)
     seen = {}
     ref = create_backbone("tiny", weights=str(weights), size=(28, 42))
     ref.sites()[5].module.register_forward_hook(lambda m, a, o: seen.__setitem__("t", o))
@@ -97,36 +97,41 @@ def test_teacher_tokens_are_the_blocks_patch_tokens_with_their_centres(tmp_path,
         / torch.tensor(ref.std).view(1, 3, 1, 1)
     with torch.no_grad():
         ref.forward(x)
-    np.testing.assert_array_equal(got[5][..., :-3], seen["t"][:, 1:].numpy())
+    np.testing.assert_array_equal(got[5][..., :-3].reshape(3, 6, -1), seen["t"][:, 1:].numpy())
     # patch centres of a 2 x 3 grid of 14-px patches on a 28 x 42 image, in the CNN reader's [-1, 1] scaled frame
     x_c = ((np.array([7, 21, 35]) - 0.5) / 41 * 2 - 1) * 1.0
     y_c = ((np.array([7, 21]) - 0.5) / 27 * 2 - 1) * (28 / 42)
-    np.testing.assert_allclose(got[0][0, :, -3], np.tile(x_c, 2), rtol=1e-6)
-    np.testing.assert_allclose(got[0][0, :, -2], np.repeat(y_c, 3), rtol=1e-6)
-    np.testing.assert_allclose(got[0][0, :, -1], np.hypot(np.tile(x_c, 2), np.repeat(y_c, 3)), rtol=1e-6)
+    centres = got[0][0].reshape(6, -1)[:, -3:]                                  # row-major token order
+    np.testing.assert_allclose(centres[:, 0], np.tile(x_c, 2), rtol=1e-6)
+    np.testing.assert_allclose(centres[:, 1], np.repeat(y_c, 3), rtol=1e-6)
+    np.testing.assert_allclose(centres[:, 2], np.hypot(np.tile(x_c, 2), np.repeat(y_c, 3)), rtol=1e-6)
     with pytest.raises(SystemExit, match="blocks 0..5"):
         lo.teacher_tokens(images, [6])
 
 
-def test_token_reader_learns_a_target_carried_by_the_tokens():
-    """Positive control of the token reader: y = the mean over tokens of feature 0 (plus a nonlinear twin) is
-    learned to held-out R² > 0.9, while a target independent of the tokens stays near 0."""
+@pytest.mark.parametrize("kind", ["pooled", "grid"])
+def test_token_reader_learns_a_target_carried_by_the_tokens(kind):
+    """Positive controls of both token readers: y = the mean over tokens of feature 0 is learned to held-out
+    R² > 0.9; only the grid reader learns the mean product of horizontal neighbours' feature 1 (a relation between
+    tokens that no per-token reader can see); a target independent of the tokens stays near 0."""
     import torch
 
     from benchmarks import lens_observability as lo
 
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
-    tokens = rng.normal(size=(600, 6, 8)).astype(np.float32)
-    signal = tokens[:, :, 0].mean(1)
-    y = np.stack([signal, signal ** 2, rng.normal(size=600)], 1)
-    idx = np.arange(600)
-    pred, _, _, _ = lo.train_and_predict(tokens, y, idx[:400], idx[400:480], idx[480:], epochs=30, batch=32,
-                                         lr=3e-3, seed=0, progress=lo._silent)
-    te = idx[480:]
+    tokens = rng.normal(size=(1600, 2, 3, 8)).astype(np.float32)
+    signal = tokens[..., 0].mean((1, 2))
+    pairs = (tokens[:, :, :-1, 1] * tokens[:, :, 1:, 1]).mean((1, 2))
+    y = np.stack([signal, pairs, rng.normal(size=1600)], 1)
+    idx = np.arange(1600)
+    pred, _, _, _ = lo.train_and_predict(tokens, y, idx[:1120], idx[1120:1280], idx[1280:], epochs=40, batch=32,
+                                         lr=3e-3, seed=0, progress=lo._silent, token_reader=kind)
+    te = idx[1280:]
 
     def r2(j):
-        return 1 - np.sum((pred[:, j] - y[te, j]) ** 2) / np.sum((y[:400, j].mean() - y[te, j]) ** 2)
+        return 1 - np.sum((pred[:, j] - y[te, j]) ** 2) / np.sum((y[:1120, j].mean() - y[te, j]) ** 2)
 
-    assert r2(0) > 0.9 and r2(1) > 0.6
+    assert r2(0) > 0.9
+    assert (r2(1) > 0.5) if kind == "grid" else (r2(1) < 0.15)
     assert r2(2) < 0.1
