@@ -334,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ext-k-ranges", type=parse_k_ranges, default=None, help="dex-train --k-ranges LO:HI,... for k1..k4 (default: the paper's ranges)")
     p.add_argument("--ext-batch", type=int, default=16)
     p.add_argument("--ext-probe-weight", type=float, default=0.0,
-                   help="dex-train --probe-weight: train the probe structure with the Extenders (default 0)")
+                   help="dex-train --probe-weight: train a linear read of the affinities with the Extenders "
+                        "(default 0)")
     p.add_argument("--ext-seed", type=int, default=0, help="dex-train seed (its own checkpoint in --work per seed)")
     p.add_argument("--n-probe-images", type=int, default=120)
     p.add_argument("--n-probe", type=int, default=400, help="synthetic warps for the probe (80 %% fit, 20 %% held out)")

@@ -121,10 +121,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--micro-batch", type=int, help="images per forward (default: automatic from free memory)")
     g.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
     g.add_argument("--probe-weight", type=float, default=0.0, metavar="W",
-                   help="also train the paper's calibration-probe structure (k = sum_l W_L[l] a(l) E(l) W_D) with "
-                        "the Extenders, adding W x its standardised k MSE to the loss, so that the affinities carry "
-                        "the camera (our addition, not the paper's recipe; default 0: the consistency loss only). "
-                        "The bundle's probe is still fitted afterwards on held-out warps")
+                   help="also train a linear read of the Extenders' standardised mean affinities (the family the "
+                        "paper's calibration probe spans) with them, adding W x its standardised k MSE to the loss, "
+                        "so that the affinities are asked to carry the camera (our addition, not the paper's recipe; "
+                        "default 0: the consistency loss only). --json reports probe_skill, its held-out R2. The "
+                        "bundle's probe is still fitted afterwards on held-out warps")
     g.add_argument("--seed", type=int, default=0, help="seed of Extender init, data order and fisheye cameras")
     g.add_argument("--device", default="auto", help="auto (CUDA if available), cpu, cuda, cuda:N")
     g.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; on a CPU shared with other "
