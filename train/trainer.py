@@ -10,8 +10,10 @@ Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised from th
 its share of every global batch (DistributedSampler order), the Extender branch is wrapped in
 ``DistributedDataParallel`` (it registers only the Extender parameters), and rank 0 writes the files.
 
-``--probe-weight`` adds the joint probe term of :mod:`train.probe_term` to each step (single-process). The file is
-just over 500 lines because the loop, its micro-batching, checkpoints and resume are one piece of state.
+``--probe-weight`` adds the joint probe term of :mod:`train.probe_term` to each step (single-process).
+
+Why this file is long: the loop, its micro-batching, checkpoints, resume and DDP all read and write one piece of
+state (the :class:`Trainer`); the joint probe's own logic lives in :mod:`train.probe_term`.
 """
 from __future__ import annotations
 
@@ -192,16 +194,9 @@ class Trainer:
         else:
             self.branch = self.branch_base
         self.objective = ConsistencyObjective(self.branch, self.objective_kind)
-        self.probe_head: JointProbe | None = None
-        params = list(self.stack.parameters())
-        if c.probe_weight > 0:
-            if self.dist.world_size > 1:
-                raise TrainError("--probe-weight: the joint probe term is single-process only (not under torchrun)")
-            self.probe_head = JointProbe(len(self.stack.layers), self.stack.num_extenders,
-                                         k_ranges(c.k_ranges)).to(self.device)
-            self.stack.set_record_affinity(True)
-            params += list(self.probe_head.parameters())
-        self.optimizer = torch.optim.Adam(params, lr=c.lr)
+        self.probe_head = self._joint_probe()
+        extra = list(self.probe_head.parameters()) if self.probe_head is not None else []
+        self.optimizer = torch.optim.Adam(list(self.stack.parameters()) + extra, lr=c.lr)
 
         # data
         if c.batch % self.dist.world_size:
@@ -223,6 +218,16 @@ class Trainer:
 
         if c.resume:
             self._resume()
+
+    def _joint_probe(self) -> JointProbe | None:
+        """The ``--probe-weight`` head (train.probe_term), or None at weight 0; records affinities when on."""
+        if self.config.probe_weight == 0:
+            return None
+        if self.dist.world_size > 1:
+            raise TrainError("--probe-weight: the joint probe term is single-process only (not under torchrun)")
+        self.stack.set_record_affinity(True)
+        return JointProbe(len(self.stack.layers), self.stack.num_extenders, k_ranges(self.config.k_ranges)
+                          ).to(self.device)
 
     # -- logging -------------------------------------------------------------------------------------------
     def log(self, msg: str) -> None:
