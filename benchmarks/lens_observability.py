@@ -29,12 +29,15 @@ the training images, never chosen on the held-out ones. Reported on held-out ima
   or its training.
 
 ``--reader tokens:L[,L...]`` reads the same warps through the asset folder's frozen teacher instead of its pixels:
-the output tokens of block ``L`` (class token dropped), each with its patch centre's x, y, r, go through a
-per-token MLP (D+3 → 128 → 128), mean + max pooling over tokens and the same two-layer head. That is the
-*nonlinear* ceiling of what the teacher's tokens at that block carry of the lens (``lens_diagnostic`` reads them
-linearly), so it tells where along the teacher the lens is lost: if the pixels (``--reader pixels``, the default)
-give the camera and block 0 does too but the last block does not, the teacher drops it; if even block 0 does not,
-the 14-pixel patch embedding already does.
+the output tokens of block ``L`` (class token dropped), each with its patch centre's x, y, r, go through two token
+readers (:data:`TOKEN_READERS`): *pooled*, the Extenders' structure (a per-token MLP, then mean + max over the
+tokens), and *grid*, which also lets neighbouring tokens meet (3×3 convolutions over the token grid). That is a
+*nonlinear* lower bound on what the teacher's tokens at that block carry of the lens (``lens_diagnostic`` reads
+them linearly), so it tells where along the teacher the lens is lost: if the pixels (``--reader pixels``, the
+default) give the camera and block 0 does too but the last block does not, the teacher drops it; if even block 0
+does not, the 14-pixel patch embedding already does. ``--reader patches`` feeds the raw 14-px patches (RGB values
+and the centre's x, y, r) to the same readers: whether the tokenisation itself, 54 patches at 84×126 read one by
+one or with their neighbours, could keep the lens.
 
     python -m benchmarks.lens_observability [--images 600] [--per-image 6] [--sizes 84x126] [--epochs 25]
                                             [--unmasked] [--rooms rooms|grid] [--reader pixels|tokens:L,...]
@@ -166,6 +169,29 @@ def _token_net(d_in: int, n_out: int, kind: str):
     return TokenLensNet()
 
 
+def _patch_centres(h: int, w: int, patch: int) -> np.ndarray:
+    """(1, h // patch, w // patch, 3) float32: x, y, r of each patch centre in the CNN reader's frame ([-1, 1] along
+    the longer side, pixel centres)."""
+    gh, gw = h // patch, w // patch
+    yc = ((np.arange(gh) + 0.5) * patch - 0.5) / (h - 1) * 2 - 1
+    xc = ((np.arange(gw) + 0.5) * patch - 0.5) / (w - 1) * 2 - 1
+    yy, xx = np.meshgrid(yc * (h / max(h, w)), xc * (w / max(h, w)), indexing="ij")
+    return np.stack([xx, yy, np.sqrt(xx ** 2 + yy ** 2)], -1)[None].astype(np.float32)
+
+
+def patch_tokens(images: np.ndarray, patch: int = 14) -> np.ndarray:
+    """The raw pixels as tokens, no network in front: uint8 warps (S, H, W, 3) -> float32 (S, gh, gw, 3·patch² + 3),
+    each token a patch's RGB values / 255 (row-major within the patch) with its centre's x, y, r appended. The
+    control of ``--reader patches``: what the teacher's tokenisation (14-px patches, 54 at 84×126) could keep at
+    best."""
+    s, h, w, _ = images.shape
+    gh, gw = h // patch, w // patch
+    t = images[:, :gh * patch, :gw * patch].reshape(s, gh, patch, gw, patch, 3).transpose(0, 1, 3, 2, 4, 5)
+    t = t.reshape(s, gh, gw, patch * patch * 3).astype(np.float32) / 255.0
+    coords = np.broadcast_to(_patch_centres(h, w, patch), (s, gh, gw, 3))
+    return np.concatenate([t, coords], -1)
+
+
 def teacher_tokens(images: np.ndarray, blocks: list[int], batch: int = 64, progress=None) -> dict[int, np.ndarray]:
     """Output tokens of the asset folder's frozen teacher (``export.demo.TEACHER_PATH``) at each of ``blocks`` for
     uint8 warps (S, H, W, 3), class token dropped, each with its patch centre's x, y, r appended (the CNN reader's
@@ -184,10 +210,7 @@ def teacher_tokens(images: np.ndarray, blocks: list[int], batch: int = 64, progr
     bad = [b for b in blocks if not 0 <= b < len(sites)]
     if bad:
         raise SystemExit(f"--reader tokens:{bad}: the teacher has blocks 0..{len(sites) - 1}")
-    yc = ((np.arange(gh) + 0.5) * patch - 0.5) / (h - 1) * 2 - 1
-    xc = ((np.arange(gw) + 0.5) * patch - 0.5) / (w - 1) * 2 - 1
-    yy, xx = np.meshgrid(yc * (h / max(h, w)), xc * (w / max(h, w)), indexing="ij")
-    coords = np.stack([xx, yy, np.sqrt(xx ** 2 + yy ** 2)], -1)[None].astype(np.float32)      # (1, gh, gw, 3)
+    coords = _patch_centres(h, w, patch)
     got: dict[int, list[np.ndarray]] = {b: [] for b in blocks}
     seen: dict[int, torch.Tensor] = {}
     hooks = [sites[b].module.register_forward_hook(
@@ -309,18 +332,24 @@ def evaluate(images: np.ndarray, k1: np.ndarray, curve: np.ndarray, groups: np.n
     return row, detail
 
 
-def _reader(text: str) -> list[int] | None:
-    """``pixels`` -> None; ``tokens:L[,L...]`` -> the block indices."""
-    if text == "pixels":
-        return None
+def _reader(text: str) -> tuple[str, list[int]]:
+    """``pixels`` / ``patches`` -> (that, []); ``tokens:L[,L...]`` -> ("tokens", the block indices)."""
+    if text in ("pixels", "patches"):
+        return text, []
     head, _, rest = text.partition(":")
     try:
         blocks = [int(b) for b in rest.split(",")] if head == "tokens" and rest else None
     except ValueError:
         blocks = None
     if not blocks or any(b < 0 for b in blocks):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected pixels or tokens:L[,L...] with block indices >= 0")
-    return blocks
+        raise argparse.ArgumentTypeError(f"{text!r}: expected pixels, patches or tokens:L[,L...] with block "
+                                         "indices >= 0")
+    return "tokens", blocks
+
+
+def _set_label(name: str) -> str:
+    """``patches`` -> "raw 14-px patches"; ``tokens_L`` -> "teacher block L tokens"."""
+    return "raw 14-px patches" if name == "patches" else f"teacher block {name.split('_')[1]} tokens"
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
@@ -337,8 +366,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--rooms", default="rooms", choices=ROOM_KINDS,
                     help="the rooms the source images show (grid: every face ruled in 0.5 m cells)")
     ap.add_argument("--reader", default="pixels", type=_reader,
-                    help="pixels (the CNN reader, default) or tokens:L[,L...] (the asset folder's teacher's block-L "
-                         "output tokens through a per-token MLP: the nonlinear ceiling of what they carry)")
+                    help="pixels (the CNN reader, default), tokens:L[,L...] (the asset folder's teacher's block-L "
+                         "output tokens through the token readers: the nonlinear ceiling of what they carry) or "
+                         "patches (the raw 14-px patches as tokens, through the same readers)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--out", help="result JSON (default results/lens_observability.json)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -375,10 +405,14 @@ def main(argv: list[str] | None = None) -> int:
             curve = curve_targets(warps.cameras, hw)
             cond = "masked circle" if masked else "unmasked (border visible)"
             key = f"{hw[0]}x{hw[1]}/{'masked' if masked else 'unmasked'}"
-            runs = ([(key, cond, warps.images, "pooled")] if a.reader is None else
-                    [(f"{key}/tokens_{b}_{kind}", f"{cond}, teacher block {b} tokens, {kind} reader", t, kind)
-                     for b, t in teacher_tokens(warps.images, a.reader, progress=progress).items()
-                     for kind in TOKEN_READERS])
+            reader, blocks = a.reader
+            if reader == "pixels":
+                runs = [(key, cond, warps.images, "pooled")]
+            else:
+                sets = ({"patches": patch_tokens(warps.images)} if reader == "patches" else
+                        {f"tokens_{b}": t for b, t in teacher_tokens(warps.images, blocks, progress=progress).items()})
+                runs = [(f"{key}/{n}_{kind}", f"{cond}, {_set_label(n)}, {kind} reader", t, kind)
+                        for n, t in sets.items() for kind in TOKEN_READERS]
             for name, label, data, kind in runs:
                 row, d = evaluate(data, k1, curve, groups, hw, a, progress, kind)
                 row[1] = label
@@ -386,8 +420,8 @@ def main(argv: list[str] | None = None) -> int:
                 detail[name] = d
                 print(" | ".join(map(str, row)), file=sys.stderr, flush=True)
     extra = {"conditions": detail, "images": a.images, "per_image": a.per_image, "epochs": a.epochs,
-             "seed": a.seed, "rooms": a.rooms, "reader": "pixels" if a.reader is None else
-             f"tokens:{','.join(map(str, a.reader))}", "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
+             "seed": a.seed, "rooms": a.rooms, "reader": a.reader[0] + (
+                 f":{','.join(map(str, a.reader[1]))}" if a.reader[1] else ""), "heldout": a.heldout, "source_size_wh": list(src), "curve_radii": list(CURVE_RADII),
              "torch_threads": a.threads, "render_s": round(render_s, 1), "wall_s": round(time.time() - t0, 1),
              "what": "a CNN trained to read the lens (k1 and θ at CURVE_RADII of the inscribed circle) from the lens "
                      "diagnostic's KB warps; R² of k1 over the training-mean baseline and the decoded curve's ray-angle "

@@ -64,11 +64,23 @@ def test_reader_argument_parses_pixels_and_token_blocks():
 
     from benchmarks.lens_observability import _reader
 
-    assert _reader("pixels") is None
-    assert _reader("tokens:0,2,5") == [0, 2, 5]
+    assert _reader("pixels") == ("pixels", []) and _reader("patches") == ("patches", [])
+    assert _reader("tokens:0,2,5") == ("tokens", [0, 2, 5])
     for bad in ("tokens", "tokens:", "tokens:a", "tokens:-1", "cnn"):
-        with pytest.raises(argparse.ArgumentTypeError, match="expected pixels or tokens"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected pixels, patches or tokens"):
             _reader(bad)
+
+
+def test_patch_tokens_are_the_raw_patches_in_grid_order():
+    from benchmarks.lens_observability import _patch_centres, patch_tokens
+
+    rng = np.random.default_rng(2)
+    images = rng.integers(0, 256, (2, 28, 43, 3), dtype=np.uint8)         # 43: the last column is cut, as the ViT's
+    t = patch_tokens(images)
+    assert t.shape == (2, 2, 3, 14 * 14 * 3 + 3) and t.dtype == np.float32
+    # token (row 1, column 2) of image 1 is that 14x14 patch, row-major, in [0, 1]
+    np.testing.assert_array_equal(t[1, 1, 2, :-3], images[1, 14:28, 28:42].reshape(-1).astype(np.float32) / 255.0)
+    np.testing.assert_array_equal(t[0, ..., -3:], _patch_centres(28, 43, 14)[0])
 
 
 def test_teacher_tokens_are_the_blocks_patch_tokens_with_their_centres(tmp_path, monkeypatch):
