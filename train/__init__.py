@@ -3,7 +3,7 @@
 - :mod:`train.data`: perspective images (folder or procedural ``builtin``) + synthetic KB fisheye warps per sample.
 - :mod:`train.objective`: the consistency loss ``log(|R − T⁻¹ R_f| + 1)`` (range) or on the last embeddings (feature).
 - :mod:`train.trainer`: :class:`~train.trainer.TrainConfig`, :class:`~train.trainer.Trainer`, :func:`~train.trainer.train`,
-  :func:`~train.trainer.evaluate`; checkpoints in the ``export.checkpoint`` format plus ``<out>.state`` for resume.
+  :func:`~train.objective.evaluate`; checkpoints in the ``export.checkpoint`` format plus ``<out>.state`` for resume.
 
 Imports are lazy so ``import train`` stays cheap.
 """

@@ -34,6 +34,7 @@ from torch import nn
 
 from dex_edge.export.attach import attach
 from dex_edge.export.errors import ExportError
+from dex_edge.train.data import collate
 
 ObjectiveKind = Literal["range", "feature", "embedding"]
 OBJECTIVES = ("range", "feature", "embedding")
@@ -293,3 +294,25 @@ class ConsistencyObjective:
         # invalid pixels may hold NaN/inf reads (e.g. a backbone's output near the image border): mask by select
         per = torch.where(valid > 0, per, torch.zeros((), dtype=per.dtype, device=per.device))
         return LossParts(per.sum(), valid.sum())
+
+
+@torch.no_grad()
+def evaluate(adapter, stack, dataset, *, objective: str = "auto", batch: int = 8,
+             with_extenders: bool = True, device: torch.device | str = "cpu") -> float:
+    """Mean consistency loss over ``dataset`` (a ``train.data.PerspectiveDataset``; pixel-weighted), with or
+    without the Extenders attached.
+
+    Use a dataset with ``fixed_epoch`` set (and another seed than training) as a held-out set. ``objective``
+    "auto": the backbone's (embedding for a segmentation backbone, else range).
+    """
+    objective = resolve_objective(objective, adapter)
+    branch = FisheyeBranch(adapter, stack, objective)
+    obj = ConsistencyObjective(branch, objective)
+    total, count = 0.0, 0.0
+    n = len(dataset)
+    for a in range(0, n, batch):
+        b = {k: v.to(device) for k, v in collate([dataset[i] for i in range(a, min(n, a + batch))]).items()}
+        parts = obj(b, with_extenders=with_extenders)
+        total += float(parts.total)
+        count += float(parts.count)
+    return total / max(count, 1.0)

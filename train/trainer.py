@@ -10,13 +10,12 @@ Under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised from th
 its share of every global batch (DistributedSampler order), the Extender branch is wrapped in
 ``DistributedDataParallel`` (it registers only the Extender parameters), and rank 0 writes the files.
 
-``--probe-weight`` adds the joint probe term of :mod:`train.probe_term` to each step (single-process).
-
-Why this file is long: the loop, its micro-batching, checkpoints, resume and DDP all read and write one piece of
-state (the :class:`Trainer`); the joint probe's own logic lives in :mod:`train.probe_term`.
+``--probe-weight`` adds the joint probe term of :mod:`train.probe_term` to each step (single-process). The
+held-out :func:`evaluate` lives with the objective (:mod:`train.objective`) and is re-exported here.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -30,7 +29,7 @@ import torch
 
 from dex_edge.calib.errors import DexError
 from dex_edge.train.data import EpochSampler, PerspectiveDataset, collate, k_ranges
-from dex_edge.train.objective import ConsistencyObjective, FisheyeBranch, resolve_objective
+from dex_edge.train.objective import ConsistencyObjective, FisheyeBranch, evaluate, resolve_objective  # noqa: F401
 from dex_edge.train.probe_term import JointProbe
 
 from dex_edge.train.errors import TrainError  # noqa: F401 - re-exported
@@ -376,7 +375,7 @@ class Trainer:
         for j, (a, b) in enumerate(chunks):
             part = _slice(batch, a, b)
             last = j == len(chunks) - 1
-            ctx = self.branch.no_sync() if (self.dist.world_size > 1 and not last) else _null()
+            ctx = self.branch.no_sync() if (self.dist.world_size > 1 and not last) else contextlib.nullcontext()
             with ctx:
                 parts = self.objective(part)
                 loss = parts.total / count
@@ -474,35 +473,6 @@ class Trainer:
             import torch.distributed as dist
 
             dist.destroy_process_group()
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
-
-
-@torch.no_grad()
-def evaluate(adapter, stack, dataset: PerspectiveDataset, *, objective: str = "auto", batch: int = 8,
-             with_extenders: bool = True, device: torch.device | str = "cpu") -> float:
-    """Mean consistency loss over ``dataset`` (pixel-weighted), with or without the Extenders attached.
-
-    Use a dataset with ``fixed_epoch`` set (and another seed than training) as a held-out set. ``objective``
-    "auto": the backbone's (embedding for a segmentation backbone, else range).
-    """
-    objective = resolve_objective(objective, adapter)
-    branch = FisheyeBranch(adapter, stack, objective)
-    obj = ConsistencyObjective(branch, objective)
-    total, count = 0.0, 0.0
-    n = len(dataset)
-    for a in range(0, n, batch):
-        b = _to(collate([dataset[i] for i in range(a, min(n, a + batch))]), torch.device(device))
-        parts = obj(b, with_extenders=with_extenders)
-        total += float(parts.total)
-        count += float(parts.count)
-    return total / max(count, 1.0)
 
 
 def train(config: TrainConfig, **kw) -> TrainResult:
