@@ -33,14 +33,13 @@ the output tokens of block ``L`` (class token dropped), each with its patch cent
 readers (:data:`TOKEN_READERS`): *pooled*, the Extenders' structure (a per-token MLP, then mean + max over the
 tokens), and *grid*, which also lets neighbouring tokens meet (3×3 convolutions over the token grid). That is a
 *nonlinear* lower bound on what the teacher's tokens at that block carry of the lens (``lens_diagnostic`` reads
-them linearly), so it tells where along the teacher the lens is lost: if the pixels (``--reader pixels``, the
-default) give the camera and block 0 does too but the last block does not, the teacher drops it; if even block 0
-does not, the 14-pixel patch embedding already does. ``--reader patches`` feeds the raw 14-px patches (RGB values
-and the centre's x, y, r) to the same readers: whether the tokenisation itself, 54 patches at 84×126 read one by
-one or with their neighbours, could keep the lens.
+them linearly). ``--reader patches`` is its control: the raw 14-px patches (RGB values and the centre's x, y, r)
+through the same readers. Only when the readers get the lens from the raw patches can a low score on the
+teacher's tokens be blamed on the teacher; on the grid rooms they do not (R² 0.02 from the patches, ≤ 0.07 from
+the tokens, 0.70 for the pixel CNN), so there they are too weak to say where the lens is lost.
 
     python -m benchmarks.lens_observability [--images 600] [--per-image 6] [--sizes 84x126] [--epochs 25]
-                                            [--unmasked] [--rooms rooms|grid] [--reader pixels|tokens:L,...]
+                                            [--unmasked] [--rooms rooms|grid] [--reader pixels|patches|tokens:L,...]
                                             [--threads 2] [--out F.json] [--quiet]
 
 Writes ``benchmarks/results/lens_observability.json``.
@@ -249,9 +248,9 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
     """Train on ``tr`` (standardised y), keep the epoch with the lowest validation loss on ``va``, predict ``te``.
     Returns (predictions (len(te), n_out) in y's units, best epoch, training seconds, validation loss per epoch in
     standardised units: 1.0 is the training-mean predictor). ``images`` are uint8 warps (S, H, W, 3) for the CNN
-    reader, where flips are augmentation (a centred radial lens is symmetric under both), or float32 teacher tokens
-    (S, gh, gw, D + 3) for the ``token_reader`` (no augmentation: a flipped image's tokens are not flipped
-    tokens)."""
+    reader, where flips are augmentation (a centred radial lens is symmetric under both), or float32 token grids
+    (S, gh, gw, D + 3), the teacher's or raw patches, for the ``token_reader`` (no augmentation: a flipped image's
+    tokens are not flipped tokens)."""
     import torch
 
     torch.manual_seed(seed)
@@ -283,7 +282,7 @@ def train_and_predict(images: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.
         order = rng.permutation(tr)
         for i in range(0, len(order), batch):
             idx = order[i:i + batch]
-            xb = to_input(images[idx])  # per batch: the uint8 warps stay the only full-size copy
+            xb = to_input(images[idx])  # per batch: the stored warps or tokens stay the only full-size copy
             if pixels and rng.random() < 0.5:
                 xb = torch.cat([xb[:, :3].flip(3), xb[:, 3:]], 1)
             if pixels and rng.random() < 0.5:

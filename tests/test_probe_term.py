@@ -51,7 +51,6 @@ def test_joint_probe_reads_standardised_affinities_linearly():
     mean, std, _ = _k_scale(PAPER_KB_RANGES)
     # float32 standardisation of values ~0.2 apart by std ~0.1: relative error a few 1e-7, times |A| sums of ~10
     np.testing.assert_allclose(head(aff).detach().numpy(), want_std, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(head.k_from(aff).numpy(), want_std * std.numpy() + mean.numpy(), rtol=1e-5, atol=1e-5)
     k = torch.tensor([[-0.3, -0.2, -1.0, -0.1]] * 6)
     want = (((head(aff) - (k - mean) / std) ** 2).mean(dim=1)).detach()
     torch.testing.assert_close(head.loss(aff, k).detach(), want)

@@ -55,7 +55,7 @@ class JointProbe(nn.Module):
         momentum: weight of a new step's statistics in the running mean and variance of ``ā``.
 
     ``forward(affinities (B, L, M))`` returns the standardised prediction (B, 4); :meth:`loss` the per-sample
-    weighted squared error (B,); :meth:`k_from` k in its own units. Call :meth:`update_stats` once per step with
+    weighted squared error (B,). Call :meth:`update_stats` once per step with
     that step's affinities (the first call sets the statistics).
     """
 
@@ -122,11 +122,6 @@ class JointProbe(nn.Module):
     def null_loss(self, k: torch.Tensor) -> torch.Tensor:
         """(B,) the loss of always predicting the sampling's mean k: what :meth:`loss` is compared against."""
         return self._weighted_mean(self._target(k) ** 2)
-
-    @torch.no_grad()
-    def k_from(self, affinities: torch.Tensor) -> torch.Tensor:
-        """Decoded k (B, 4) in the coefficients' own units."""
-        return self(affinities) * self.k_std + self.k_mean
 
     # -- bookkeeping (what dex-train records, saves in its .state and reports) ------------------------------
     def record(self, term: float, null: float) -> None:

@@ -77,7 +77,7 @@ class TrainConfig:
     init_zero_E: bool = False
     fill: tuple[float, float] = (1.0, 1.0)        # fraction of the fisheye inscribed circle the FOV fills
     k_ranges: list | None = None                  # [[lo, hi]] x 4 for k1..k4; None: the paper's
-    probe_weight: float = 0.0                     # > 0: train the paper's probe structure jointly (train.probe_term)
+    probe_weight: float = 0.0                     # > 0: train a linear read of the affinities too (train.probe_term)
 
 
 @dataclass
