@@ -119,7 +119,7 @@ def _rooms_suffix(a) -> str:
 def _seed_suffix(a) -> str:
     """What names an Extender run's files in the work folder: its seed (seed 0 keeps the plain names) and a joint
     probe weight (``--ext-probe-weight 1`` -> ``_pw1``)."""
-    pw = getattr(a, "ext_probe_weight", 0.0)
+    pw = a.ext_probe_weight
     return ("" if a.ext_seed == 0 else f"_s{a.ext_seed}") + (f"_pw{pw:g}" if pw > 0 else "")
 
 
